@@ -1,0 +1,390 @@
+"""The run configuration: one ml_collections tree, built here, checked here.
+
+`configs/<task>.py` files call `base_config()`, set the task's values, pick a variant ("tiny" for two
+CPU cores and CI, "gpu" for one H100) and return the result; `validate_config` is run on it by the
+pipeline before any stage starts, so a wrong key, a wrong type or an impossible value stops the run at
+once with the field's dotted name and what was expected.
+
+Sections (each stage reads its own, DESIGN.md):
+  sim, data, tokenizer, world_model, synthesis, filter, policy, eval, run.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, Iterable
+
+import ml_collections
+
+STAGES = ("collect", "tokenizer", "world_model", "synthesize", "filter", "policy", "evaluate", "report")
+TASKS = ("push", "pick_place", "insert", "fold")
+METHODS = (
+    "bc", "wm_dagger", "wm_dagger_no_filter", "wm_dagger_no_dir", "wm_dagger_no_play",
+    "dmd", "dagger_oracle", "oracle_wm",
+)
+
+
+def base_config() -> ml_collections.ConfigDict:
+  """Every key the pipeline knows, with the gpu-sized defaults. Variants shrink it."""
+  c = ml_collections.ConfigDict()
+  c.name = "push"  # names the default workdir: runs/<name>[_<variant>]
+  c.variant = "gpu"
+  c.seed = 0
+
+  c.sim = ml_collections.ConfigDict(dict(
+      task="push",
+      image_size=(128, 128),     # (H, W) of the eye-in-hand camera, pixels
+      fovy_deg=75.0,             # vertical field of view of the pinhole camera, degrees
+      control_dt=0.05,           # seconds per control step (the policy/action rate)
+      substeps=10,               # physics substeps per control step (lax.scan)
+      max_episode_steps=120,     # control steps before an episode times out
+      num_envs=256,              # environments stepped together when collecting
+      demo_noise=0.01,           # metres of waypoint noise in scripted demos (human-like variation)
+      timing_noise=0.15,         # relative jitter of the expert's segment durations
+  ))
+  c.data = ml_collections.ConfigDict(dict(
+      num_demos=20,              # few-shot task demos D kept (successful only)
+      play_steps=6000,           # control steps of goal-agnostic play data D_P (5 min at 20 Hz)
+      play_episode_steps=200,    # play data is cut into episodes of this many steps
+      context_frames=2,          # p: clean context frames for the world model
+      future_frames=8,           # q: frames the world model predicts per call
+      action_mode="relative",    # policy actions: "relative" (inv(T_t) @ T_target) or "absolute"
+      rotation_repr="6d",        # policy rotation: "6d" or "quat"
+      prefetch=2,                # host-side batches prepared ahead of the device
+  ))
+  c.tokenizer = ml_collections.ConfigDict(dict(
+      downsample=8,              # spatial factor image -> latent grid (4 or 8)
+      latent_channels=8,
+      base_channels=64,
+      kl_weight=1e-6,
+      edge_weight=0.1,           # image-gradient L1 term (perceptual-free sharpness)
+      steps=6000,
+      batch_size=64,
+      learning_rate=2e-4,
+      warmup_steps=200,
+  ))
+  c.world_model = ml_collections.ConfigDict(dict(
+      use_play_data=True,        # False = the "w/o play data" ablation
+      patch_size=2,              # latent patch side
+      hidden_size=512,
+      depth=12,
+      num_heads=8,
+      mlp_ratio=4.0,
+      condition="action2image",  # "action2image" ([dO, dD, g]) or "plucker" ([o x d, d, g])
+      condition_frame="world",   # vectors of the ray map in "world" (the paper) or "anchor" camera frame
+      cond_injection="concat",   # "concat" (channels, GE-Sim), "add" (after patch embedding) or "both"
+      steps=20000,
+      batch_size=64,
+      learning_rate=3e-4,
+      warmup_steps=500,
+      weight_decay=0.01,
+      grad_clip=1.0,
+      ema_decay=0.999,
+      timestep_sampling="logit_normal",  # "logit_normal" (SD3) or "uniform"
+      logit_mean=0.0,
+      logit_std=1.0,
+      loss_weighting="none",     # w(lambda): "none" or "logit_normal"
+      sampler="euler",           # "euler" or "heun"
+      sample_steps=8,
+      dtype="bfloat16",          # compute dtype; parameters stay float32
+      checkpoint_every=1000,
+      sample_every=2000,
+  ))
+  c.synthesis = ml_collections.ConfigDict(dict(
+      num_samples=1500,          # synthesised clips (before filtering)
+      deviation_steps=8,         # k: deviation steps, then k recovery steps
+      min_angle_deg=120.0,       # angle(v_d, next expert motion) >= this; 0 = "w/o Dir." ablation
+      rotation_deviation_deg=0.0,  # optional rotational deviation (6-DoF tasks); 0 = translation only
+      batch_size=256,            # clips per batched world-model call
+      shard_size=512,            # clips per shard written (restart skips complete shards)
+  ))
+  c.filter = ml_collections.ConfigDict(dict(
+      encoder="auto",            # "auto" (dinov2 if weights given, else fallback), "dinov2", or a fallback name
+      dinov2_weights="",         # path to facebook/dinov2-small model.safetensors
+      fallback="tokenizer",      # encoder used without DINOv2 weights
+      threshold="mean",          # "mean", "quantile", "fixed" or "none" (= the "w/o Filter" ablation)
+      quantile=0.5,
+      value=0.0,
+      batch_size=256,
+  ))
+  c.policy = ml_collections.ConfigDict(dict(
+      horizon=16,                # H: actions per predicted chunk
+      execute_steps=8,           # actions executed before re-planning
+      head="mse",                # "mse" (the paper) or "flow" (GR00T-style flow matching head)
+      flow_steps=4,
+      use_proprio=False,
+      encoder_channels=(32, 64, 128, 256),
+      hidden_size=512,
+      steps=10000,
+      batch_size=128,
+      learning_rate=3e-4,
+      warmup_steps=300,
+      weight_decay=1e-4,
+      augment_shift=4,           # pixels of random shift augmentation
+      color_jitter=0.1,
+  ))
+  c.eval = ml_collections.ConfigDict(dict(
+      methods="bc,wm_dagger,wm_dagger_no_filter,wm_dagger_no_dir,wm_dagger_no_play,dmd,dagger_oracle,oracle_wm",
+      num_episodes=256,
+      batch_size=256,            # episodes stepped together (CPU: keep <= 256, notes/mjx.md)
+      seed=12345,                # initial states shared by every method
+      num_videos=4,
+  ))
+  c.run = ml_collections.ConfigDict(dict(
+      stages="all",              # "all" or a comma-separated subset of STAGES, in pipeline order
+      overwrite=False,           # re-run a stage whose config changed (its old outputs are replaced)
+      log_every=50,
+      progress=True,
+  ))
+  return c
+
+
+def apply_tiny(c: ml_collections.ConfigDict) -> None:
+  """Shrinks every section so the whole pipeline runs on two CPU cores in minutes."""
+  c.variant = "tiny"
+  c.sim.update(image_size=(64, 64), num_envs=32, max_episode_steps=80)
+  c.data.update(num_demos=5, play_steps=1200, play_episode_steps=100, future_frames=4)
+  c.tokenizer.update(downsample=4, latent_channels=4, base_channels=16, steps=300, batch_size=32,
+                     warmup_steps=20)
+  c.world_model.update(hidden_size=128, depth=4, num_heads=4, steps=600, batch_size=16, warmup_steps=50,
+                       checkpoint_every=200, sample_every=300, ema_decay=0.99, dtype="float32")
+  c.synthesis.update(num_samples=128, deviation_steps=4, batch_size=32, shard_size=64)
+  c.filter.update(batch_size=64)
+  c.policy.update(encoder_channels=(16, 32, 64, 64), hidden_size=256, steps=600, batch_size=64,
+                  warmup_steps=50)
+  c.eval.update(methods="bc,wm_dagger", num_episodes=32, batch_size=32, num_videos=2)
+  c.run.log_every = 20
+
+
+def get_variant(c: ml_collections.ConfigDict, arg: str | None) -> ml_collections.ConfigDict:
+  """Applies the variant named by `arg` ("gpu" default, "tiny") and locks the config."""
+  arg = (arg or "gpu").strip()
+  if arg == "tiny":
+    apply_tiny(c)
+  elif arg != "gpu":
+    raise ValueError(f"unknown config variant {arg!r}; expected 'tiny' or 'gpu'")
+  c.lock()
+  return c
+
+
+# ----------------------------------------------------------------------------------------------------
+# Validation
+
+
+def _positive_int(v):
+  return isinstance(v, int) and not isinstance(v, bool) and v > 0, "a positive integer"
+
+
+def _nonneg_int(v):
+  return isinstance(v, int) and not isinstance(v, bool) and v >= 0, "a non-negative integer"
+
+
+def _positive(v):
+  return isinstance(v, (int, float)) and math.isfinite(v) and v > 0, "a positive finite number"
+
+
+def _nonneg(v):
+  return isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, "a non-negative finite number"
+
+
+def _in_range(lo, hi):
+  def check(v):
+    return isinstance(v, (int, float)) and lo <= v <= hi, f"a number in [{lo}, {hi}]"
+  return check
+
+
+def _one_of(*options):
+  def check(v):
+    return v in options, "one of " + ", ".join(repr(o) for o in options)
+  return check
+
+
+def _image_size(v):
+  ok = (isinstance(v, (tuple, list)) and len(v) == 2
+        and all(isinstance(x, int) and x >= 16 and x % 8 == 0 for x in v))
+  return ok, "a pair (H, W) of integers >= 16, each a multiple of 8"
+
+
+def _int_tuple(v):
+  ok = isinstance(v, (tuple, list)) and len(v) > 0 and all(isinstance(x, int) and x > 0 for x in v)
+  return ok, "a non-empty tuple of positive integers"
+
+
+def _csv_of(options):
+  def check(v):
+    items = [s.strip() for s in str(v).split(",") if s.strip()]
+    return bool(items) and all(s in options for s in items), "a comma-separated list of " + ", ".join(options)
+  return check
+
+
+def _stages(v):
+  if v == "all":
+    return True, ""
+  return _csv_of(STAGES)(v)[0], "'all' or a comma-separated list of " + ", ".join(STAGES)
+
+
+_RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
+    "seed": _nonneg_int,
+    "variant": _one_of("tiny", "gpu"),
+    "sim.task": _one_of(*TASKS),
+    "sim.image_size": _image_size,
+    "sim.fovy_deg": _in_range(10.0, 170.0),
+    "sim.control_dt": _positive,
+    "sim.substeps": _positive_int,
+    "sim.max_episode_steps": _positive_int,
+    "sim.num_envs": _positive_int,
+    "sim.demo_noise": _nonneg,
+    "sim.timing_noise": _in_range(0.0, 0.9),
+    "data.num_demos": _positive_int,
+    "data.play_steps": _nonneg_int,
+    "data.play_episode_steps": _positive_int,
+    "data.context_frames": _positive_int,
+    "data.future_frames": _positive_int,
+    "data.action_mode": _one_of("relative", "absolute"),
+    "data.rotation_repr": _one_of("6d", "quat"),
+    "data.prefetch": _nonneg_int,
+    "tokenizer.downsample": _one_of(4, 8),
+    "tokenizer.latent_channels": _positive_int,
+    "tokenizer.base_channels": _positive_int,
+    "tokenizer.kl_weight": _nonneg,
+    "tokenizer.edge_weight": _nonneg,
+    "tokenizer.steps": _positive_int,
+    "tokenizer.batch_size": _positive_int,
+    "tokenizer.learning_rate": _positive,
+    "tokenizer.warmup_steps": _nonneg_int,
+    "world_model.patch_size": _positive_int,
+    "world_model.hidden_size": _positive_int,
+    "world_model.depth": _positive_int,
+    "world_model.num_heads": _positive_int,
+    "world_model.mlp_ratio": _positive,
+    "world_model.condition": _one_of("action2image", "plucker"),
+    "world_model.condition_frame": _one_of("world", "anchor"),
+    "world_model.cond_injection": _one_of("concat", "add", "both"),
+    "world_model.steps": _positive_int,
+    "world_model.batch_size": _positive_int,
+    "world_model.learning_rate": _positive,
+    "world_model.warmup_steps": _nonneg_int,
+    "world_model.weight_decay": _nonneg,
+    "world_model.grad_clip": _positive,
+    "world_model.ema_decay": _in_range(0.0, 1.0),
+    "world_model.timestep_sampling": _one_of("logit_normal", "uniform"),
+    "world_model.logit_std": _positive,
+    "world_model.loss_weighting": _one_of("none", "logit_normal"),
+    "world_model.sampler": _one_of("euler", "heun"),
+    "world_model.sample_steps": _positive_int,
+    "world_model.dtype": _one_of("bfloat16", "float32"),
+    "world_model.checkpoint_every": _positive_int,
+    "world_model.sample_every": _positive_int,
+    "synthesis.num_samples": _positive_int,
+    "synthesis.deviation_steps": _positive_int,
+    "synthesis.min_angle_deg": _in_range(0.0, 180.0),
+    "synthesis.rotation_deviation_deg": _in_range(0.0, 90.0),
+    "synthesis.batch_size": _positive_int,
+    "synthesis.shard_size": _positive_int,
+    "filter.encoder": _one_of("auto", "dinov2", "tokenizer", "pixels"),
+    "filter.fallback": _one_of("tokenizer", "pixels"),
+    "filter.threshold": _one_of("mean", "quantile", "fixed", "none"),
+    "filter.quantile": _in_range(0.0, 1.0),
+    "filter.batch_size": _positive_int,
+    "policy.horizon": _positive_int,
+    "policy.execute_steps": _positive_int,
+    "policy.head": _one_of("mse", "flow"),
+    "policy.flow_steps": _positive_int,
+    "policy.encoder_channels": _int_tuple,
+    "policy.hidden_size": _positive_int,
+    "policy.steps": _positive_int,
+    "policy.batch_size": _positive_int,
+    "policy.learning_rate": _positive,
+    "policy.warmup_steps": _nonneg_int,
+    "policy.weight_decay": _nonneg,
+    "policy.augment_shift": _nonneg_int,
+    "policy.color_jitter": _in_range(0.0, 1.0),
+    "eval.methods": _csv_of(METHODS),
+    "eval.num_episodes": _positive_int,
+    "eval.batch_size": _positive_int,
+    "eval.seed": _nonneg_int,
+    "eval.num_videos": _nonneg_int,
+    "run.stages": _stages,
+    "run.log_every": _positive_int,
+}
+
+# Relations between fields: (message, predicate).
+_RELATIONS: tuple[tuple[str, Callable[[Any], bool]], ...] = (
+    ("policy.execute_steps must be <= policy.horizon", lambda c: c.policy.execute_steps <= c.policy.horizon),
+    ("world_model.hidden_size must be divisible by world_model.num_heads",
+     lambda c: c.world_model.hidden_size % c.world_model.num_heads == 0),
+    ("world_model.warmup_steps must be < world_model.steps",
+     lambda c: c.world_model.warmup_steps < c.world_model.steps),
+    ("tokenizer.warmup_steps must be < tokenizer.steps", lambda c: c.tokenizer.warmup_steps < c.tokenizer.steps),
+    ("policy.warmup_steps must be < policy.steps", lambda c: c.policy.warmup_steps < c.policy.steps),
+    ("sim.image_size must be divisible by tokenizer.downsample * world_model.patch_size",
+     lambda c: all(s % (c.tokenizer.downsample * c.world_model.patch_size) == 0 for s in c.sim.image_size)),
+    ("filter.dinov2_weights must be set when filter.encoder='dinov2'",
+     lambda c: c.filter.encoder != "dinov2" or bool(c.filter.dinov2_weights)),
+    ("data.play_episode_steps must be > data.context_frames + data.future_frames",
+     lambda c: c.data.play_episode_steps > c.data.context_frames + c.data.future_frames),
+)
+
+
+def _flatten(tree, prefix=""):
+  for key, value in tree.items():
+    path = f"{prefix}{key}"
+    if isinstance(value, (ml_collections.ConfigDict, dict)):
+      yield from _flatten(value, path + ".")
+    else:
+      yield path, value
+
+
+def flatten(config) -> dict[str, Any]:
+  """Dotted-name view of a config: {"world_model.depth": 12, ...}."""
+  return dict(_flatten(config))
+
+
+def _check_keys(config, template, prefix="") -> Iterable[str]:
+  keys, expected = set(config.keys()), set(template.keys())
+  for k in sorted(keys - expected):
+    yield f"unknown config key {prefix}{k!s}"
+  for k in sorted(expected - keys):
+    yield f"missing config key {prefix}{k!s}"
+  for k in sorted(keys & expected):
+    a, b = config[k], template[k]
+    if isinstance(b, (ml_collections.ConfigDict, dict)):
+      if not isinstance(a, (ml_collections.ConfigDict, dict)):
+        yield f"config key {prefix}{k} must be a section, got {type(a).__name__}"
+      else:
+        yield from _check_keys(a, b, f"{prefix}{k}.")
+    elif type(a) is not type(b) and not (isinstance(b, float) and isinstance(a, int) and not isinstance(a, bool)):
+      if not (isinstance(b, tuple) and isinstance(a, list)):
+        yield (f"config key {prefix}{k} has type {type(a).__name__}, expected {type(b).__name__} "
+               f"(like the default {b!r})")
+
+
+class ConfigError(ValueError):
+  """A config value a user set is wrong; the message names every offending field."""
+
+
+def validate_config(config) -> None:
+  """Raises ConfigError naming each wrong key, type or value, before any work starts."""
+  problems = list(_check_keys(config, base_config()))
+  if not problems:
+    flat = flatten(config)
+    for path, rule in _RULES.items():
+      ok, expected = rule(flat[path])
+      if not ok:
+        problems.append(f"{path}={flat[path]!r} is invalid: expected {expected}")
+  if not problems:
+    problems += [msg for msg, pred in _RELATIONS if not pred(config)]
+  if problems:
+    raise ConfigError("invalid config:\n  " + "\n  ".join(problems))
+
+
+def selected_stages(config) -> tuple[str, ...]:
+  """The stages `run.stages` selects, in pipeline order."""
+  if config.run.stages == "all":
+    return STAGES
+  wanted = {s.strip() for s in config.run.stages.split(",") if s.strip()}
+  return tuple(s for s in STAGES if s in wanted)
+
+
+def methods(config) -> tuple[str, ...]:
+  return tuple(s.strip() for s in config.eval.methods.split(",") if s.strip())

@@ -1,0 +1,38 @@
+"""Command line: `python -m wmdagger_jax.train --config configs/push.py:tiny [--workdir DIR]`.
+
+Intentionally thin: flags -> config -> pipeline.run(config, workdir). Everything else is in libraries
+that tests and notebooks import.
+"""
+
+from absl import app, flags
+from ml_collections import config_flags
+
+from wmdagger_jax import config as wm_config
+from wmdagger_jax import pipeline
+
+_CONFIG = config_flags.DEFINE_config_file("config", None, "Config file, e.g. configs/push.py:tiny.",
+                                          lock_config=True)
+_WORKDIR = flags.DEFINE_string("workdir", None, "Run directory (default: runs/<name>_<variant>).")
+flags.mark_flag_as_required("config")
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  config = _CONFIG.value
+  try:
+    wm_config.validate_config(config)
+  except wm_config.ConfigError as e:
+    raise app.UsageError(str(e)) from None
+  from wmdagger_jax import parallel  # multi-host initialisation before any device is touched
+  parallel.initialize()
+  workdir = _WORKDIR.value or pipeline.default_workdir(config)
+  try:
+    results = pipeline.run(config, workdir)
+  except pipeline.StageError as e:
+    raise app.UsageError(str(e)) from None
+  print("pipeline:", ", ".join(f"{k}={v}" for k, v in results.items()))
+
+
+if __name__ == "__main__":
+  app.run(main)
