@@ -62,6 +62,10 @@ def base_config() -> ml_collections.ConfigDict:
       batch_size=64,
       learning_rate=2e-4,
       warmup_steps=200,
+      recon="l1",                # per-pixel reconstruction loss: "l1" or "l2"
+      weight_decay=0.0,
+      ema_decay=0.999,           # EMA of the weights; the EMA weights are the ones used downstream
+      checkpoint_every=1000,
   ))
   c.world_model = ml_collections.ConfigDict(dict(
       use_play_data=True,        # False = the "w/o play data" ablation
@@ -73,6 +77,7 @@ def base_config() -> ml_collections.ConfigDict:
       condition="action2image",  # "action2image" ([dO, dD, g]) or "plucker" ([o x d, d, g])
       condition_frame="world",   # vectors of the ray map in "world" (the paper) or "anchor" camera frame
       cond_injection="concat",   # "concat" (channels, GE-Sim), "add" (after patch embedding) or "both"
+      attention="full",          # "full" spatio-temporal attention or "factorized" (spatial, then temporal)
       steps=20000,
       batch_size=64,
       learning_rate=3e-4,
@@ -145,7 +150,7 @@ def apply_tiny(c: ml_collections.ConfigDict) -> None:
   c.sim.update(image_size=(64, 64), num_envs=32, max_episode_steps=80)
   c.data.update(num_demos=5, play_steps=1200, play_episode_steps=100, future_frames=4)
   c.tokenizer.update(downsample=4, latent_channels=4, base_channels=16, steps=300, batch_size=32,
-                     warmup_steps=20)
+                     warmup_steps=20, ema_decay=0.99, checkpoint_every=100)
   c.world_model.update(hidden_size=128, depth=4, num_heads=4, steps=600, batch_size=16, warmup_steps=50,
                        checkpoint_every=200, sample_every=300, ema_decay=0.99, dtype="float32")
   c.synthesis.update(num_samples=128, deviation_steps=4, batch_size=32, shard_size=64)
@@ -252,6 +257,10 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "tokenizer.batch_size": _positive_int,
     "tokenizer.learning_rate": _positive,
     "tokenizer.warmup_steps": _nonneg_int,
+    "tokenizer.recon": _one_of("l1", "l2"),
+    "tokenizer.weight_decay": _nonneg,
+    "tokenizer.ema_decay": _in_range(0.0, 1.0),
+    "tokenizer.checkpoint_every": _positive_int,
     "world_model.patch_size": _positive_int,
     "world_model.hidden_size": _positive_int,
     "world_model.depth": _positive_int,
@@ -260,6 +269,7 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "world_model.condition": _one_of("action2image", "plucker"),
     "world_model.condition_frame": _one_of("world", "anchor"),
     "world_model.cond_injection": _one_of("concat", "add", "both"),
+    "world_model.attention": _one_of("full", "factorized"),
     "world_model.steps": _positive_int,
     "world_model.batch_size": _positive_int,
     "world_model.learning_rate": _positive,

@@ -1,0 +1,99 @@
+"""Building blocks shared by the tokenizer, the video DiT and (optionally) the policy. Flax NNX.
+
+Parameters are float32; `dtype` is the compute dtype (bfloat16 on GPU). Shapes in comments:
+B batch, N tokens, D width, H heads.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+
+def timestep_embedding(t, dim: int, max_period: float = 10000.0):
+  """Sinusoidal embedding of scalars t [...] (here lambda * 1000) -> [..., dim] float32."""
+  half = dim // 2
+  freqs = jnp.exp(-math.log(max_period) * jnp.arange(half, dtype=jnp.float32) / half)
+  args = jnp.asarray(t, jnp.float32)[..., None] * freqs
+  emb = jnp.concatenate([jnp.cos(args), jnp.sin(args)], axis=-1)
+  if dim % 2:
+    emb = jnp.concatenate([emb, jnp.zeros_like(emb[..., :1])], axis=-1)
+  return emb
+
+
+def sincos_2d(h: int, w: int, dim: int):
+  """Fixed 2-D sin-cos position embedding [h * w, dim] (MAE / DiT), row-major over (y, x)."""
+  if dim % 4:
+    raise ValueError(f"sincos_2d needs dim divisible by 4, got {dim}")
+  ys, xs = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
+  ey = timestep_embedding(ys.reshape(-1), dim // 2, max_period=10000.0)
+  ex = timestep_embedding(xs.reshape(-1), dim // 2, max_period=10000.0)
+  return jnp.concatenate([ey, ex], axis=-1)
+
+
+def modulate(x, shift, scale):
+  """AdaLN: x * (1 + scale) + shift, with shift/scale broadcast over tokens."""
+  return x * (1.0 + scale) + shift
+
+
+class Mlp(nnx.Module):
+  def __init__(self, dim: int, hidden: int, *, dtype, rngs: nnx.Rngs):
+    self.fc1 = nnx.Linear(dim, hidden, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+    self.fc2 = nnx.Linear(hidden, dim, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+
+  def __call__(self, x):
+    return self.fc2(jax.nn.gelu(self.fc1(x), approximate=True))
+
+
+class Attention(nnx.Module):
+  """Multi-head self-attention through `jax.nn.dot_product_attention` (flash/cuDNN where available).
+
+  x [B, N, D] -> [B, N, D]. q/k are RMS-normalised per head (QK-norm, stable in bf16).
+  """
+
+  def __init__(self, dim: int, num_heads: int, *, dtype, rngs: nnx.Rngs, implementation: str | None = None):
+    if dim % num_heads:
+      raise ValueError(f"attention width {dim} is not divisible by num_heads={num_heads}")
+    self.num_heads = num_heads
+    self.head_dim = dim // num_heads
+    self.implementation = implementation
+    self.qkv = nnx.Linear(dim, 3 * dim, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+    self.q_norm = nnx.RMSNorm(self.head_dim, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+    self.k_norm = nnx.RMSNorm(self.head_dim, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+    self.proj = nnx.Linear(dim, dim, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+
+  def __call__(self, x):
+    b, n, _ = x.shape
+    qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, self.head_dim)
+    q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]  # [B, N, H, Dh]
+    q, k = self.q_norm(q), self.k_norm(k)
+    out = jax.nn.dot_product_attention(q, k, v.astype(q.dtype), implementation=self.implementation)
+    return self.proj(out.reshape(b, n, -1))
+
+
+class ResBlock(nnx.Module):
+  """GroupNorm-SiLU-Conv x2 residual block for the convolutional VAE. x [B, H, W, C_in] -> C_out."""
+
+  def __init__(self, c_in: int, c_out: int, *, dtype, rngs: nnx.Rngs):
+    g_in, g_out = _groups(c_in), _groups(c_out)
+    self.norm1 = nnx.GroupNorm(c_in, num_groups=g_in, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+    self.conv1 = nnx.Conv(c_in, c_out, (3, 3), dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+    self.norm2 = nnx.GroupNorm(c_out, num_groups=g_out, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+    self.conv2 = nnx.Conv(c_out, c_out, (3, 3), dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+    self.skip = (nnx.Conv(c_in, c_out, (1, 1), dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+                 if c_in != c_out else None)
+
+  def __call__(self, x):
+    h = self.conv1(jax.nn.silu(self.norm1(x)))
+    h = self.conv2(jax.nn.silu(self.norm2(h)))
+    return h + (self.skip(x) if self.skip is not None else x)
+
+
+def _groups(c: int) -> int:
+  for g in (32, 16, 8, 4, 2, 1):
+    if c % g == 0 and c // g >= 2 or g == 1:
+      return g
+  return 1

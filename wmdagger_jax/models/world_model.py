@@ -1,0 +1,255 @@
+"""EAC-WM: tokenizer + video DiT + rectified flow, conditioned on Action2Image ray maps.
+
+f_theta(I_{t-p:t}, a_{t-p:t+q}) -> I_{t:t+q}   (paper eq. 1)
+
+Latents: frames are encoded by the VAE (posterior mean) and normalised by `LatentStats`. The condition
+C_geo of a window is `geometry.action2image(anchor = action of the last context frame, actions of all
+p + q frames, camera, hand_eye)` computed directly on the latent grid (camera.resize), vmapped over the
+batch (camera and hand_eye shared), then divided by per-channel RMS `cond_scale` measured on the
+training windows (translations are centimetres; this makes every channel O(1)).
+
+Functional API (params = {"tokenizer": nnx.State, "dit": nnx.State}):
+  wm = WorldModel(spec, latent_stats, cond_scale)
+  wm.predict(params, context_frames [B,p,H,W,3] uint8, actions [B,p+q,8], camera, hand_eye, rng,
+             num_steps=8, sampler="euler") -> uint8 [B,q,H,W,3]
+  wm.rollout(params, context_frames [B,p,H,W,3], actions [B,p+L,8], camera, hand_eye, rng, ...)
+             -> uint8 [B,L,H,W,3], any L >= 1 (chunks of q; the last p frames become the context)
+Both are jitted once per (shapes, num_steps, sampler).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from wmdagger_jax import flow, geometry
+from wmdagger_jax.models.dit import DiTSpec, VideoDiT
+from wmdagger_jax.models.tokenizer import VAE, LatentStats, TokenizerSpec, to_pixels, to_uint8
+
+COND_CHANNELS = 7
+
+
+@dataclasses.dataclass(frozen=True)
+class WorldModelSpec:
+  context_frames: int
+  future_frames: int
+  image_size: tuple
+  tokenizer: TokenizerSpec
+  dit: DiTSpec
+  condition: str = "action2image"
+  condition_frame: str = "world"
+
+  @property
+  def latent_hw(self) -> tuple[int, int]:
+    f = self.tokenizer.downsample
+    return self.image_size[0] // f, self.image_size[1] // f
+
+  @classmethod
+  def from_config(cls, config, image_size=None) -> "WorldModelSpec":
+    """From a full run config (sections data, sim, tokenizer, world_model)."""
+    wm, data = config.world_model, config.data
+    image_size = tuple(image_size or config.sim.image_size)
+    f = int(config.tokenizer.downsample)
+    if image_size[0] % f or image_size[1] % f:
+      raise ValueError(f"image size {image_size} is not divisible by tokenizer.downsample={f}")
+    latent_hw = (image_size[0] // f, image_size[1] // f)
+    tok = TokenizerSpec.from_config(config.tokenizer)
+    dit = DiTSpec(latent_channels=tok.latent_channels, cond_channels=COND_CHANNELS, latent_hw=latent_hw,
+                  num_frames=data.context_frames + data.future_frames, patch_size=wm.patch_size,
+                  hidden_size=wm.hidden_size, depth=wm.depth, num_heads=wm.num_heads, mlp_ratio=wm.mlp_ratio,
+                  cond_injection=wm.cond_injection, attention=wm.attention, dtype=wm.dtype)
+    return cls(data.context_frames, data.future_frames, image_size, tok, dit, wm.condition, wm.condition_frame)
+
+
+def conditions(spec: WorldModelSpec, actions, camera, hand_eye):
+  """Raw C_geo on the latent grid for windows of p + q actions: actions [B, T, 8] -> [B, T, h, w, 7]."""
+  h, w = spec.latent_hw
+  p = spec.context_frames
+  fn = lambda a: geometry.action2image(a[p - 1], a, camera, hand_eye, kind=spec.condition,
+                                       frame=spec.condition_frame, height=h, width=w)
+  return jax.vmap(fn)(actions)
+
+
+def condition_scale(spec: WorldModelSpec, actions, camera, hand_eye, batch: int = 64) -> np.ndarray:
+  """Per-channel RMS of C_geo over windows actions [N, T, 8] (floored at 1e-3): the stored cond_scale."""
+  fn = jax.jit(lambda a: jnp.mean(jnp.square(conditions(spec, a, camera, hand_eye)), axis=(0, 1, 2, 3)))
+  sq, n = np.zeros(COND_CHANNELS), 0
+  for i in range(0, len(actions), batch):
+    a = jnp.asarray(actions[i:i + batch], jnp.float32)
+    sq += np.asarray(fn(a)) * len(a)
+    n += len(a)
+  return np.maximum(np.sqrt(sq / max(n, 1)), 1e-3).astype(np.float32)
+
+
+def flow_training_loss(dit: VideoDiT, latents, cond, rng, *, context_frames: int, timestep_sampling="logit_normal",
+                       logit_mean=0.0, logit_std=1.0, loss_weighting="none"):
+  """Rectified-flow loss of the DiT on normalised latents [B, T, h, w, C] and scaled cond [B, T, h, w, 7].
+
+  One lambda per clip for the q target frames; context frames stay clean with lambda = 0 and carry no
+  loss. Returns (scalar loss, metrics).
+  """
+  p = context_frames
+  b, t = latents.shape[:2]
+  r_lam, r_eps = jax.random.split(rng)
+  lam = flow.sample_timesteps(r_lam, (b,), timestep_sampling, logit_mean, logit_std)  # [B]
+  x_tgt = latents[:, p:]
+  eps = jax.random.normal(r_eps, x_tgt.shape, x_tgt.dtype)
+  z = jnp.concatenate([latents[:, :p], flow.interpolate(x_tgt, eps, lam)], axis=1)
+  lam_frames = jnp.concatenate([jnp.zeros((b, p)), jnp.broadcast_to(lam[:, None], (b, t - p))], axis=1)
+  v = dit(z, cond, lam_frames)
+  per = flow.flow_loss(v[:, p:], x_tgt, eps, flow.loss_weight(lam, loss_weighting, logit_mean, logit_std))
+  loss = per.mean()
+  return loss, {"loss": loss, "lambda_mean": lam.mean()}
+
+
+class WorldModel:
+  """Holds the specs and the (constant) normalisation statistics; the weights are passed as `params`."""
+
+  def __init__(self, spec: WorldModelSpec, latent_stats: LatentStats, cond_scale):
+    self.spec = spec
+    self.latent_stats = latent_stats
+    self.cond_scale = np.asarray(cond_scale, np.float32).reshape(COND_CHANNELS)
+    self._vae_def = nnx.graphdef(nnx.eval_shape(lambda: VAE(spec.tokenizer, rngs=nnx.Rngs(0))))
+    self._dit_def = nnx.graphdef(nnx.eval_shape(lambda: VideoDiT(spec.dit, rngs=nnx.Rngs(0))))
+    self._predict = jax.jit(self._predict_impl, static_argnames=("num_steps", "sampler"))
+    self._rollout = jax.jit(self._rollout_impl, static_argnames=("num_steps", "sampler", "horizon"))
+
+  # -- building blocks, usable inside other jitted code ------------------------------------------
+  def init_params(self, rng) -> dict:
+    r1, r2 = jax.random.split(rng)
+    vae = VAE(self.spec.tokenizer, rngs=nnx.Rngs(r1))
+    dit = VideoDiT(self.spec.dit, rngs=nnx.Rngs(r2))
+    return {"tokenizer": nnx.state(vae, nnx.Param), "dit": nnx.state(dit, nnx.Param)}
+
+  def dit(self, dit_params) -> VideoDiT:
+    return nnx.merge(self._dit_def, dit_params)
+
+  def vae(self, vae_params) -> VAE:
+    return nnx.merge(self._vae_def, vae_params)
+
+  def encode(self, vae_params, frames_u8):
+    """uint8 [..., H, W, 3] -> normalised latents [..., h, w, C] (posterior means)."""
+    lead = frames_u8.shape[:-3]
+    x = to_pixels(frames_u8.reshape((-1,) + frames_u8.shape[-3:]))
+    mean, _ = self.vae(vae_params).encode(x)
+    z = self.latent_stats.normalize(mean)
+    return z.reshape(lead + z.shape[1:])
+
+  def decode(self, vae_params, latents):
+    """Normalised latents [..., h, w, C] -> uint8 [..., H, W, 3]."""
+    lead = latents.shape[:-3]
+    z = self.latent_stats.denormalize(latents.reshape((-1,) + latents.shape[-3:]))
+    img = to_uint8(self.vae(vae_params).decode(z))
+    return img.reshape(lead + img.shape[1:])
+
+  def scaled_conditions(self, actions, camera, hand_eye):
+    """actions [B, p+q, 8] -> C_geo / cond_scale [B, p+q, h, w, 7]."""
+    return conditions(self.spec, actions, camera, hand_eye) / jnp.asarray(self.cond_scale)
+
+  def sample_latents(self, dit_params, context_latents, cond, rng, num_steps: int, sampler: str):
+    """Generates q target latents [B, q, h, w, C] given clean context latents [B, p, h, w, C]."""
+    dit = self.dit(dit_params)
+    b, p = context_latents.shape[:2]
+    q = self.spec.future_frames
+    z1 = jax.random.normal(rng, (b, q) + context_latents.shape[2:], jnp.float32)
+
+    def velocity(z, lam):
+      lam_frames = jnp.concatenate([jnp.zeros((b, p)), jnp.full((b, q), lam)], axis=1)
+      v = dit(jnp.concatenate([context_latents, z], axis=1), cond, lam_frames)
+      return v[:, p:]
+
+    return flow.sample(velocity, z1, num_steps, sampler)
+
+  # -- public jitted entry points ----------------------------------------------------------------
+  def _check(self, context_frames, actions, min_actions):
+    p, (hh, ww) = self.spec.context_frames, self.spec.image_size
+    if context_frames.ndim != 5 or context_frames.shape[1:] != (p, hh, ww, 3):
+      raise ValueError(f"context_frames must be [B, {p}, {hh}, {ww}, 3] uint8, got {context_frames.shape}")
+    if actions.ndim != 3 or actions.shape[0] != context_frames.shape[0] or actions.shape[2] != 8 \
+        or actions.shape[1] < min_actions:
+      raise ValueError(f"actions must be [B, >= {min_actions}, 8] with B={context_frames.shape[0]}, got "
+                       f"{actions.shape}")
+
+  def predict(self, params, context_frames, actions, camera, hand_eye, rng, num_steps: int = 8,
+              sampler: str = "euler"):
+    """One world-model call: q frames uint8 [B, q, H, W, 3] from p context frames and p + q actions."""
+    self._check(context_frames, actions, self.spec.context_frames + self.spec.future_frames)
+    if actions.shape[1] != self.spec.context_frames + self.spec.future_frames:
+      raise ValueError(f"predict takes exactly p + q = {self.spec.context_frames + self.spec.future_frames} "
+                       f"actions per clip, got {actions.shape[1]}; use rollout for longer horizons")
+    return self._predict(params, context_frames, jnp.asarray(actions, jnp.float32), camera,
+                         jnp.asarray(hand_eye, jnp.float32), rng, num_steps=num_steps, sampler=sampler)
+
+  def _predict_impl(self, params, context_frames, actions, camera, hand_eye, rng, num_steps, sampler):
+    ctx = self.encode(params["tokenizer"], context_frames)
+    cond = self.scaled_conditions(actions, camera, hand_eye)
+    lat = self.sample_latents(params["dit"], ctx, cond, rng, num_steps, sampler)
+    return self.decode(params["tokenizer"], lat)
+
+  def rollout(self, params, context_frames, actions, camera, hand_eye, rng, num_steps: int = 8,
+              sampler: str = "euler"):
+    """Autoregressive generation of L = actions.shape[1] - p frames, uint8 [B, L, H, W, 3].
+
+    Chunk k generates frames p + kq .. p + kq + q - 1 of the sequence from the p frames before them
+    (real context first, generated ones later) and actions[kq : kq + p + q]; the action of the last
+    context frame of each chunk is its Action2Image anchor. A last partial chunk repeats the final action.
+    """
+    p = self.spec.context_frames
+    self._check(context_frames, actions, p + 1)
+    horizon = actions.shape[1] - p
+    return self._rollout(params, context_frames, jnp.asarray(actions, jnp.float32), camera,
+                         jnp.asarray(hand_eye, jnp.float32), rng, num_steps=num_steps, sampler=sampler,
+                         horizon=horizon)
+
+  def _rollout_impl(self, params, context_frames, actions, camera, hand_eye, rng, num_steps, sampler, horizon):
+    p, q = self.spec.context_frames, self.spec.future_frames
+    n_chunks = -(-horizon // q)
+    pad = n_chunks * q - horizon
+    if pad:
+      actions = jnp.concatenate([actions, jnp.repeat(actions[:, -1:], pad, axis=1)], axis=1)
+    ctx0 = self.encode(params["tokenizer"], context_frames)
+
+    def chunk(ctx, k):
+      acts = jax.lax.dynamic_slice_in_dim(actions, k * q, p + q, axis=1)
+      cond = self.scaled_conditions(acts, camera, hand_eye)
+      lat = self.sample_latents(params["dit"], ctx, cond, jax.random.fold_in(rng, k), num_steps, sampler)
+      new_ctx = jnp.concatenate([ctx, lat], axis=1)[:, -p:]
+      return new_ctx, lat
+
+    _, lats = jax.lax.scan(chunk, ctx0, jnp.arange(n_chunks))  # [n_chunks, B, q, h, w, C]
+    lats = jnp.moveaxis(lats, 0, 1).reshape((lats.shape[1], n_chunks * q) + lats.shape[3:])[:, :horizon]
+    return self.decode(params["tokenizer"], lats)
+
+
+def window_psnr_ssim(pred_u8, target_u8):
+  """Mean PSNR (dB) and SSIM (Gaussian 11x11, sigma 1.5, on luma, Wang et al. 2004) of uint8 frames
+  [..., H, W, 3]. Returns floats, computed with numpy/jax on the host."""
+  x = jnp.asarray(pred_u8, jnp.float32) / 255.0
+  y = jnp.asarray(target_u8, jnp.float32) / 255.0
+  mse = jnp.mean(jnp.square(x - y), axis=(-3, -2, -1))
+  psnr = jnp.mean(10.0 * jnp.log10(1.0 / jnp.maximum(mse, 1e-10)))
+  return float(psnr), float(ssim(x, y))
+
+
+@functools.partial(jax.jit, static_argnames=("win", "sigma"))
+def ssim(x, y, win: int = 11, sigma: float = 1.5):
+  """Mean SSIM of images in [0, 1] [..., H, W, 3], on luma (BT.601), 'valid' Gaussian windows."""
+  w = jnp.asarray([0.299, 0.587, 0.114], x.dtype)
+  x = (x @ w).reshape((-1,) + x.shape[-3:-1])
+  y = (y @ w).reshape((-1,) + y.shape[-3:-1])
+  g = jnp.exp(-0.5 * ((jnp.arange(win) - (win - 1) / 2) / sigma) ** 2)
+  g = g / g.sum()
+
+  k = jnp.outer(g, g)
+  blur = jax.vmap(lambda im: jax.scipy.signal.convolve2d(im, k, mode="valid"))  # [N, H, W] -> valid
+
+  c1, c2 = 0.01 ** 2, 0.03 ** 2
+  mx, my = blur(x), blur(y)
+  sxx, syy, sxy = blur(x * x) - mx ** 2, blur(y * y) - my ** 2, blur(x * y) - mx * my
+  s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx ** 2 + my ** 2 + c1) * (sxx + syy + c2))
+  return jnp.mean(s)
