@@ -180,15 +180,17 @@ def _is_main_process() -> bool:
     return True
 
 
-def run(config, workdir: str | os.PathLike | None = None, *, echo: Callable[[str], None] = print) -> dict:
+def run(config, workdir: str | os.PathLike | None = None, *, echo: Callable[[str], None] = print,
+        specs: dict[str, StageSpec] | None = None) -> dict:
   """Runs the selected stages of `config` in `workdir`; returns {stage: status}.
 
+  `specs` replaces the registry (tests use it to drive the mechanism with small stages).
   Status per stage: "done" (ran now), "skipped" (complete with the same config), "not built",
   "blocked" (a dependency is not built or not complete), "not selected".
   """
   wm_config.validate_config(config)
   workdir = pathlib.Path(workdir) if workdir is not None else default_workdir(config)
-  specs = registered_stages()
+  specs = registered_stages() if specs is None else specs
   fps = fingerprints(config, specs)
   selected = wm_config.selected_stages(config)
   is_main = _is_main_process()

@@ -1,0 +1,192 @@
+"""The stage mechanism: atomic completion, skipping, refusing changed configs, overwrite, resume."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from wmdagger_jax import config as wm_config
+from wmdagger_jax import pipeline
+
+import importlib.util, pathlib
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def load_config(arg="tiny"):
+  spec = importlib.util.spec_from_file_location("push_cfg", ROOT / "configs" / "push.py")
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  return mod.get_config(arg)
+
+
+class Calls:
+  def __init__(self):
+    self.log = []
+
+
+def make_specs(calls, fail_in=None):
+  """Two small stages standing in for collect -> tokenizer: each writes a file from its config."""
+  def collect(ctx):
+    calls.log.append("collect")
+    n = ctx.config.data.num_demos
+    part = ctx.out_dir / "part0.txt"
+    if not part.exists():
+      part.write_text("first half")
+    elif fail_in == "collect-resume":
+      calls.log.append("resumed-with-part0")
+    if fail_in == "collect":
+      raise RuntimeError("killed mid-stage")
+    (ctx.out_dir / "demos.txt").write_text(str(n))
+    return {"num_demos": n}
+
+  def tokenizer(ctx):
+    calls.log.append("tokenizer")
+    src = (ctx.input_dir("collect") / "demos.txt").read_text()
+    (ctx.out_dir / "tok.txt").write_text(src + f" steps={ctx.config.tokenizer.steps}")
+    return {"steps": ctx.config.tokenizer.steps}
+
+  return {
+      "collect": pipeline.StageSpec("collect", collect, ("seed", "sim", "data"), ()),
+      "tokenizer": pipeline.StageSpec("tokenizer", tokenizer, ("seed", "tokenizer"), ("collect",)),
+  }
+
+
+def run(cfg, workdir, calls, **kw):
+  lines = []
+  out = pipeline.run(cfg, workdir, specs=make_specs(calls, **kw), echo=lines.append)
+  return out, lines
+
+
+def test_stages_run_in_order_then_are_skipped(tmp_path):
+  calls = Calls()
+  cfg = load_config()
+  out, lines = run(cfg, tmp_path, calls)
+  assert out["collect"] == "done" and out["tokenizer"] == "done"
+  assert out["world_model"] == "not built"
+  assert any("not built yet" in l and "world_model" in l for l in lines)
+  marker = json.loads((tmp_path / "tokenizer" / "_stage.json").read_text())
+  assert marker["config"]["tokenizer"]["steps"] == cfg.tokenizer.steps
+  assert (tmp_path / "tokenizer" / "tok.txt").read_text() == f"{cfg.data.num_demos} steps={cfg.tokenizer.steps}"
+  assert not (tmp_path / "collect.partial").exists()
+  calls.log.clear()
+  out, _ = run(cfg, tmp_path, calls)
+  assert out["collect"] == "skipped" and out["tokenizer"] == "skipped" and calls.log == []
+  assert (tmp_path / "logs" / "metrics.jsonl").exists()
+
+
+def test_changed_config_is_refused_naming_the_key_then_overwritten(tmp_path):
+  calls = Calls()
+  cfg = load_config()
+  run(cfg, tmp_path, calls)
+  cfg2 = load_config()
+  cfg2.unlock()
+  cfg2.tokenizer.steps = 700
+  with pytest.raises(pipeline.StageError, match=r"tokenizer\.steps|steps: 300 -> 700"):
+    run(cfg2, tmp_path, calls)
+  assert (tmp_path / "tokenizer" / "tok.txt").read_text().endswith("steps=300")  # untouched
+  cfg2.run.overwrite = True
+  calls.log.clear()
+  out, _ = run(cfg2, tmp_path, calls)
+  assert out == {**out, "collect": "skipped", "tokenizer": "done"} and calls.log == ["tokenizer"]
+  assert (tmp_path / "tokenizer" / "tok.txt").read_text().endswith("steps=700")
+
+
+def test_upstream_change_invalidates_downstream(tmp_path):
+  calls = Calls()
+  run(load_config(), tmp_path, calls)
+  cfg = load_config()
+  cfg.unlock()
+  cfg.data.num_demos = 2
+  with pytest.raises(pipeline.StageError, match="collect"):
+    run(cfg, tmp_path, calls)
+  cfg.run.overwrite = True
+  calls.log.clear()
+  run(cfg, tmp_path, calls)
+  assert calls.log == ["collect", "tokenizer"]
+  assert (tmp_path / "tokenizer" / "tok.txt").read_text().startswith("2 ")
+
+
+def test_interrupted_stage_resumes_from_its_partial_outputs(tmp_path):
+  calls = Calls()
+  cfg = load_config()
+  with pytest.raises(RuntimeError, match="killed"):
+    run(cfg, tmp_path, calls, fail_in="collect")
+  assert (tmp_path / "collect.partial" / "part0.txt").exists()
+  assert not (tmp_path / "collect").exists()  # never marked complete
+  calls.log.clear()
+  out, lines = run(cfg, tmp_path, calls, fail_in="collect-resume")
+  assert "resumed-with-part0" in calls.log and out["collect"] == "done"
+  assert any("resuming" in l for l in lines)
+  # a partial run of another config is refused unless overwrite
+  with pytest.raises(RuntimeError):
+    run(cfg, tmp_path / "b", calls, fail_in="collect")
+  cfg2 = load_config()
+  cfg2.unlock()
+  cfg2.data.num_demos = 3
+  with pytest.raises(pipeline.StageError, match="interrupted run"):
+    run(cfg2, tmp_path / "b", calls)
+
+
+def test_stage_selection_and_missing_dependency(tmp_path):
+  calls = Calls()
+  cfg = load_config()
+  cfg.unlock()
+  cfg.run.stages = "tokenizer"
+  with pytest.raises(pipeline.StageError, match=r"needs \['collect'\]"):
+    run(cfg, tmp_path, calls)
+  cfg.run.stages = "collect"
+  out, _ = run(cfg, tmp_path, calls)
+  assert out["collect"] == "done" and out["tokenizer"] == "not selected"
+  cfg.run.stages = "tokenizer"
+  out, _ = run(cfg, tmp_path, calls)
+  assert out["tokenizer"] == "done"
+
+
+@pytest.mark.parametrize("path,value,match", [
+    ("policy.horizon", -1, r"policy\.horizon=-1 is invalid: expected a positive integer"),
+    ("synthesis.min_angle_deg", 200.0, r"synthesis\.min_angle_deg=200\.0 is invalid: expected a number in \[0\.0, 180\.0\]"),
+    ("filter.threshold", "median", r"filter\.threshold='median' is invalid"),
+    ("eval.methods", "bc,magic", r"eval\.methods='bc,magic' is invalid"),
+    ("run.stages", "collect,train", r"run\.stages"),
+])
+def test_impossible_values_are_named(path, value, match):
+  cfg = load_config()
+  cfg.unlock()
+  sec, key = path.split(".")
+  cfg[sec][key] = value
+  with pytest.raises(wm_config.ConfigError, match=match):
+    wm_config.validate_config(cfg)
+
+
+def test_relations_wrong_types_and_unknown_keys():
+  cfg = load_config()
+  cfg.unlock()
+  cfg.policy.execute_steps = 99
+  with pytest.raises(wm_config.ConfigError, match="execute_steps must be <= policy.horizon"):
+    wm_config.validate_config(cfg)
+  d = load_config().to_dict()
+  d["policy"]["horizn"] = 3
+  d["world_model"]["depth"] = "four"
+  with pytest.raises(wm_config.ConfigError) as e:
+    wm_config.validate_config(d)
+  assert "unknown config key policy.horizn" in str(e.value)
+  assert "world_model.depth has type str, expected int" in str(e.value)
+
+
+def _cli(*args, cwd):
+  return subprocess.run([sys.executable, "-m", "wmdagger_jax.train", *args], cwd=cwd, capture_output=True,
+                        text=True, timeout=300)
+
+
+def test_cli_rejects_bad_flags_before_any_work(tmp_path):
+  r = _cli("--config", str(ROOT / "configs/push.py:tiny"), "--config.policy.horizon=-3",
+           "--workdir", str(tmp_path / "w"), cwd=ROOT)
+  assert r.returncode != 0 and "policy.horizon=-3 is invalid" in r.stderr
+  r = _cli("--config", str(ROOT / "configs/push.py:tiny"), "--config.policy.horizonn=3",
+           "--workdir", str(tmp_path / "w"), cwd=ROOT)
+  assert r.returncode != 0 and "horizonn" in r.stderr
+  r = _cli("--config", str(ROOT / "configs/push.py:huge"), "--workdir", str(tmp_path / "w"), cwd=ROOT)
+  assert r.returncode != 0 and "unknown config variant 'huge'" in r.stderr
+  assert not (tmp_path / "w").exists()
