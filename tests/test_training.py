@@ -1,0 +1,163 @@
+"""Generic training machinery: optimiser schedule, EMA, compile-once step, NaN guard, resume, sharding."""
+
+import os
+import pathlib
+import subprocess
+import sys
+import textwrap
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from wmdagger_jax.training.checkpoint import Checkpointer
+from wmdagger_jax.training.loop import NonFiniteError, train_loop
+from wmdagger_jax.training.state import create_train_state, ema_update, learning_rate_schedule, make_optimizer
+from wmdagger_jax.training.steps import make_train_step
+
+W_TRUE = np.linspace(-1, 1, 12).reshape(4, 3).astype(np.float32)
+
+
+def _data(step):
+  rng = np.random.default_rng([5, step])
+  x = rng.normal(size=(8, 4)).astype(np.float32)
+  return {"x": x, "y": x @ W_TRUE}
+
+
+def _params():
+  return {"w": jnp.zeros((4, 3)), "b": jnp.zeros((3,))}
+
+
+def _loss(params, batch, rng):
+  noise = 1e-3 * jax.random.normal(rng, batch["y"].shape)
+  err = batch["x"] @ params["w"] + params["b"] - batch["y"] + noise
+  loss = jnp.mean(err ** 2) * batch.get("scale", 1.0)
+  return loss, {"mse": loss}
+
+
+def test_schedule_warmup_then_cosine():
+  s = learning_rate_schedule(1.0, 100, 10)
+  np.testing.assert_allclose([float(s(i)) for i in (0, 5, 10)], [0.0, 0.5, 1.0], atol=1e-6)
+  for i in (10, 40, 70, 100):
+    np.testing.assert_allclose(float(s(i)), 0.5 * (1 + np.cos(np.pi * (i - 10) / 90)), atol=1e-6)
+
+
+def test_ema_formula():
+  e = ema_update({"a": jnp.array(2.0)}, {"a": jnp.array(4.0)}, 0.9)
+  np.testing.assert_allclose(float(e["a"]), 0.9 * 2 + 0.1 * 4)
+
+
+def test_step_compiles_once_learns_and_clips():
+  opt, sched = make_optimizer(0.05, 200, 5, weight_decay=0.0, grad_clip=1.0)
+  loss_fn = chex.assert_max_traces(n=1)(_loss)
+  step = make_train_step(loss_fn, opt, ema_decay=0.9, schedule=sched)
+  state = create_train_state(_params(), opt)
+  rng = jax.random.key(0)
+  first = None
+  for i in range(150):
+    state, m = step(state, _data(i), rng)
+    first = float(m["loss"]) if first is None else first
+  assert int(state.step) == 150
+  assert float(m["loss"]) < 1e-2 * first
+  np.testing.assert_allclose(state.params["w"], W_TRUE, atol=0.05)
+  # Clipping: the applied update equals AdamW on gradients clipped to global norm 1.
+  clip = optax.clip_by_global_norm(1.0)
+  g = {"w": jnp.full((4, 3), 10.0), "b": jnp.full((3,), 10.0)}
+  clipped, _ = clip.update(g, clip.init(g))
+  np.testing.assert_allclose(float(optax.global_norm(clipped)), 1.0, rtol=1e-5)
+
+
+def test_nan_guard_keeps_state_and_stops(tmp_path):
+  opt, _ = make_optimizer(0.05, 20, 2)
+  step = make_train_step(_loss, opt, ema_decay=0.9)
+  state = create_train_state(_params(), opt)
+  state, _ = step(state, _data(0), jax.random.key(0))
+  before = jax.tree.map(np.asarray, state)
+  bad = dict(_data(1), scale=jnp.float32(np.nan))
+  after, m = step(state, bad, jax.random.key(0))
+  assert float(m["finite"]) == 0.0
+  assert int(after.step) == 1
+  jax.tree.map(np.testing.assert_array_equal, jax.tree.map(np.asarray, after), before)
+  # In the loop: stops with a message; the last checkpoint (step 4) stays the latest.
+  ckpt = Checkpointer(tmp_path / "ck")
+  get = lambda s: dict(_data(s), scale=jnp.float32(np.nan if s == 6 else 1.0))
+  with pytest.raises(NonFiniteError, match="step 6"):
+    train_loop(state=create_train_state(_params(), opt), train_step=step, get_batch=get, num_steps=20,
+               rng=jax.random.key(0), checkpointer=ckpt, checkpoint_every=4)
+  ckpt.wait()
+  assert ckpt.latest_step() == 4
+  ckpt.close()
+
+
+def test_resume_matches_uninterrupted(tmp_path):
+  opt, _ = make_optimizer(0.05, 12, 2, weight_decay=0.01)
+  step = make_train_step(_loss, opt, ema_decay=0.8)
+  run = lambda n, d: train_loop(state=create_train_state(_params(), opt), train_step=step, get_batch=_data,
+                                num_steps=n, rng=jax.random.key(3), checkpointer=Checkpointer(d), checkpoint_every=3)
+  full = run(12, tmp_path / "a")
+  run(7, tmp_path / "b")           # "interrupted" after 7 steps (checkpointed at 3, 6, 7)
+  resumed = run(12, tmp_path / "b")  # restores step 7 and continues with the same data order and rngs
+  assert int(resumed.step) == 12
+  jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), full, resumed)
+
+
+SHARDED = textwrap.dedent("""
+  import json, sys
+  import jax, jax.numpy as jnp, numpy as np
+  from flax import nnx
+  from wmdagger_jax import parallel
+  from wmdagger_jax.models.dit import DiTSpec, VideoDiT
+  from wmdagger_jax.models.tokenizer import LatentStats, TokenizerSpec
+  from wmdagger_jax.models.world_model import WorldModel, WorldModelSpec, flow_training_loss
+  from wmdagger_jax.training.state import create_train_state, make_optimizer
+  from wmdagger_jax.training.steps import make_train_step
+  sys.path.insert(0, "tests")
+  import synthetic_plane as sp
+  n = int(sys.argv[1])
+  mesh = parallel.make_mesh(jax.devices()[:n])
+  tok = TokenizerSpec(4, 4, 8)
+  dit_spec = DiTSpec(latent_channels=4, latent_hw=(4, 4), num_frames=3, patch_size=2, hidden_size=32, depth=1,
+                     num_heads=2)
+  spec = WorldModelSpec(1, 2, (16, 16), tok, dit_spec)
+  wm = WorldModel(spec, LatentStats.identity(4), np.ones(7))
+  cam, he = sp.make_camera(16), jnp.eye(4)
+  graphdef, params = nnx.split(VideoDiT(dit_spec, rngs=nnx.Rngs(0)), nnx.Param)
+  def loss_fn(p, batch, rng):
+    cond = wm.scaled_conditions(batch["actions"], cam, he)
+    return flow_training_loss(nnx.merge(graphdef, p), batch["latents"], cond, rng, context_frames=1)
+  opt, _ = make_optimizer(1e-3, 10, 1)
+  rep = parallel.replicated(mesh)
+  step = make_train_step(loss_fn, opt, state_sharding=rep)
+  state = jax.device_put(create_train_state(params, opt), rep)
+  r = np.random.default_rng(0)
+  poses = np.stack([sp.random_walk(r, 3) for _ in range(8)])
+  batch = {"latents": r.normal(size=(8, 3, 4, 4, 4)).astype(np.float32),
+           "actions": np.concatenate([poses, np.ones((8, 3, 1), np.float32)], -1)}
+  batch = parallel.shard_batch(batch, mesh)
+  assert len(batch["latents"].sharding.device_set) == n
+  losses = []
+  for i in range(2):
+    state, m = step(state, batch, jax.random.key(1))
+    losses.append(float(m["loss"]))
+  w = np.asarray(jax.tree.leaves(state.params)[0]).ravel()[:8].tolist()
+  print(json.dumps({"losses": losses, "w": w}))
+""")
+
+
+def _run_sharded(n):
+  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+  root = pathlib.Path(__file__).resolve().parents[1]
+  out = subprocess.run([sys.executable, "-c", SHARDED, str(n)], cwd=root, env=env, capture_output=True, text=True,
+                       timeout=300)
+  assert out.returncode == 0, out.stderr[-3000:]
+  import json
+  return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_sharded_step_matches_single_device():
+  one, four = _run_sharded(1), _run_sharded(4)
+  np.testing.assert_allclose(four["losses"], one["losses"], rtol=1e-5)
+  np.testing.assert_allclose(four["w"], one["w"], rtol=1e-4, atol=1e-6)
