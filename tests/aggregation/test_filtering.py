@@ -1,0 +1,111 @@
+"""Consistency filter: threshold logic by hand, similarities vs numpy, encoders, precision/recall."""
+
+import jax
+import ml_collections
+import numpy as np
+import pytest
+
+from wmdagger_jax.aggregation import filtering
+
+SIMS = np.array([0.1, 0.5, 0.9, 0.3])
+
+
+@pytest.mark.parametrize("mode,kw,expected_thr,expected_keep", [
+    ("mean", {}, 0.45, [0, 1, 1, 0]),
+    ("quantile", {"quantile": 0.5}, 0.4, [0, 1, 1, 0]),   # median of 0.1, 0.3, 0.5, 0.9
+    ("quantile", {"quantile": 0.0}, 0.1, [1, 1, 1, 1]),
+    ("quantile", {"quantile": 1.0}, 0.9, [0, 0, 1, 0]),
+    ("fixed", {"value": 0.5}, 0.5, [0, 1, 1, 0]),           # >= keeps the tie
+    ("fixed", {"value": 0.95}, 0.95, [0, 0, 0, 0]),
+    ("none", {}, None, [1, 1, 1, 1]),
+])
+def test_threshold_modes_by_hand(mode, kw, expected_thr, expected_keep):
+  keep, stats = filtering.filter_clips(SIMS, mode, **kw)
+  np.testing.assert_array_equal(keep, np.array(expected_keep, bool))
+  if expected_thr is None:
+    assert stats["threshold"] is None
+  else:
+    assert stats["threshold"] == pytest.approx(expected_thr)
+  assert stats["num_kept"] == sum(expected_keep) and stats["num_clips"] == 4
+  assert stats["similarity_mean"] == pytest.approx(0.45)
+
+
+def test_threshold_errors():
+  with pytest.raises(ValueError, match="filter.threshold"):
+    filtering.filter_clips(SIMS, "median")
+  with pytest.raises(ValueError, match="empty"):
+    filtering.filter_clips(np.zeros(0), "mean")
+  with pytest.raises(ValueError, match="filter.quantile"):
+    filtering.filter_clips(SIMS, "quantile", quantile=1.5)
+
+
+def test_cosine_similarity_vs_numpy():
+  rng = np.random.default_rng(0)
+  a, b = rng.normal(size=(50, 7)), rng.normal(size=(50, 7))
+  ref = [np.dot(x, y) / np.linalg.norm(x) / np.linalg.norm(y) for x, y in zip(a, b)]
+  np.testing.assert_allclose(np.asarray(filtering.cosine_similarity(a, b)), ref, atol=1e-5)
+
+
+def test_pixel_encoder_is_correlation_of_downsampled_images():
+  rng = np.random.default_rng(1)
+  img = rng.integers(0, 200, (3, 32, 32, 3), dtype=np.uint8)
+  enc = filtering.pixels_encoder()
+  brighter = np.clip(img.astype(int) * 1 + 40, 0, 255).astype(np.uint8)  # affine in intensity
+  s = filtering.similarities(enc, brighter, img, batch_size=2)
+  np.testing.assert_allclose(s, 1.0, atol=1e-4)  # centring + unit norm: brightness-invariant
+  other = rng.integers(0, 256, (3, 32, 32, 3), dtype=np.uint8)
+  assert np.all(filtering.similarities(enc, other, img, batch_size=2) < 0.5)
+  # Reference: 2x2 box means to 16x16, centred, unit norm.
+  def ref_embed(x):
+    x = x.astype(np.float64) / 255.0
+    x = x.reshape(x.shape[0], 16, 2, 16, 2, 3).mean(axis=(2, 4)).reshape(x.shape[0], -1)
+    x = x - x.mean(-1, keepdims=True)
+    return x / np.linalg.norm(x, axis=-1, keepdims=True)
+  np.testing.assert_allclose(np.asarray(filtering.pixel_embed(img)), ref_embed(img), atol=1e-5)
+
+
+def test_embed_all_pads_last_batch_like_one_call():
+  rng = np.random.default_rng(2)
+  img = rng.integers(0, 256, (7, 16, 16, 3), dtype=np.uint8)
+  enc = filtering.pixels_encoder()
+  np.testing.assert_allclose(filtering.embed_all(enc, img, 3), np.asarray(enc.embed(img)), atol=1e-6)
+
+
+def test_resolve_encoder():
+  cfg = lambda **kw: ml_collections.ConfigDict(dict(dict(encoder="auto", dinov2_weights="", fallback="pixels"), **kw))  # noqa: E731
+  assert filtering.resolve_encoder(cfg()) == "pixels"
+  assert filtering.resolve_encoder(cfg(fallback="tokenizer")) == "tokenizer"
+  assert filtering.resolve_encoder(cfg(dinov2_weights="/x/model.safetensors")) == "dinov2"
+  assert filtering.resolve_encoder(cfg(encoder="pixels", dinov2_weights="/x")) == "pixels"
+  with pytest.raises(ValueError, match="dinov2_weights"):
+    filtering.resolve_encoder(cfg(encoder="dinov2"))
+  with pytest.raises(FileNotFoundError, match="does not exist"):
+    filtering.make_encoder("dinov2", dinov2_weights="/nonexistent/model.safetensors")
+
+
+@pytest.mark.slow  # building the VAE takes ~30 s on a loaded 2-core machine
+def test_tokenizer_encoder_flattens_world_model_latents():
+  from wmdagger_jax import config as wm_config
+  from wmdagger_jax.models import tokenizer as tok
+  from wmdagger_jax.models import world_model as wm_lib
+  c = wm_config.base_config()
+  wm_config.apply_tiny(c)
+  spec = wm_lib.WorldModelSpec.from_config(c, image_size=(16, 16))
+  wm = wm_lib.WorldModel(spec, tok.LatentStats.identity(spec.tokenizer.latent_channels), np.ones(7))
+  from flax import nnx
+  vae_params = jax.jit(lambda: nnx.state(tok.VAE(spec.tokenizer, rngs=nnx.Rngs(0)), nnx.Param))()
+  img = np.random.default_rng(3).integers(0, 256, (2, 16, 16, 3), dtype=np.uint8)
+  enc = filtering.make_encoder("tokenizer", world_model=wm, vae_params=vae_params)
+  got = np.asarray(enc.embed(img))
+  ref = np.asarray(jax.jit(wm.encode)(vae_params, jax.numpy.asarray(img))).reshape(2, -1)
+  assert got.shape == (2, 4 * 4 * spec.tokenizer.latent_channels)
+  np.testing.assert_allclose(got, ref, atol=1e-5)
+
+
+def test_precision_recall_by_hand():
+  reject = np.array([1, 1, 0, 0, 1, 0], bool)
+  bad = np.array([1, 0, 1, 0, 1, 0], bool)
+  pr = filtering.precision_recall(reject, bad)
+  assert (pr["tp"], pr["fp"], pr["fn"]) == (2, 1, 1)
+  assert pr["precision"] == pytest.approx(2 / 3) and pr["recall"] == pytest.approx(2 / 3)
+  assert filtering.precision_recall(np.zeros(3, bool), np.zeros(3, bool))["precision"] is None
