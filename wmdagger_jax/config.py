@@ -127,6 +127,9 @@ def base_config() -> ml_collections.ConfigDict:
       weight_decay=1e-4,
       augment_shift=4,           # pixels of random shift augmentation
       color_jitter=0.1,
+      grad_clip=1.0,
+      ema_decay=0.999,           # the EMA weights are the ones saved for acting
+      checkpoint_every=1000,
   ))
   c.eval = ml_collections.ConfigDict(dict(
       methods="bc,wm_dagger,wm_dagger_no_filter,wm_dagger_no_dir,wm_dagger_no_play,dmd,dagger_oracle,oracle_wm",
@@ -156,7 +159,7 @@ def apply_tiny(c: ml_collections.ConfigDict) -> None:
   c.synthesis.update(num_samples=128, deviation_steps=4, batch_size=32, shard_size=64)
   c.filter.update(batch_size=64)
   c.policy.update(encoder_channels=(16, 32, 64, 64), hidden_size=256, steps=600, batch_size=64,
-                  warmup_steps=50)
+                  warmup_steps=50, ema_decay=0.99, checkpoint_every=200)
   c.eval.update(methods="bc,wm_dagger", num_episodes=32, batch_size=32, num_videos=2)
   c.run.log_every = 20
 
@@ -309,6 +312,9 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "policy.weight_decay": _nonneg,
     "policy.augment_shift": _nonneg_int,
     "policy.color_jitter": _in_range(0.0, 1.0),
+    "policy.grad_clip": _positive,
+    "policy.ema_decay": _in_range(0.0, 1.0),
+    "policy.checkpoint_every": _positive_int,
     "eval.methods": _csv_of(METHODS),
     "eval.num_episodes": _positive_int,
     "eval.batch_size": _positive_int,
