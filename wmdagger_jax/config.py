@@ -102,6 +102,8 @@ def base_config() -> ml_collections.ConfigDict:
       rotation_deviation_deg=0.0,  # optional rotational deviation (6-DoF tasks); 0 = translation only
       batch_size=256,            # clips per batched world-model call
       shard_size=512,            # clips per shard written (restart skips complete shards)
+      continuation_steps=15,     # expert steps after m appended to each D_virtual clip (>= policy.horizon - 1)
+      ground_truth=True,         # replay the simulator from sim_state at m (sim demos) for fidelity / P-R
   ))
   c.filter = ml_collections.ConfigDict(dict(
       encoder="auto",            # "auto" (dinov2 if weights given, else fallback), "dinov2", or a fallback name
@@ -111,6 +113,7 @@ def base_config() -> ml_collections.ConfigDict:
       quantile=0.5,
       value=0.0,
       batch_size=256,
+      divergence_psnr=22.0,      # ground truth: a clip truly diverges if PSNR(terminal, true terminal) < this, dB
   ))
   c.policy = ml_collections.ConfigDict(dict(
       horizon=16,                # H: actions per predicted chunk
@@ -294,11 +297,13 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "synthesis.rotation_deviation_deg": _in_range(0.0, 90.0),
     "synthesis.batch_size": _positive_int,
     "synthesis.shard_size": _positive_int,
+    "synthesis.continuation_steps": _nonneg_int,
     "filter.encoder": _one_of("auto", "dinov2", "tokenizer", "pixels"),
     "filter.fallback": _one_of("tokenizer", "pixels"),
     "filter.threshold": _one_of("mean", "quantile", "fixed", "none"),
     "filter.quantile": _in_range(0.0, 1.0),
     "filter.batch_size": _positive_int,
+    "filter.divergence_psnr": _positive,
     "policy.horizon": _positive_int,
     "policy.execute_steps": _positive_int,
     "policy.head": _one_of("mse", "flow"),
@@ -335,6 +340,8 @@ _RELATIONS: tuple[tuple[str, Callable[[Any], bool]], ...] = (
     ("policy.warmup_steps must be < policy.steps", lambda c: c.policy.warmup_steps < c.policy.steps),
     ("sim.image_size must be divisible by tokenizer.downsample * world_model.patch_size",
      lambda c: all(s % (c.tokenizer.downsample * c.world_model.patch_size) == 0 for s in c.sim.image_size)),
+    ("synthesis.continuation_steps must be >= policy.horizon - 1 (complete action chunks in D_virtual)",
+     lambda c: c.synthesis.continuation_steps >= c.policy.horizon - 1),
     ("filter.dinov2_weights must be set when filter.encoder='dinov2'",
      lambda c: c.filter.encoder != "dinov2" or bool(c.filter.dinov2_weights)),
     ("data.play_episode_steps must be > data.context_frames + data.future_frames",
