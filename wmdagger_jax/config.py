@@ -114,6 +114,7 @@ def base_config() -> ml_collections.ConfigDict:
       value=0.0,
       batch_size=256,
       divergence_psnr=22.0,      # ground truth: a clip truly diverges if PSNR(terminal, true terminal) < this, dB
+      candidates="pixels,tokenizer,dinov2,dinov2_random",  # encoders measured against sim ground truth
   ))
   c.policy = ml_collections.ConfigDict(dict(
       horizon=16,                # H: actions per predicted chunk
@@ -160,7 +161,7 @@ def apply_tiny(c: ml_collections.ConfigDict) -> None:
   c.world_model.update(hidden_size=128, depth=4, num_heads=4, steps=600, batch_size=16, warmup_steps=50,
                        checkpoint_every=200, sample_every=300, ema_decay=0.99, dtype="float32")
   c.synthesis.update(num_samples=128, deviation_steps=4, batch_size=32, shard_size=64)
-  c.filter.update(batch_size=64)
+  c.filter.update(batch_size=64, candidates="pixels,tokenizer")
   c.policy.update(encoder_channels=(16, 32, 64, 64), hidden_size=256, steps=600, batch_size=64,
                   warmup_steps=50, ema_decay=0.99, checkpoint_every=200)
   c.eval.update(methods="bc,wm_dagger", num_episodes=32, batch_size=32, num_videos=2)
@@ -304,6 +305,7 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "filter.quantile": _in_range(0.0, 1.0),
     "filter.batch_size": _positive_int,
     "filter.divergence_psnr": _positive,
+    "filter.candidates": _csv_of(("pixels", "tokenizer", "dinov2", "dinov2_random")),
     "policy.horizon": _positive_int,
     "policy.execute_steps": _positive_int,
     "policy.head": _one_of("mse", "flow"),
