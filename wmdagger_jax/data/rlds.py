@@ -208,6 +208,11 @@ def _write_tfds_dir(d: str, episodes: list[Episode], *, split: str, round_index:
   for ep in episodes:
     writer.add_examples({split: [_to_example(ep)]})
   writer.close_all()
+  seal_round(d, round_index=round_index, split=split, num_episodes=len(episodes))
+
+
+def seal_round(d: str, *, round_index: int, split: str | None, num_episodes: int | None) -> None:
+  """fsyncs every file of the folder `d`, then writes the completion marker (sizes, sha256) last."""
   files = {}
   for name in sorted(os.listdir(d)):
     p = os.path.join(d, name)
@@ -215,7 +220,7 @@ def _write_tfds_dir(d: str, episodes: list[Episode], *, split: str, round_index:
       os.fsync(f.fileno())
     files[name] = {"size": os.path.getsize(p), "sha256": _sha256(p)}
   marker = {"format": FORMAT_VERSION, "round_index": round_index, "split": split,
-            "num_episodes": len(episodes), "files": files}
+            "num_episodes": num_episodes, "files": files}
   with open(os.path.join(d, MARKER), "w") as f:
     json.dump(marker, f, indent=1, sort_keys=True)
     f.flush()
@@ -388,6 +393,10 @@ def _read_dir(d: str, split: str, key_map: dict, defaults: dict, min_length) -> 
     raise ValueError(f"{d}: not a readable TFDS dataset ({type(e).__name__}: {e})") from None
   if split not in builder.info.splits:
     return None
+  fmt = builder.info.file_format.value if builder.info.file_format is not None else "tfrecord"  # tfds' default
+  if fmt != "array_record":
+    raise ValueError(f"{d}: shards are {fmt}, which tfds reads only with TensorFlow; "
+                     "convert it first with data.tfrecord.convert_tfrecord_dataset(src, dst)")
   try:
     source = builder.as_data_source(split, decoders=_decoders(builder.info.features))
     n = len(source)
