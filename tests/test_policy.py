@@ -154,3 +154,94 @@ def test_errors_name_the_problem(tmp_path):
     pm.PolicyNet(image_size=(36, 36), horizon=2, action_dim=10, encoder_channels=(8, 8, 8), rngs=nnx.Rngs(0))
   with pytest.raises(ValueError, match="policy.head"):
     pm.PolicyNet(image_size=(32, 32), horizon=2, action_dim=10, head="x", rngs=nnx.Rngs(0))
+
+
+# ---------------------------------------------------------------------------------------------------
+# The policy stage's training sets, on a synthetic run directory (ray-cast plane scene: the "true"
+# frames of a synthesised clip are rendered exactly from its actions, the "world model" frames are
+# those plus noise).
+
+
+@pytest.fixture(scope="module")
+def stage_workdir(tmp_path_factory):
+  import json
+
+  from synthetic_plane import make_camera, make_episodes, make_texture, render
+  from wmdagger_jax import pipeline
+  from wmdagger_jax.aggregation import corrective, rollout
+  from wmdagger_jax.data import rlds
+  wd = tmp_path_factory.mktemp("run")
+  demos = make_episodes(3, 24, size=IMG, seed=3, source="expert")
+  rlds.write_episodes(str(wd / "collect" / "demos"), demos)
+  plan = corrective.synthesize_plan(jax.random.key(0), demos, 6, 2, min_angle_deg=120.0, context=2, horizon=4)
+  cam, tex = make_camera(IMG), make_texture(0)
+  true = np.stack([render(plan["actions"][r, :, :7], cam, np.eye(4, dtype=np.float32), tex) for r in range(6)])
+  noisy = np.clip(true.astype(int) + np.random.default_rng(0).integers(-20, 20, true.shape), 0, 255).astype(np.uint8)
+  (wd / "synthesize").mkdir()
+  np.savez(wd / "synthesize" / "plan.npz", **plan)
+  rollout.write_shard(rollout.shard_path(wd / "synthesize" / "shards", 0), rows=np.arange(6), frames=noisy,
+                      true_frames=true)
+  sim = np.linspace(0.1, 0.9, 6)
+  keep = sim > sim.mean()
+  (wd / "filter").mkdir()
+  np.savez(wd / "filter" / "filter.npz", similarity=sim, keep=keep)
+  virtual = [rollout.virtual_episode(demos[plan["episode"][r]], plan, r, noisy[r], continuation=3,
+                                     similarity=sim[r], encoder="pixels") for r in np.flatnonzero(keep)]
+  rlds.write_episodes(str(wd / "filter" / "d_virtual"), virtual)
+  for st in ("collect", "synthesize", "filter"):
+    (wd / st / pipeline.MARKER).write_text(json.dumps({"summary": {"encoder": "pixels"}}))
+  return wd, demos, plan, true, noisy, keep
+
+
+def _ctx(wd, cfg, name="policy"):
+  from wmdagger_jax import metrics, pipeline
+  out = wd / f"{name}.partial"
+  out.mkdir(exist_ok=True)
+  return pipeline.StageContext(name, cfg, wd, out, metrics.MetricLogger(wd / "logs", tensorboard=False))
+
+
+def _stage_config(methods="bc,wm_dagger"):
+  cfg = tiny_config(steps=20)
+  cfg.synthesis.update(continuation_steps=3, shard_size=64)
+  cfg.eval.methods = methods
+  return cfg
+
+
+def test_training_sets_of_each_method(stage_workdir):
+  from wmdagger_jax.stages import policy as stage
+  wd, demos, plan, true, noisy, keep = stage_workdir
+  ctx = _ctx(wd, _stage_config())
+  bc, f_bc = stage.training_set(ctx, "bc", demos)
+  assert len(bc) == 3 and f_bc == {"demos": 3, "virtual": 0}
+  wm, f_wm = stage.training_set(ctx, "wm_dagger", demos)
+  assert f_wm["virtual"] == keep.sum() and all(e["source"] == "virtual" for e in wm[3:])
+  nf, f_nf = stage.training_set(ctx, "wm_dagger_no_filter", demos)
+  assert f_nf["virtual"] == 6  # every clip, filter bypassed
+  orc, f_orc = stage.training_set(ctx, "oracle_wm", demos)
+  assert f_orc["virtual"] == 6
+  for r in range(6):  # the recovery frames Î_{k+1..2k}: world model's vs the simulator's own
+    np.testing.assert_array_equal(nf[3 + r]["image"][:2], noisy[r, 2:])
+    np.testing.assert_array_equal(orc[3 + r]["image"][:2], true[r, 2:])
+    np.testing.assert_array_equal(orc[3 + r]["action"], nf[3 + r]["action"])
+  # the kept clips are the filter's
+  kept_clips = sorted(e["meta"]["clip"] for e in wm[3:])
+  assert kept_clips == list(np.flatnonzero(keep))
+  with pytest.raises(ValueError, match="unknown method"):
+    stage.training_set(ctx, "nope", demos)
+
+
+def test_policy_stage_trains_each_method(stage_workdir):
+  import json
+
+  from wmdagger_jax.stages import policy as stage
+  wd, demos, *_ = stage_workdir
+  ctx = _ctx(wd, _stage_config("bc,wm_dagger"))
+  summary = stage.run(ctx)
+  assert set(summary["methods"]) == {"bc", "wm_dagger"}
+  assert summary["methods"]["wm_dagger"]["virtual"] > 0 and summary["methods"]["bc"]["steps"] == 20
+  assert json.loads((ctx.out_dir / "methods.json").read_text()) == json.loads(json.dumps(summary["methods"]))
+  pol = pt.load_policy(ctx.out_dir / "wm_dagger")
+  a = np.asarray(pol.jitted(jnp.asarray(demos[0]["image"][:2]), jnp.asarray(demos[0]["pose"][:2])))
+  assert a.shape == (2, 4, 8) and np.isfinite(a).all()
+  again = stage.run(ctx)  # complete methods are not retrained
+  assert again["methods"]["bc"]["steps"] == 20
