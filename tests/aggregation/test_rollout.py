@@ -1,0 +1,203 @@
+"""Rollout alignment, D_virtual labels by hand, and the synthesize -> filter stages end to end on the
+ray-cast plane scene (tests/synthetic_plane.py), where the exact renderer is both an oracle world model
+and the ground-truth simulator."""
+
+import pathlib
+import sys
+
+import jax
+import ml_collections
+import numpy as np
+import pytest
+
+from wmdagger_jax import config as wm_config
+from wmdagger_jax.aggregation import rollout
+from wmdagger_jax.data import episodes as ep_lib
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+import synthetic_plane as sp  # noqa: E402
+
+SIZE = 32
+
+
+def _hand_episode(T=8):
+  """Expert episode whose values identify the step: pose x = t, action x = t + 0.5, image = t."""
+  pose = np.zeros((T, 7), np.float32)
+  pose[:, 0], pose[:, 3] = np.arange(T), 1.0
+  act = np.zeros((T, 8), np.float32)
+  act[:, 0], act[:, 3], act[:, 7] = np.arange(T) + 0.5, 1.0, 1.0
+  img = np.broadcast_to(np.arange(T, dtype=np.uint8)[:, None, None, None], (T, 16, 16, 3)).copy()
+  cam = sp.make_camera(16)
+  from wmdagger_jax import geometry
+  return {"image": img, "pose": pose, "gripper": np.ones(T, np.float32), "action": act, "task": "t",
+          "source": "expert", "camera": geometry.camera_to_dict(cam), "hand_eye": np.eye(4, dtype=np.float32)}
+
+
+def _hand_plan(m=3, k=2):
+  syn = np.zeros((1, 2 * k, 8), np.float32)
+  syn[0, :, 1] = 100 + np.arange(1, 2 * k + 1)  # a'_j identified by y = 100 + j
+  syn[0, :, 3], syn[0, :, 7] = 1.0, 1.0
+  return {"episode": np.array([0]), "pivot": np.array([m]), "actions": syn, "direction": np.ones((1, 3)) / 3 ** .5,
+          "next_motion": np.ones((1, 3)), "step_length": np.float32(0.01)}
+
+
+def test_rollout_inputs_by_hand():
+  ep, plan = _hand_episode(), _hand_plan(m=3, k=2)
+  acts = rollout.rollout_actions([ep], plan, [0], context=2)
+  assert acts.shape == (1, 2 + 4, 8)
+  # context frames I_2, I_3 with actions a_2 (x 2.5) and a'_1 (the action after I_3 = I_m); then
+  # a'_2 .. a'_4 for Î_1 .. Î_3 and a_m (x 3.5) after Î_4, which is back at the pivot.
+  np.testing.assert_array_equal(acts[0, :, 0], [2.5, 0, 0, 0, 0, 3.5])
+  np.testing.assert_array_equal(acts[0, :, 1], [0, 101, 102, 103, 104, 0])
+  ctx = rollout.context_frames([ep], plan, [0], context=2)
+  np.testing.assert_array_equal(ctx[0, :, 0, 0, 0], [2, 3])
+  np.testing.assert_array_equal(rollout.real_frames([ep], plan)[0, 0, 0, 0], 3)
+
+
+@pytest.mark.parametrize("m,continuation,expected_len", [(3, 3, 2 + 3), (5, 3, 2 + 2), (3, 0, 2)])
+def test_virtual_episode_labels_by_hand(m, continuation, expected_len):
+  ep, plan = _hand_episode(T=8), _hand_plan(m=m, k=2)
+  frames = np.broadcast_to((200 + np.arange(1, 5, dtype=np.uint8))[:, None, None, None], (4, 16, 16, 3))
+  v = rollout.virtual_episode(ep, plan, 0, frames, continuation=continuation, similarity=0.7, encoder="pixels")
+  ep_lib.validate_episode(v)
+  assert len(v["image"]) == expected_len
+  c = expected_len - 2  # continuation clipped to the episode end (T - 1 - m)
+  # Frames: Î_3, Î_4, then I_{m+1} .. I_{m+c}.
+  np.testing.assert_array_equal(v["image"][:, 0, 0, 0], [203, 204] + list(range(m + 1, m + 1 + c)))
+  # Labels: a'_4 after Î_3, a_m after Î_4 (at the pivot), then a_{m+1} ...
+  np.testing.assert_array_equal(v["action"][:, 1], [104] + [0] * (1 + c))
+  np.testing.assert_array_equal(v["action"][1:, 0], np.arange(m, m + 1 + c) + 0.5)
+  # Poses: Î_3 at a'_3, Î_4 at a'_4 (= the pivot pose in a real plan), then the expert's poses.
+  np.testing.assert_array_equal(v["pose"][:2, 1], [103, 104])
+  np.testing.assert_array_equal(v["pose"][2:, 0], np.arange(m + 1, m + 1 + c))
+  assert v["source"] == "virtual" and v["meta"]["pivot"] == m and v["meta"]["num_recovery_frames"] == 2
+  assert v["meta"]["similarity"] == pytest.approx(0.7)
+
+
+# ------------------------------------------------------------------------------- plane scene, end to end
+
+
+class PlaneWorld:
+  """Oracle world model of the plane scene (WorldModel.rollout's signature): future frame j is rendered
+  at the pose of the action before it (DESIGN.md alignment). corrupt: clip indices whose last frame is
+  replaced by noise (a hallucination the filter must catch)."""
+
+  def __init__(self, context, corrupt_every=0):
+    self.spec = ml_collections.ConfigDict({"context_frames": context})
+    self.texture = sp.make_texture(0)
+    self.corrupt_every = corrupt_every
+    self.calls = 0
+
+  def rollout(self, params, context, actions, camera, hand_eye, rng, num_steps, sampler):
+    self.calls += 1
+    p = self.spec.context_frames
+    acts = np.asarray(actions)
+    out = np.stack([sp.render(a[p - 1:-1, :7], camera, np.asarray(hand_eye), self.texture) for a in acts])
+    if self.corrupt_every:
+      noise = np.random.default_rng(int(acts[0, 0, 0] * 1e6) % 2 ** 31).integers(0, 256, out.shape[2:], np.uint8)
+      for i in range(len(out)):
+        if i % self.corrupt_every == 0:
+          out[i, -1] = noise
+    return out
+
+
+def _plane_replay(camera, hand_eye, texture):
+  def replay(sim_states, actions):
+    return np.stack([sp.render(a[:, :7], camera, hand_eye, texture) for a in actions])
+  return replay
+
+
+@pytest.fixture(scope="module")
+def plane_demos():
+  eps = sp.make_episodes(3, 30, size=SIZE, seed=1, source="expert")
+  for e in eps:
+    e["sim_state"] = {"t": np.arange(len(e["image"]), dtype=np.int32)}
+  return eps
+
+
+def _config(tmp_threshold="mean"):
+  c = wm_config.base_config()
+  wm_config.apply_tiny(c)
+  c.data.context_frames = 2
+  c.synthesis.update(num_samples=24, deviation_steps=3, batch_size=4, shard_size=10, continuation_steps=15)
+  c.filter.update(encoder="pixels", threshold=tmp_threshold, batch_size=8, candidates="pixels",
+                  divergence_psnr=15.0)
+  return c
+
+
+def test_synthesize_and_filter_stages_on_plane(plane_demos, tmp_path):
+  from wmdagger_jax.data import rlds
+  from wmdagger_jax.stages import filter as filter_stage
+  from wmdagger_jax.stages import synthesize as synth_stage
+  cfg = _config()
+  cam = sp.make_camera(SIZE)
+  he = np.eye(4, dtype=np.float32)
+  world = PlaneWorld(2, corrupt_every=3)
+  synth_dir, filt_dir = tmp_path / "synthesize", tmp_path / "filter"
+  replay = _plane_replay(cam, he, sp.make_texture(0))
+  info = synth_stage.synthesize(cfg, plane_demos, synth_dir, world_model=(world, {}, cam, he), replay=replay)
+  assert info["num_shards"] == 3 and info["shards_computed_now"] == 3 and info["ground_truth"]
+  assert world.calls == 3 + 3 + 1  # ceil(10/4) + ceil(10/4) + ceil(4/4) batched calls
+  # A restarted run skips complete shards.
+  (synth_dir / "shards" / "shard_00001.npz").unlink()
+  info = synth_stage.synthesize(cfg, plane_demos, synth_dir, world_model=(world, {}, cam, he), replay=replay)
+  assert info["shards_computed_now"] == 1
+  shards = rollout.read_shards(synth_dir / "shards", 3)
+  assert shards["frames"].shape == (24, 6, SIZE, SIZE, 3)
+  with np.load(synth_dir / "plan.npz") as z:
+    plan = {k: z[k] for k in z.files}
+  real = rollout.real_frames(plane_demos, plan)
+  # Corrupted by PlaneWorld: batch-local indices 0 and 3 of each 4-clip batch (10-clip shards). With an oracle world model the terminal frame is exactly the real frame I_m (back at pose m) ...
+  rows_ok = [i for i in range(24) if (i % 10) % 4 % 3 != 0]
+  np.testing.assert_array_equal(shards["frames"][rows_ok, -1], real[rows_ok])
+  np.testing.assert_array_equal(shards["frames"][rows_ok], shards["true_frames"][rows_ok])
+
+  filt_dir.mkdir()
+  summary = filter_stage.run_filter(cfg, plane_demos, synth_dir, filt_dir, wm_bundle=None)
+  assert summary["encoder"] == "pixels"
+  corrupted = np.array([(i % 10) % 4 % 3 == 0 for i in range(24)])
+  z = np.load(filt_dir / "filter.npz")
+  np.testing.assert_array_equal(z["keep"], ~corrupted)  # the mean threshold removes exactly the noise
+  assert summary["precision"] == 1.0 and summary["recall"] == 1.0
+  import json
+  rep = json.loads((filt_dir / "filter.json").read_text())
+  fid = rep["ground_truth"]["fidelity"]
+  assert len(fid["psnr_per_frame"]) == 6 and fid["psnr_per_frame"][0] == pytest.approx(100.0)
+  assert rep["ground_truth"]["candidates"]["pixels"]["auroc_good"] == pytest.approx(1.0)
+  assert (filt_dir / "figures" / "fidelity.png").exists()
+  virtual = rlds.read_episodes(str(filt_dir / "d_virtual"))
+  assert len(virtual) == int((~corrupted).sum()) == summary["num_virtual_episodes"]
+  for v in virtual:
+    ep_lib.validate_episode(v)
+    assert v["source"] == "virtual" and v["meta"]["encoder"] == "pixels"
+    e, m = v["meta"]["source_episode"], v["meta"]["pivot"]
+    # recovery frames k+1..2k then the real continuation; the frame at index k-1 is back at pose m
+    np.testing.assert_array_equal(v["image"][2], plane_demos[e]["image"][m])
+    np.testing.assert_allclose(v["pose"][2], plane_demos[e]["pose"][m], atol=1e-6)
+    np.testing.assert_array_equal(v["action"][2], plane_demos[e]["action"][m])
+    assert len(v["image"]) == 3 + min(15, 30 - 1 - m)
+
+
+@pytest.mark.slow
+def test_batched_rollout_with_the_real_world_model():
+  """The real WorldModel (random weights): autoregressive 2k > q, padded last batch, one compilation."""
+  from flax import nnx
+
+  from wmdagger_jax.models import tokenizer as tok
+  from wmdagger_jax.models import world_model as wm_lib
+  c = wm_config.base_config()
+  wm_config.apply_tiny(c)
+  c.world_model.update(hidden_size=32, depth=1, num_heads=2)
+  c.tokenizer.update(base_channels=8)
+  spec = wm_lib.WorldModelSpec.from_config(c, image_size=(16, 16))
+  wm = wm_lib.WorldModel(spec, tok.LatentStats.identity(spec.tokenizer.latent_channels), np.ones(7))
+  params = jax.jit(wm.init_params)(jax.random.key(0))
+  roll = rollout.BatchedRollout(wm, params, sp.make_camera(16), np.eye(4, dtype=np.float32), batch_size=2,
+                                num_steps=1, sampler="euler")
+  p, k = spec.context_frames, 3  # 2k = 6 > q = 4
+  ctx = np.random.default_rng(0).integers(0, 256, (3, p, 16, 16, 3), dtype=np.uint8)
+  acts = np.tile(np.array([0, 0, 0.3, 1, 0, 0, 0, 1], np.float32), (3, p + 2 * k, 1))
+  out = roll(ctx, acts, jax.random.key(1))
+  assert out.shape == (3, 2 * k, 16, 16, 3) and out.dtype == np.uint8
+  assert wm._rollout._cache_size() == 1
+  del nnx

@@ -1,0 +1,179 @@
+"""Batched world-model rollout of corrective plans, sim ground truth, shards, and D_virtual clips.
+
+Alignment (DESIGN.md: action[t] is the target commanded after observation t; the world model's
+windows pair frame i with action[i], `models/world_model.py`). The synthesised trajectory is
+  frames   I_{m-p+1} .. I_m,  Î_1 .. Î_2k
+  actions  a_{m-p+1} .. a_{m-1}, a'_1,  a'_2 .. a'_2k, a_m
+so the world model is called with the p real context frames and the p + 2k actions above
+(`rollout_actions`): the last context frame's action, the Action2Image anchor, is a'_1, and the action
+after Î_2k (back at the pivot pose) is the expert's a_m. With 2k > q the model rolls out
+autoregressively (`WorldModel.rollout`).
+
+D_virtual keeps the recovery phase only (`virtual_episode`): frames Î_{k+1} .. Î_2k labelled a'_{k+2} ..
+a'_2k, a_m, followed by the expert's next `continuation` frames I_{m+1} .. with their actions, so a
+policy chunk of horizon H <= continuation + 1 starting inside the recovery holds real labels only.
+`meta.num_recovery_frames` = k says where the recovery ends.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from wmdagger_jax import parallel
+
+
+def rollout_actions(episodes: Sequence[dict], plan: dict, rows, context: int) -> np.ndarray:
+  """[n, p + 2k, 8] world-model actions for plan rows (see the module docstring)."""
+  out = []
+  for r in np.asarray(rows):
+    ep, m = episodes[plan["episode"][r]], int(plan["pivot"][r])
+    a = np.asarray(ep["action"], np.float32)
+    syn = plan["actions"][r]
+    out.append(np.concatenate([a[m - context + 1:m], syn, a[m:m + 1]], axis=0))
+  return np.stack(out).astype(np.float32)
+
+
+def context_frames(episodes: Sequence[dict], plan: dict, rows, context: int) -> np.ndarray:
+  """uint8 [n, p, H, W, 3]: I_{m-p+1} .. I_m for plan rows."""
+  return np.stack([np.asarray(episodes[plan["episode"][r]]["image"][int(plan["pivot"][r]) - context + 1:
+                                                                    int(plan["pivot"][r]) + 1])
+                   for r in np.asarray(rows)])
+
+
+def real_frames(episodes: Sequence[dict], plan: dict, rows=None) -> np.ndarray:
+  """uint8 [n, H, W, 3]: the real frame I_m of each plan row (the filter's reference)."""
+  rows = np.arange(len(plan["pivot"])) if rows is None else np.asarray(rows)
+  return np.stack([np.asarray(episodes[plan["episode"][r]]["image"][int(plan["pivot"][r])]) for r in rows])
+
+
+class BatchedRollout:
+  """`__call__(context [n,p,H,W,3] uint8, actions [n,p+2k,8], rng) -> uint8 [n, 2k, H, W, 3]`.
+
+  Each call runs ceil(n / batch_size) jitted world-model rollouts of exactly `batch_size` clips (the
+  last batch padded by repetition, so one compilation), the batch split over every device of `mesh`
+  (parameters, camera and hand_eye replicated)."""
+
+  def __init__(self, world_model, params, camera, hand_eye, *, batch_size: int, num_steps: int, sampler: str,
+               mesh=None):
+    self.mesh = mesh or parallel.make_mesh()
+    parallel.check_divisible(batch_size, self.mesh, "synthesis.batch_size")
+    rep = parallel.replicated(self.mesh)
+    self.wm = world_model
+    self.params = jax.device_put(params, rep)
+    self.camera = jax.device_put(camera, rep)
+    self.hand_eye = jax.device_put(jnp.asarray(hand_eye, jnp.float32), rep)
+    self.batch_size, self.num_steps, self.sampler = batch_size, num_steps, sampler
+
+  def __call__(self, context, actions, rng) -> np.ndarray:
+    n, b = len(context), self.batch_size
+    out = []
+    for i in range(0, n, b):
+      ctx, act = context[i:i + b], actions[i:i + b]
+      pad = b - len(ctx)
+      if pad:
+        ctx = np.concatenate([ctx, np.repeat(ctx[-1:], pad, 0)])
+        act = np.concatenate([act, np.repeat(act[-1:], pad, 0)])
+      batch = parallel.shard_batch({"context": np.asarray(ctx), "actions": np.asarray(act, np.float32)}, self.mesh)
+      frames = self.wm.rollout(self.params, batch["context"], batch["actions"], self.camera, self.hand_eye,
+                               jax.random.fold_in(rng, i), num_steps=self.num_steps, sampler=self.sampler)
+      out.append(np.asarray(jax.device_get(frames))[:b - pad])
+    return np.concatenate(out)
+
+
+# ------------------------------------------------------------------------------------ sim ground truth
+
+
+def has_sim_state(episodes: Sequence[dict]) -> bool:
+  return all("sim_state" in ep and ep["sim_state"] for ep in episodes)
+
+
+def sim_states_at(episodes: Sequence[dict], plan: dict, rows) -> dict:
+  """{name: [n, ...]} the saved simulator state at each row's pivot m."""
+  rows = np.asarray(rows)
+  keys = episodes[plan["episode"][rows[0]]]["sim_state"].keys()
+  return {k: np.stack([np.asarray(episodes[plan["episode"][r]]["sim_state"][k][int(plan["pivot"][r])])
+                       for r in rows]) for k in keys}
+
+
+def make_replay(env, batch_size: int):
+  """`replay(sim_states {name: [n,...]}, actions [n, 2k, 8]) -> uint8 [n, 2k, H, W, 3]`: the true frames
+  after each synthesised action, `env.replay_from` vmapped and jitted over batches of batch_size."""
+  fn = jax.jit(jax.vmap(lambda s, a: env.replay_from(s, a)["image"]))
+
+  def replay(sim_states, actions):
+    n, out = len(actions), []
+    for i in range(0, n, batch_size):
+      s = {k: v[i:i + batch_size] for k, v in sim_states.items()}
+      a = actions[i:i + batch_size]
+      pad = batch_size - len(a)
+      if pad:
+        s = {k: np.concatenate([v, np.repeat(v[-1:], pad, 0)]) for k, v in s.items()}
+        a = np.concatenate([a, np.repeat(a[-1:], pad, 0)])
+      out.append(np.asarray(fn(s, jnp.asarray(a, jnp.float32)))[:batch_size - pad])
+    return np.concatenate(out)
+
+  return replay
+
+
+def psnr(pred, true) -> np.ndarray:
+  """PSNR (dB) of uint8 frames [..., H, W, 3] -> [...] (peak 255; identical frames -> 100 dB)."""
+  mse = np.mean((np.asarray(pred, np.float64) - np.asarray(true, np.float64)) ** 2, axis=(-3, -2, -1))
+  return np.where(mse > 0, 10.0 * np.log10(255.0 ** 2 / np.maximum(mse, 1e-12)), 100.0)
+
+
+# ------------------------------------------------------------------------------------------- shards
+
+
+def shard_path(root, index: int) -> pathlib.Path:
+  return pathlib.Path(root) / f"shard_{index:05d}.npz"
+
+
+def write_shard(path, **arrays) -> None:
+  """Atomic npz write (temp file + rename): a shard on disk is always complete."""
+  path = pathlib.Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.npz")
+  np.savez(tmp, **arrays)
+  os.replace(tmp, path)
+
+
+def read_shards(root, num_shards: int) -> dict[str, np.ndarray]:
+  """Concatenates shards 0..num_shards-1; FileNotFoundError naming the first missing one."""
+  parts = []
+  for i in range(num_shards):
+    p = shard_path(root, i)
+    if not p.exists():
+      raise FileNotFoundError(f"synthesis shard {p} is missing: re-run the synthesize stage")
+    with np.load(p) as z:
+      parts.append({k: z[k] for k in z.files})
+  return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+# ------------------------------------------------------------------------------------------ D_virtual
+
+
+def virtual_episode(expert: dict, plan: dict, row: int, frames: np.ndarray, *, continuation: int,
+                    similarity: float, encoder: str) -> dict:
+  """The D_virtual episode of one kept clip (module docstring). frames: uint8 [2k, H, W, 3] = Î_{1..2k}."""
+  k = frames.shape[0] // 2
+  m = int(plan["pivot"][row])
+  syn = np.asarray(plan["actions"][row], np.float32)  # a'_{1..2k}
+  c = max(0, min(continuation, len(expert["action"]) - 1 - m))
+  img = np.concatenate([frames[k:], np.asarray(expert["image"][m + 1:m + 1 + c])])
+  pose = np.concatenate([syn[k:, :7], np.asarray(expert["pose"][m + 1:m + 1 + c], np.float32)])
+  grip = np.concatenate([syn[k:, 7], np.asarray(expert["gripper"][m + 1:m + 1 + c], np.float32)])
+  act = np.concatenate([syn[k + 1:], np.asarray(expert["action"][m:m + 1 + c], np.float32)])
+  meta = {"source_episode": int(plan["episode"][row]), "pivot": m, "clip": int(row),
+          "direction": [float(x) for x in plan["direction"][row]],
+          "next_motion": [float(x) for x in plan["next_motion"][row]],
+          "similarity": float(similarity), "encoder": encoder, "num_recovery_frames": int(k),
+          "step_length": float(plan["step_length"])}
+  return {"image": img.astype(np.uint8), "pose": pose, "gripper": grip, "action": act,
+          "task": expert["task"], "source": "virtual", "camera": expert["camera"],
+          "hand_eye": np.asarray(expert["hand_eye"], np.float32), "meta": meta}

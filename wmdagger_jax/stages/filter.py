@@ -1,0 +1,175 @@
+"""Stage `filter`: the consistency-guided filter over the synthesised clips, and D_virtual.
+
+Inputs: collect/demos, tokenizer/ + world_model/ (the "tokenizer" encoder), synthesize/ (plan, shards).
+Outputs (out_dir):
+  d_virtual/      RLDS dataset of the kept clips' recovery phases (`rollout.virtual_episode`),
+                  source="virtual", meta: similarity, pivot, direction, encoder, ...
+  filter.npz      similarity [N], keep [N] (for the encoder that filtered)
+  filter.json     encoder, threshold statistics and, for sim demos, the ground truth evaluation:
+                  world-model fidelity per frame index (PSNR/SSIM of Î_j vs the simulator's frame) and,
+                  for each candidate encoder (`filter.candidates`), precision/recall of rejecting truly
+                  divergent clips, the AUROC of the similarity at ranking them and its Spearman
+                  correlation with the terminal PSNR.
+  figures/        fidelity.png, similarity_vs_psnr.png
+
+Divergence (ground truth): a clip truly diverges when PSNR(Î_2k, true frame after a'_2k) is below
+`filter.divergence_psnr` dB: its terminal frame, which the filter judges, is wrong against the
+simulator's own rendering of the same actions from the same state.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import shutil
+
+import jax
+import numpy as np
+
+from wmdagger_jax import pipeline
+from wmdagger_jax.aggregation import filtering, rollout
+
+
+def _make_encoder(name, config, wm_bundle):
+  if name == "dinov2_random":  # the measured non-fallback: DINOv2's architecture, random weights
+    from flax import nnx
+
+    from wmdagger_jax.models import dinov2
+    make = lambda: dinov2.Dinov2(dinov2.Dinov2Config(), rngs=nnx.Rngs(config.seed))  # noqa: E731
+    graphdef = nnx.graphdef(nnx.eval_shape(make))
+    state = jax.jit(lambda: nnx.state(make()))()
+    fn = jax.jit(dinov2.embed_fn, static_argnums=0)
+    return filtering.Encoder(name, lambda x: fn(graphdef, state, jax.numpy.asarray(x)))
+  wm, params = wm_bundle() if name == "tokenizer" else (None, None)
+  return filtering.make_encoder(name, dinov2_weights=config.filter.dinov2_weights, world_model=wm,
+                                vae_params=None if params is None else params["tokenizer"])
+
+
+def auroc(score, positive) -> float | None:
+  """P(score of a random positive > score of a random negative), ties 1/2 (Mann-Whitney U)."""
+  from scipy import stats
+  score, positive = np.asarray(score, np.float64), np.asarray(positive, bool)
+  n_pos, n_neg = positive.sum(), (~positive).sum()
+  if n_pos == 0 or n_neg == 0:
+    return None
+  ranks = stats.rankdata(score)
+  return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+def fidelity(frames, true_frames) -> dict:
+  """Per frame index j = 1..2k: mean PSNR (dB) and SSIM of Î_j vs the simulator's frame."""
+  from wmdagger_jax.models.world_model import ssim
+  ps = rollout.psnr(frames, true_frames)  # [N, 2k]
+  ss = [float(ssim(jax.numpy.asarray(frames[:, j], np.float32) / 255.0,
+                   jax.numpy.asarray(true_frames[:, j], np.float32) / 255.0)) for j in range(frames.shape[1])]
+  return {"psnr_per_frame": ps.mean(0).round(3).tolist(), "ssim_per_frame": np.round(ss, 4).tolist(),
+          "terminal_psnr_mean": float(ps[:, -1].mean())}
+
+
+def evaluate_candidates(config, names, terminal, real, true_terminal, wm_bundle) -> dict:
+  f = config.filter
+  mode = f.threshold if f.threshold != "none" else "mean"  # "none" rejects nothing: judge at the mean
+  term_psnr = rollout.psnr(terminal, true_terminal)
+  bad = term_psnr < f.divergence_psnr
+  from scipy import stats
+  out = {"divergence_psnr": f.divergence_psnr, "num_truly_divergent": int(bad.sum()), "num_clips": int(len(bad)),
+         "threshold_mode_for_evaluation": mode, "candidates": {}, "_sims": {}}
+  for name in names:
+    if name == "dinov2" and not f.dinov2_weights:
+      out["candidates"][name] = {"skipped": "no filter.dinov2_weights"}
+      continue
+    enc = _make_encoder(name, config, wm_bundle)
+    sim = filtering.similarities(enc, terminal, real, f.batch_size)
+    keep, st = filtering.filter_clips(sim, mode, quantile=f.quantile, value=f.value)
+    pr = filtering.precision_recall(~keep, bad)
+    rho = stats.spearmanr(sim, term_psnr).statistic if len(sim) > 2 else None
+    out["candidates"][name] = {**pr, "auroc_good": auroc(sim, ~bad), "spearman_sim_psnr": None if rho is None
+                               or not np.isfinite(rho) else float(rho), "threshold": st["threshold"]}
+    out["_sims"][name] = sim
+  out["_term_psnr"] = term_psnr
+  return out
+
+
+def _figures(fig_dir, fid, cand):
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  fig_dir.mkdir(parents=True, exist_ok=True)
+  fig, ax = plt.subplots(1, 2, figsize=(8, 3))
+  j = np.arange(1, len(fid["psnr_per_frame"]) + 1)
+  ax[0].plot(j, fid["psnr_per_frame"], "o-")
+  ax[0].set(xlabel="frame index j", ylabel="PSNR (dB)", title="world model vs simulator")
+  ax[1].plot(j, fid["ssim_per_frame"], "o-")
+  ax[1].set(xlabel="frame index j", ylabel="SSIM")
+  fig.tight_layout()
+  fig.savefig(fig_dir / "fidelity.png", dpi=100)
+  plt.close(fig)
+  sims = cand["_sims"]
+  if sims:
+    fig, axes = plt.subplots(1, len(sims), figsize=(3.2 * len(sims), 3), squeeze=False)
+    for a, (name, s) in zip(axes[0], sims.items()):
+      a.scatter(cand["_term_psnr"], s, s=6)
+      a.axvline(cand["divergence_psnr"], color="r", lw=0.8)
+      a.set(xlabel="terminal PSNR vs truth (dB)", ylabel="cos sim to I_m", title=name)
+    fig.tight_layout()
+    fig.savefig(fig_dir / "similarity_vs_psnr.png", dpi=100)
+    plt.close(fig)
+
+
+def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
+  from wmdagger_jax.data import rlds
+  f, s = config.filter, config.synthesis
+  synth_dir, out_dir = pathlib.Path(synth_dir), pathlib.Path(out_dir)
+  with np.load(synth_dir / "plan.npz") as z:
+    plan = {k: z[k] for k in z.files}
+  n = len(plan["pivot"])
+  shards = rollout.read_shards(synth_dir / "shards", -(-n // s.shard_size))
+  frames = shards["frames"]  # [N, 2k, H, W, 3]
+  if not np.array_equal(shards["rows"], np.arange(n)):
+    raise ValueError(f"the shards in {synth_dir} do not cover the plan's {n} clips in order")
+  terminal, real = frames[:, -1], rollout.real_frames(demos, plan)
+  name = filtering.resolve_encoder(f)
+  enc = _make_encoder(name, config, wm_bundle)
+  sim = filtering.similarities(enc, terminal, real, f.batch_size)
+  keep, stats = filtering.filter_clips(sim, f.threshold, quantile=f.quantile, value=f.value)
+  np.savez(out_dir / "filter.npz", similarity=sim, keep=keep)
+
+  kept = np.flatnonzero(keep)
+  virtual = [rollout.virtual_episode(demos[plan["episode"][r]], plan, r, frames[r], continuation=s.continuation_steps,
+                                     similarity=sim[r], encoder=name) for r in kept]
+  d_virtual = out_dir / "d_virtual"
+  if d_virtual.exists():  # an interrupted earlier attempt: the filter is recomputed whole
+    shutil.rmtree(d_virtual)
+  if virtual:
+    rlds.write_episodes(str(d_virtual), virtual)
+  summary = {"encoder": name, **stats, "num_virtual_episodes": len(virtual),
+             "virtual_frames": int(sum(len(v["image"]) for v in virtual))}
+  report = {"summary": summary}
+  if "true_frames" in shards:
+    fid = fidelity(frames, shards["true_frames"])
+    names = [x.strip() for x in f.candidates.split(",") if x.strip()]
+    cand = evaluate_candidates(config, names, terminal, real, shards["true_frames"][:, -1], wm_bundle)
+    _figures(out_dir / "figures", fid, cand)
+    pr_used = filtering.precision_recall(~keep, cand["_term_psnr"] < f.divergence_psnr)
+    report["ground_truth"] = {"fidelity": fid, "filter_used": pr_used,
+                              **{k: v for k, v in cand.items() if not k.startswith("_")}}
+    summary.update(terminal_psnr=round(fid["terminal_psnr_mean"], 3), precision=pr_used["precision"],
+                   recall=pr_used["recall"])
+  pipeline.write_json_atomic(out_dir / "filter.json", report)
+  return summary
+
+
+@pipeline.stage("filter", sections=("seed", "sim", "data", "tokenizer", "world_model", "synthesis", "filter"),
+                deps=("collect", "tokenizer", "world_model", "synthesize"))
+def run(ctx) -> dict:
+  from wmdagger_jax.stages.synthesize import load_demos
+  from wmdagger_jax.stages.world_model import load_world_model
+  cache = {}
+
+  def wm_bundle():
+    if "wm" not in cache:
+      wm, params, _, _ = load_world_model(ctx.input_dir("world_model"), ctx.input_dir("tokenizer"))
+      cache["wm"] = (wm, params)
+    return cache["wm"]
+
+  demos = load_demos(ctx.input_dir("collect"))
+  return run_filter(ctx.config, demos, ctx.input_dir("synthesize"), ctx.out_dir, wm_bundle)

@@ -1,0 +1,117 @@
+"""Stage `synthesize`: corrective action plans over the task demos, rolled out by the world model.
+
+Inputs: collect/demos (expert episodes), tokenizer/ + world_model/ (`load_world_model`).
+Outputs (out_dir):
+  plan.npz              the N clips: episode, pivot, direction, next_motion, pivot_action, actions [N,2k,8]
+  shards/shard_*.npz    per shard of `synthesis.shard_size` clips: rows [S], frames uint8 [S, 2k, H, W, 3]
+                        (Î_1..Î_2k) and, for sim demos, true_frames (the simulator replayed from sim_state
+                        at m with the same actions). A restarted run skips the shards already on disk.
+  synthesis.json        config-derived facts (k, step length, context, continuation) and timings
+"""
+
+from __future__ import annotations
+
+import math
+import pathlib
+import time
+
+import jax
+import numpy as np
+
+from wmdagger_jax import pipeline
+from wmdagger_jax.aggregation import corrective, rollout
+
+PLAN_FILE = "plan.npz"
+
+
+def load_demos(collect_dir) -> list[dict]:
+  from wmdagger_jax.stages.tokenizer import load_collect_episodes
+  eps = [e for e in load_collect_episodes(collect_dir, include_play=False) if e["source"] == "expert"]
+  if not eps:
+    raise ValueError(f"no expert episodes in {collect_dir}/demos: nothing to synthesise from")
+  return eps
+
+
+def make_plan(config, demos) -> dict:
+  s = config.synthesis
+  return corrective.synthesize_plan(
+      jax.random.fold_in(jax.random.key(config.seed), 6), demos, s.num_samples, s.deviation_steps,
+      min_angle_deg=s.min_angle_deg, context=config.data.context_frames,
+      horizon=max(1, s.continuation_steps), rotation_deg=s.rotation_deviation_deg)
+
+
+def load_or_make_plan(out_dir, config, demos) -> dict:
+  path = pathlib.Path(out_dir) / PLAN_FILE
+  if path.exists():
+    with np.load(path) as z:
+      return {k: z[k] for k in z.files}
+  plan = make_plan(config, demos)
+  rollout.write_shard(path, **plan)
+  return plan
+
+
+def ground_truth_replay(config, demos):
+  """The simulator replay for sim demos (episodes with sim_state), None otherwise or if switched off."""
+  if not (config.synthesis.ground_truth and rollout.has_sim_state(demos)):
+    return None
+  from wmdagger_jax.sim.env import make_env
+  env = make_env(config.sim, render=True)
+  return rollout.make_replay(env, config.synthesis.batch_size)
+
+
+def synthesize(config, demos, out_dir, *, world_model, replay=None, progress=None, log=None) -> dict:
+  """Plans (or reloads) the clips and rolls out every shard not yet on disk.
+
+  world_model: (WorldModel-like with `.spec.context_frames` and `.rollout(...)`, params, camera, hand_eye),
+  as `stages.world_model.load_world_model` returns. replay: None or `replay(sim_states, actions [n,2k,8])
+  -> uint8 [n, 2k, H, W, 3]` giving the true frames (`rollout.make_replay`)."""
+  s, p = config.synthesis, config.data.context_frames
+  out_dir = pathlib.Path(out_dir)
+  plan = load_or_make_plan(out_dir, config, demos)
+  n = len(plan["pivot"])
+  wm, params, camera, hand_eye = world_model
+  if wm.spec.context_frames != p:
+    raise ValueError(f"the world model uses {wm.spec.context_frames} context frames, data.context_frames={p}")
+  roll = rollout.BatchedRollout(wm, params, camera, hand_eye, batch_size=s.batch_size,
+                                num_steps=config.world_model.sample_steps, sampler=config.world_model.sampler)
+  num_shards = math.ceil(n / s.shard_size)
+  todo = [i for i in range(num_shards) if not rollout.shard_path(out_dir / "shards", i).exists()]
+  rng = jax.random.fold_in(jax.random.key(config.seed), 66)
+  it = progress(todo, total=num_shards, initial=num_shards - len(todo), desc="shards") if progress else todo
+  t_wm = t_gt = 0.0
+  done = 0
+  for i in it:
+    rows = np.arange(i * s.shard_size, min(n, (i + 1) * s.shard_size))
+    ctx = rollout.context_frames(demos, plan, rows, p)
+    acts = rollout.rollout_actions(demos, plan, rows, p)
+    t0 = time.time()
+    frames = roll(ctx, acts, jax.random.fold_in(rng, i))
+    dt = time.time() - t0
+    t_wm += dt
+    arrays = {"rows": rows, "frames": frames}
+    if replay is not None:
+      t0 = time.time()
+      arrays["true_frames"] = replay(rollout.sim_states_at(demos, plan, rows), plan["actions"][rows])
+      t_gt += time.time() - t0
+    rollout.write_shard(rollout.shard_path(out_dir / "shards", i), **arrays)
+    done += len(rows)
+    if log:
+      log("synthesize", int(rows[-1]) + 1, {"clips_per_s": len(rows) / max(dt, 1e-9)})
+  info = {"num_clips": int(n), "num_shards": int(num_shards), "shards_computed_now": len(todo),
+          "deviation_steps": int(s.deviation_steps), "context_frames": int(p),
+          "continuation_steps": int(s.continuation_steps), "step_length_m": float(plan["step_length"]),
+          "min_angle_deg": float(s.min_angle_deg), "ground_truth": replay is not None,
+          "world_model_seconds": round(t_wm, 2), "ground_truth_seconds": round(t_gt, 2),
+          "world_model_clips_per_s": round(done / t_wm, 2) if done and t_wm else None}
+  pipeline.write_json_atomic(out_dir / "synthesis.json", info)
+  return info
+
+
+@pipeline.stage("synthesize", sections=("seed", "sim", "data", "tokenizer", "world_model", "synthesis"),
+                deps=("collect", "tokenizer", "world_model"))
+def run(ctx) -> dict:
+  from wmdagger_jax.stages.world_model import load_world_model
+  demos = load_demos(ctx.input_dir("collect"))
+  wm = load_world_model(ctx.input_dir("world_model"), ctx.input_dir("tokenizer"))
+  return synthesize(ctx.config, demos, ctx.out_dir, world_model=wm, replay=ground_truth_replay(ctx.config, demos),
+                    progress=ctx.progress, log=ctx.log.write)
