@@ -56,3 +56,15 @@ def test_quaternion_tolerance_and_explicit_normalisation(ep):
   ep["action"][0, 3:7] = 0
   with pytest.raises(ValueError, match="zero quaternion"):
     normalize_quaternions(ep)
+
+
+def test_heavy_imports_are_lazy():
+  """The GPU image lacks tfds: importing the data modules must not import it (nor zarr)."""
+  import subprocess
+  import sys
+  code = ("import sys; import wmdagger_jax.data.rlds, wmdagger_jax.data.windows, wmdagger_jax.data.loader, "
+          "wmdagger_jax.data.umi, wmdagger_jax.data.tfrecord; "
+          "print(sorted(m for m in ('tensorflow_datasets', 'zarr', 'imagecodecs', 'array_record') if m in sys.modules))")
+  out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+  assert out.returncode == 0, out.stderr[-2000:]
+  assert out.stdout.strip() == "[]"

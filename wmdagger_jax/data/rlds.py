@@ -274,26 +274,15 @@ def append_episodes(path: str, episodes: Iterable[Episode], *, split: str = "tra
   rounds = list_rounds(path)
   if not rounds:
     raise FileNotFoundError(f"{path} holds no complete round; use write_episodes")
-  with open(os.path.join(rounds[0], "features.json")) as f:
-    shape = _find_image_shape(json.load(f))
+  import tensorflow_datasets as tfds
+  shape = tuple(tfds.builder_from_directory(rounds[0]).info.features["steps"]["observation"]["image"].shape)
   for i, ep in enumerate(episodes):
-    if shape is not None and tuple(ep["image"].shape[1:]) != shape:
+    if tuple(ep["image"].shape[1:]) != shape:
       raise ValueError(f"episode {i}: field 'image': expected {shape} images as {rounds[0]}, "
                        f"got {tuple(ep['image'].shape[1:])}")
   index = 1 + max(int(_read_marker(d)["round_index"]) for d in rounds)
   return _commit_round(path, episodes, split=split, round_name=round_name, round_index=index,
                        max_episodes_per_shard=max_episodes_per_shard)
-
-
-def _find_image_shape(features_json: dict) -> tuple | None:
-  s = json.dumps(features_json)
-  try:
-    obs = (features_json["featuresDict"]["features"]["steps"]["sequence"]["feature"]
-           ["featuresDict"]["features"]["observation"]["featuresDict"]["features"])
-    return tuple(int(x) for x in obs["image"]["image"]["shape"]["dimensions"])
-  except (KeyError, TypeError, ValueError):
-    log.warning("could not find the image shape in features.json (%d chars)", len(s))
-    return None
 
 
 # ----------------------------------------------------------------------------------------------------
