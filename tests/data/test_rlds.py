@@ -195,3 +195,17 @@ def test_open_x_layout_through_key_map(tmp_path, eps):
     assert b["task"] == "push the block"
   with pytest.raises(ValueError, match=r"field 'image': missing from the steps .*key_map"):
     rlds.read_episodes(d, defaults=defaults)
+
+
+def test_jax_arrays_and_lazy_iteration(tmp_path, eps):
+  import jax.numpy as jnp
+  as_jax = [{k: (jnp.asarray(v) if isinstance(v, np.ndarray) else v) for k, v in ep.items()} for ep in eps[:2]]
+  root = str(tmp_path / "ds")
+  rlds.write_episodes(root, as_jax)
+  rlds.append_episodes(root, eps[2:])
+  it = rlds.iter_episodes(root)
+  first = next(it)
+  assert E.episodes_equal(first, eps[0])
+  assert all(E.episodes_equal(a, b) for a, b in zip(eps[1:], it))
+  with pytest.raises(ValueError, match="no round has split 'val'"):
+    rlds.iter_episodes(root, split="val")  # checked before the first episode

@@ -31,7 +31,7 @@ import logging
 import os
 import shutil
 import uuid
-from typing import Any, Iterable
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 
@@ -189,11 +189,20 @@ def _to_example(ep: Episode) -> dict:
   return {"steps": steps, "episode_metadata": md}
 
 
+def _as_numpy(ep: Episode) -> Episode:
+  """jax arrays (DESIGN allows them in memory) -> numpy, once, before encoding."""
+  out = {k: (np.asarray(v) if hasattr(v, "__array__") and not isinstance(v, np.ndarray) else v) for k, v in ep.items()}
+  if isinstance(ep.get("sim_state"), dict):
+    out["sim_state"] = {k: np.asarray(v) for k, v in ep["sim_state"].items()}
+  return out
+
+
 def _write_tfds_dir(d: str, episodes: list[Episode], *, split: str, round_index: int,
                     max_episodes_per_shard: int = 16, validate: bool = True) -> None:
   """Writes a complete TFDS folder `d` (must not exist) with the marker last. `validate=False` is
   for tests that need malformed datasets on disk."""
   import tensorflow_datasets as tfds
+  episodes = [_as_numpy(ep) for ep in episodes]
   if validate:
     for i, ep in enumerate(episodes):
       validate_episode(ep, name=f"{i}")
@@ -374,7 +383,8 @@ def _to_episode(ex: dict, name: str, key_map: dict, defaults: dict) -> Episode:
   return ep
 
 
-def _read_dir(d: str, split: str, key_map: dict, defaults: dict, min_length) -> list[Episode] | None:
+def _open_dir(d: str, split: str):
+  """The tfds data source of `split` in the folder d, or None when d lacks that split."""
   import tensorflow_datasets as tfds
   try:
     builder = tfds.builder_from_directory(d)
@@ -388,31 +398,17 @@ def _read_dir(d: str, split: str, key_map: dict, defaults: dict, min_length) -> 
                      "convert it first with data.tfrecord.convert_tfrecord_dataset(src, dst)")
   try:
     source = builder.as_data_source(split, decoders=_decoders(builder.info.features))
-    n = len(source)
+    len(source)
   except Exception as e:
     raise ValueError(f"{d}: cannot open split {split!r} ({type(e).__name__}: {e})") from None
-  out = []
-  for i in range(n):
-    name = f"{d}[{i}]"
-    try:
-      ex = source[i]
-    except Exception as e:
-      raise ValueError(f"episode {name!r}: unreadable record ({type(e).__name__}: {e})") from None
-    ep = _to_episode(ex, name, key_map, defaults)
-    out.append(validate_episode(ep, name=name, min_length=min_length))
-  return out
+  return source
 
 
-def read_episodes(path: str, *, split: str = "train", key_map: dict[str, str] | None = None,
+def iter_episodes(path: str, *, split: str = "train", key_map: dict[str, str] | None = None,
                   defaults: dict[str, Any] | None = None, min_length: int | None = None,
-                  verify: str = "size") -> list[Episode]:
-  """Reads every complete round of the dataset at `path` (or one TFDS folder, ours or another
-  RLDS dataset in array_record format) and validates each episode.
-
-  key_map renames step/observation/metadata keys to the contract's ({'wrist_image': 'image',
-  'state': 'pose', 'language_instruction': 'task'}); defaults fill metadata a foreign dataset lacks
-  (source, camera, hand_eye). Values are not converted: a float64 'state' fails validation.
-  Rounds lacking `split` are skipped; none having it raises ValueError. Never writes to disk."""
+                  verify: str = "size") -> Iterator[Episode]:
+  """Yields the validated episodes of read_episodes one at a time (the layout, markers and splits
+  are checked before the first one)."""
   key_map, defaults = dict(key_map or {}), dict(defaults or {})
   if not os.path.exists(path):
     raise FileNotFoundError(f"dataset {path!r} does not exist")
@@ -428,12 +424,32 @@ def read_episodes(path: str, *, split: str = "train", key_map: dict[str, str] | 
       verify_round(d, verify=verify)
     if not dirs:
       raise ValueError(f"{path}: no complete dataset round")
-  episodes, found = [], False
-  for d in dirs:
-    eps = _read_dir(d, split, key_map, defaults, min_length)
-    if eps is not None:
-      found = True
-      episodes += eps
-  if not found:
+  sources = [(d, src) for d in dirs if (src := _open_dir(d, split)) is not None]
+  if not sources:
     raise ValueError(f"{path}: no round has split {split!r}")
-  return episodes
+
+  def gen():
+    for d, source in sources:
+      for i in range(len(source)):
+        name = f"{d}[{i}]"
+        try:
+          ex = source[i]
+        except Exception as e:
+          raise ValueError(f"episode {name!r}: unreadable record ({type(e).__name__}: {e})") from None
+        yield validate_episode(_to_episode(ex, name, key_map, defaults), name=name, min_length=min_length)
+  return gen()
+
+
+def read_episodes(path: str, *, split: str = "train", key_map: dict[str, str] | None = None,
+                  defaults: dict[str, Any] | None = None, min_length: int | None = None,
+                  verify: str = "size") -> list[Episode]:
+  """Reads every complete round of the dataset at `path` (or one TFDS folder, ours or another
+  RLDS dataset in array_record format) and validates each episode.
+
+  key_map renames step/observation/metadata keys to the contract's ({'wrist_image': 'image',
+  'state': 'pose', 'language_instruction': 'task'}); defaults fill metadata a foreign dataset lacks
+  (source, camera, hand_eye). Values are not converted: a float64 'state' fails validation.
+  Rounds lacking `split` are skipped; none having it raises ValueError. verify="sha256" also
+  hashes every shard against the marker. Never writes to disk."""
+  return list(iter_episodes(path, split=split, key_map=key_map, defaults=defaults, min_length=min_length,
+                            verify=verify))
