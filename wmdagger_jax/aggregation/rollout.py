@@ -72,17 +72,27 @@ class BatchedRollout:
 
   def __call__(self, context, actions, rng) -> np.ndarray:
     n, b = len(context), self.batch_size
-    out = []
-    for i in range(0, n, b):
+    nproc, pid = jax.process_count(), jax.process_index()
+    local = b // nproc  # multi-host: each process feeds its slice of every global batch
+    pending = []
+    for i in range(0, n, b):  # dispatch every batch first; fetch afterwards (no host sync in the loop)
       ctx, act = context[i:i + b], actions[i:i + b]
       pad = b - len(ctx)
       if pad:
         ctx = np.concatenate([ctx, np.repeat(ctx[-1:], pad, 0)])
         act = np.concatenate([act, np.repeat(act[-1:], pad, 0)])
-      batch = parallel.shard_batch({"context": np.asarray(ctx), "actions": np.asarray(act, np.float32)}, self.mesh)
+      sl = slice(pid * local, (pid + 1) * local) if nproc > 1 else slice(None)
+      batch = parallel.shard_batch({"context": np.asarray(ctx[sl]), "actions": np.asarray(act[sl], np.float32)},
+                                   self.mesh)
       frames = self.wm.rollout(self.params, batch["context"], batch["actions"], self.camera, self.hand_eye,
                                jax.random.fold_in(rng, i), num_steps=self.num_steps, sampler=self.sampler)
-      out.append(np.asarray(jax.device_get(frames))[:b - pad])
+      pending.append((frames, b - pad))
+    out = []
+    for frames, keep in pending:
+      if nproc > 1:
+        from jax.experimental import multihost_utils
+        frames = multihost_utils.process_allgather(frames, tiled=True)
+      out.append(np.asarray(jax.device_get(frames))[:keep])
     return np.concatenate(out)
 
 

@@ -18,7 +18,7 @@ import time
 import jax
 import numpy as np
 
-from wmdagger_jax import pipeline
+from wmdagger_jax import parallel, pipeline
 from wmdagger_jax.aggregation import corrective, rollout
 
 PLAN_FILE = "plan.npz"
@@ -45,8 +45,9 @@ def load_or_make_plan(out_dir, config, demos) -> dict:
   if path.exists():
     with np.load(path) as z:
       return {k: z[k] for k in z.files}
-  plan = make_plan(config, demos)
-  rollout.write_shard(path, **plan)
+  plan = make_plan(config, demos)  # deterministic: every process of a multi-host run makes the same
+  if parallel.is_main_process():
+    rollout.write_shard(path, **plan)
   return plan
 
 
@@ -93,7 +94,8 @@ def synthesize(config, demos, out_dir, *, world_model, replay=None, progress=Non
       t0 = time.time()
       arrays["true_frames"] = replay(rollout.sim_states_at(demos, plan, rows), plan["actions"][rows])
       t_gt += time.time() - t0
-    rollout.write_shard(rollout.shard_path(out_dir / "shards", i), **arrays)
+    if parallel.is_main_process():
+      rollout.write_shard(rollout.shard_path(out_dir / "shards", i), **arrays)
     done += len(rows)
     if log:
       log("synthesize", int(rows[-1]) + 1, {"clips_per_s": len(rows) / max(dt, 1e-9)})
@@ -103,7 +105,8 @@ def synthesize(config, demos, out_dir, *, world_model, replay=None, progress=Non
           "min_angle_deg": float(s.min_angle_deg), "ground_truth": replay is not None,
           "world_model_seconds": round(t_wm, 2), "ground_truth_seconds": round(t_gt, 2),
           "world_model_clips_per_s": round(done / t_wm, 2) if done and t_wm else None}
-  pipeline.write_json_atomic(out_dir / "synthesis.json", info)
+  if parallel.is_main_process():
+    pipeline.write_json_atomic(out_dir / "synthesis.json", info)
   return info
 
 

@@ -1,0 +1,117 @@
+"""Timing of synthesis + filtering for a config (the issue's goal: 1500 clips of the gpu config in under a
+minute on one H100). Weights do not change the compute, so the world model and DINOv2 ViT-S/14 are
+randomly initialised and the demos are random-walk poses with noise images of the config's size.
+
+  python -m wmdagger_jax.aggregation.benchmark --config configs/push.py:gpu --num_clips 1500 [--out t.json]
+
+Prints (and writes) JSON: seconds for planning, world-model rollout (first batch = compile, then the
+rest), and embedding + filtering with each encoder (dinov2 ViT-S at 224 px, tokenizer, pixels).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def load_config(spec: str):
+  path, _, arg = spec.partition(":")
+  mod_spec = importlib.util.spec_from_file_location("bench_config", path)
+  mod = importlib.util.module_from_spec(mod_spec)
+  mod_spec.loader.exec_module(mod)
+  return mod.get_config(arg or None)
+
+
+def fake_demos(config, num: int = 20, steps: int = 120, seed: int = 0) -> list[dict]:
+  rng = np.random.default_rng(seed)
+  h, w = config.sim.image_size
+  eps = []
+  for _ in range(num):
+    pos = np.cumsum(rng.normal(0, 0.005, (steps + 1, 3)), 0).astype(np.float32) + [0, 0, 0.3]
+    q = np.tile(np.array([0, 1, 0, 0], np.float32), (steps + 1, 1))
+    eps.append({"image": rng.integers(0, 256, (steps, h, w, 3), dtype=np.uint8),
+                "pose": np.concatenate([pos[:-1], q[:-1]], 1), "gripper": np.ones(steps, np.float32),
+                "action": np.concatenate([pos[1:], q[1:], np.ones((steps, 1), np.float32)], 1)})
+  return eps
+
+
+def _block(x):
+  return jax.block_until_ready(x)
+
+
+def main(argv=None) -> dict:
+  ap = argparse.ArgumentParser()
+  ap.add_argument("--config", default="configs/push.py:gpu")
+  ap.add_argument("--num_clips", type=int, default=1500)
+  ap.add_argument("--out", default="")
+  args = ap.parse_args(argv)
+  from flax import nnx
+
+  from wmdagger_jax import geometry
+  from wmdagger_jax.aggregation import corrective, filtering, rollout
+  from wmdagger_jax.models import dinov2
+  from wmdagger_jax.models import tokenizer as tok
+  from wmdagger_jax.models import world_model as wm_lib
+
+  config = load_config(args.config)
+  s, p = config.synthesis, config.data.context_frames
+  h, w = config.sim.image_size
+  res = {"device": str(jax.devices()[0].device_kind), "num_devices": jax.device_count(), "num_clips": args.num_clips,
+         "image_size": [h, w], "deviation_steps": s.deviation_steps, "batch_size": s.batch_size,
+         "wm_sample_steps": config.world_model.sample_steps, "wm_hidden": config.world_model.hidden_size,
+         "wm_depth": config.world_model.depth, "future_frames": config.data.future_frames}
+  demos = fake_demos(config)
+  t0 = time.time()
+  plan = corrective.synthesize_plan(jax.random.key(0), demos, args.num_clips, s.deviation_steps,
+                                    min_angle_deg=s.min_angle_deg, context=p, horizon=s.continuation_steps)
+  res["plan_s"] = round(time.time() - t0, 3)
+
+  spec = wm_lib.WorldModelSpec.from_config(config, image_size=(h, w))
+  wm = wm_lib.WorldModel(spec, tok.LatentStats.identity(spec.tokenizer.latent_channels), np.ones(7))
+  params = jax.jit(wm.init_params)(jax.random.key(1))
+  K = np.array([[w, 0, w / 2], [0, w, h / 2], [0, 0, 1]], np.float32)
+  roll = rollout.BatchedRollout(wm, params, geometry.pinhole(K, h, w), np.eye(4, dtype=np.float32),
+                                batch_size=s.batch_size, num_steps=config.world_model.sample_steps,
+                                sampler=config.world_model.sampler)
+  rows = np.arange(args.num_clips)
+  ctx = rollout.context_frames(demos, plan, rows, p)
+  acts = rollout.rollout_actions(demos, plan, rows, p)
+  t0 = time.time()
+  roll(ctx[:s.batch_size], acts[:s.batch_size], jax.random.key(2))
+  res["wm_first_batch_incl_compile_s"] = round(time.time() - t0, 2)
+  t0 = time.time()
+  frames = roll(ctx, acts, jax.random.key(3))
+  res["wm_rollout_s"] = round(time.time() - t0, 2)
+  res["wm_clips_per_s"] = round(args.num_clips / res["wm_rollout_s"], 1)
+
+  terminal, real = frames[:, -1], rollout.real_frames(demos, plan)
+  make = lambda: dinov2.Dinov2(dinov2.Dinov2Config(), rngs=nnx.Rngs(0))  # noqa: E731
+  gdef = nnx.graphdef(nnx.eval_shape(make))
+  dstate = jax.jit(lambda: nnx.state(make()))()
+  dfn = jax.jit(dinov2.embed_fn, static_argnums=0)
+  encoders = {"dinov2": filtering.Encoder("dinov2", lambda x: dfn(gdef, dstate, jnp.asarray(x))),
+              "tokenizer": filtering.tokenizer_encoder(wm, params["tokenizer"]),
+              "pixels": filtering.pixels_encoder()}
+  for name, enc in encoders.items():
+    filtering.similarities(enc, terminal[:config.filter.batch_size], real[:config.filter.batch_size],
+                           config.filter.batch_size)  # compile
+    t0 = time.time()
+    sim = filtering.similarities(enc, terminal, real, config.filter.batch_size)
+    keep, _ = filtering.filter_clips(sim, "mean")
+    res[f"filter_{name}_s"] = round(time.time() - t0, 2)
+  res["total_synthesis_plus_dinov2_filter_s"] = round(res["plan_s"] + res["wm_rollout_s"] + res["filter_dinov2_s"], 2)
+  print(json.dumps(res, indent=2))
+  if args.out:
+    with open(args.out, "w") as f:
+      json.dump(res, f, indent=2)
+  return res
+
+
+if __name__ == "__main__":
+  main()
