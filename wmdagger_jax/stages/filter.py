@@ -154,6 +154,12 @@ def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
                               **{k: v for k, v in cand.items() if not k.startswith("_")}}
     summary.update(terminal_psnr=round(fid["terminal_psnr_mean"], 3), precision=pr_used["precision"],
                    recall=pr_used["recall"])
+    summary["ground_truth"] = {  # flattened into report.md's stage table
+        "psnr_frame_1": fid["psnr_per_frame"][0], "psnr_frame_2k": fid["psnr_per_frame"][-1],
+        "ssim_frame_1": fid["ssim_per_frame"][0], "ssim_frame_2k": fid["ssim_per_frame"][-1],
+        "truly_divergent": cand["num_truly_divergent"], "divergence_psnr": f.divergence_psnr,
+        **{name: {k: c[k] for k in ("precision", "recall", "auroc_good", "spearman_sim_psnr") if k in c}
+           for name, c in cand["candidates"].items() if "skipped" not in c}}
   pipeline.write_json_atomic(out_dir / "filter.json", report)
   return summary
 
