@@ -1,6 +1,8 @@
 """Policy: masked MSE vs numpy, augmentation vs a brute-force crop search, a memorisation run
 (loss falls, the step compiles once), save/load round trip and chunk execution."""
 
+import pathlib
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -162,35 +164,43 @@ def test_errors_name_the_problem(tmp_path):
 # those plus noise).
 
 
-@pytest.fixture(scope="module")
-def stage_workdir(tmp_path_factory):
+def make_synthetic_run(wd, markers=True):
+  """collect/demos, synthesize/{plan.npz, shards}, filter/{filter.npz, d_virtual} of a plane-scene run
+  in wd; returns (demos, plan, true_frames, wm_frames, keep)."""
   import json
 
   from synthetic_plane import make_camera, make_episodes, make_texture, render
   from wmdagger_jax import pipeline
   from wmdagger_jax.aggregation import corrective, rollout
   from wmdagger_jax.data import rlds
-  wd = tmp_path_factory.mktemp("run")
+  wd = pathlib.Path(wd)
   demos = make_episodes(3, 24, size=IMG, seed=3, source="expert")
   rlds.write_episodes(str(wd / "collect" / "demos"), demos)
   plan = corrective.synthesize_plan(jax.random.key(0), demos, 6, 2, min_angle_deg=120.0, context=2, horizon=4)
   cam, tex = make_camera(IMG), make_texture(0)
   true = np.stack([render(plan["actions"][r, :, :7], cam, np.eye(4, dtype=np.float32), tex) for r in range(6)])
   noisy = np.clip(true.astype(int) + np.random.default_rng(0).integers(-20, 20, true.shape), 0, 255).astype(np.uint8)
-  (wd / "synthesize").mkdir()
+  (wd / "synthesize").mkdir(exist_ok=True)
   np.savez(wd / "synthesize" / "plan.npz", **plan)
   rollout.write_shard(rollout.shard_path(wd / "synthesize" / "shards", 0), rows=np.arange(6), frames=noisy,
                       true_frames=true)
   sim = np.linspace(0.1, 0.9, 6)
   keep = sim > sim.mean()
-  (wd / "filter").mkdir()
+  (wd / "filter").mkdir(exist_ok=True)
   np.savez(wd / "filter" / "filter.npz", similarity=sim, keep=keep)
   virtual = [rollout.virtual_episode(demos[plan["episode"][r]], plan, r, noisy[r], continuation=3,
                                      similarity=sim[r], encoder="pixels") for r in np.flatnonzero(keep)]
   rlds.write_episodes(str(wd / "filter" / "d_virtual"), virtual)
-  for st in ("collect", "synthesize", "filter"):
-    (wd / st / pipeline.MARKER).write_text(json.dumps({"summary": {"encoder": "pixels"}}))
-  return wd, demos, plan, true, noisy, keep
+  if markers:
+    for st in ("collect", "synthesize", "filter"):
+      (wd / st / pipeline.MARKER).write_text(json.dumps({"summary": {"encoder": "pixels"}}))
+  return demos, plan, true, noisy, keep
+
+
+@pytest.fixture(scope="module")
+def stage_workdir(tmp_path_factory):
+  wd = tmp_path_factory.mktemp("run")
+  return (wd, *make_synthetic_run(wd))
 
 
 def _ctx(wd, cfg, name="policy"):
@@ -230,6 +240,7 @@ def test_training_sets_of_each_method(stage_workdir):
     stage.training_set(ctx, "nope", demos)
 
 
+@pytest.mark.slow  # test_pipeline_tiny runs the stage through pipeline.run by default
 def test_policy_stage_trains_each_method(stage_workdir):
   import json
 

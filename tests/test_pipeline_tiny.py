@@ -1,0 +1,115 @@
+"""The pipeline's last three stages (policy -> evaluate -> report) through `pipeline.run`, and the full
+tiny pipeline run (`python -m wmdagger_jax.train --config configs/push.py:tiny`, slow).
+
+The downstream test drives the real policy/evaluate/report stages over a synthetic upstream run
+(test_policy.make_synthetic_run: ray-cast plane scene, exact "simulator" frames) and replaces only
+the simulator's closed-loop harness by an open-loop check against held-out expert steps: success =
+the policy's first action lands within 2 cm of the expert's. That is a real evaluation of the trained
+policy, just not in MJX.
+"""
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from test_policy import IMG, make_synthetic_run, tiny_config
+from wmdagger_jax import pipeline, stats
+
+
+def _upstream_specs(wd):
+  """collect/synthesize/filter specs whose outputs are the synthetic run (test fixtures, not stages)."""
+  made = {}
+
+  def collect(ctx):
+    made["run"] = make_synthetic_run(ctx.out_dir.parent / "_synthetic", markers=False)
+    for part in ("collect", "synthesize", "filter"):
+      src = ctx.out_dir.parent / "_synthetic" / part
+      made.setdefault("src", {})[part] = src
+    import shutil
+    shutil.copytree(made["src"]["collect"], ctx.out_dir, dirs_exist_ok=True)
+    return {"demos": 3}
+
+  def copy(part):
+    def fn(ctx):
+      import shutil
+      shutil.copytree(made["src"][part], ctx.out_dir, dirs_exist_ok=True)
+      return {"encoder": "pixels", "num_virtual_episodes": 3} if part == "filter" else {"clips": 6}
+    return fn
+
+  return {"collect": pipeline.StageSpec("collect", collect, ("seed",), ()),
+          "synthesize": pipeline.StageSpec("synthesize", copy("synthesize"), ("seed",), ("collect",)),
+          "filter": pipeline.StageSpec("filter", copy("filter"), ("seed",), ("collect", "synthesize"))}, made
+
+
+def open_loop_harness(demos):
+  def harness(policy, *, num_episodes, seed, batch_size, num_videos):
+    r = np.random.default_rng(seed)
+    ep = r.integers(0, len(demos), num_episodes)
+    t = r.integers(0, 20, num_episodes)
+    img = np.stack([demos[e]["image"][s] for e, s in zip(ep, t)])
+    pose = np.stack([demos[e]["pose"][s] for e, s in zip(ep, t)])
+    target = np.stack([demos[e]["action"][s] for e, s in zip(ep, t)])
+    chunk = np.asarray(policy.jitted(jnp.asarray(img), jnp.asarray(pose)))
+    ok = np.linalg.norm(chunk[:, 0, :3] - target[:, :3], axis=-1) < 0.02
+    videos = [demos[ep[i]]["image"][:6] for i in range(num_videos)]
+    return {"success": ok, "length": np.full(num_episodes, 1), "videos": videos}
+  return harness
+
+
+def test_policy_evaluate_report_stages(tmp_path, monkeypatch):
+  from wmdagger_jax.stages import evaluate as eval_stage
+  specs = dict(pipeline.registered_stages())
+  up, made = _upstream_specs(tmp_path)
+  specs = {**{k: v for k, v in specs.items() if k in ("policy", "evaluate", "report")}, **up}
+  cfg = tiny_config(steps=60)
+  cfg.synthesis.update(continuation_steps=3, shard_size=64)
+  cfg.eval.update(methods="bc,wm_dagger,oracle_wm", num_episodes=24, num_videos=1)
+  cfg.run.update(stages="collect,synthesize,filter,policy,evaluate,report", progress=False)
+  monkeypatch.setattr(eval_stage, "sim_harness", lambda config: open_loop_harness(made["run"][0]))
+  res = pipeline.run(cfg, tmp_path, specs=specs, echo=lambda m: None)
+  assert [res[s] for s in ("policy", "evaluate", "report")] == ["done"] * 3
+  rep = json.loads((tmp_path / "report.json").read_text())
+  results = json.loads((tmp_path / "evaluate" / "results.json").read_text())
+  assert set(rep["methods"]) == {"bc", "wm_dagger", "oracle_wm"}
+  for m, e in rep["methods"].items():
+    flags = results["methods"][m]["success"]
+    assert e["n_episodes"] == 24 and e["successes"] == sum(flags)
+    assert e["ci95"] == pytest.approx(list(stats.wilson_interval(sum(flags), 24)))
+  assert rep["methods"]["wm_dagger"]["train"]["virtual"] == 3 and rep["methods"]["oracle_wm"]["train"]["virtual"] == 6
+  assert rep["methods"]["bc"]["success_rate"] > 0.5  # memorised its own demos
+  assert rep["stages"]["filter"]["encoder"] == "pixels"
+  md = (tmp_path / "report.md").read_text()
+  assert "| Standard BC |" in md and "](report/videos/bc_0.mp4)" in md
+  assert (tmp_path / "report" / "videos" / "bc_0.mp4").stat().st_size > 0
+  # re-running skips every stage
+  again = pipeline.run(cfg, tmp_path, specs=specs, echo=lambda m: None)
+  assert set(again.values()) == {"skipped", "not selected"}
+
+
+@pytest.mark.slow
+def test_full_tiny_pipeline(tmp_path):
+  specs = pipeline.registered_stages()
+  missing = [s for s in ("collect", "tokenizer", "world_model", "synthesize", "filter", "policy", "evaluate",
+                         "report") if s not in specs]
+  try:
+    import wmdagger_jax.sim.evaluate  # noqa: F401
+  except ModuleNotFoundError:
+    missing.append("sim.evaluate")
+  if missing:
+    pytest.skip(f"not built yet: {missing}")
+  env = dict(os.environ, JAX_PLATFORMS="cpu")
+  proc = subprocess.run([sys.executable, "-m", "wmdagger_jax.train", "--config", "configs/push.py:tiny",
+                         "--workdir", str(tmp_path), "--config.run.progress=False"],
+                        cwd=pathlib.Path(__file__).parents[1], env=env, capture_output=True, text=True, timeout=3600)
+  assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+  rep = json.loads((tmp_path / "report.json").read_text())
+  assert {"bc", "wm_dagger"} <= set(rep["methods"])
+  for e in rep["methods"].values():
+    assert e["n_episodes"] == 32 and 0 <= e["ci95"][0] <= e["success_rate"] <= e["ci95"][1] <= 1
+  assert (tmp_path / "report.md").exists()

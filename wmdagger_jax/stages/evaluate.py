@@ -1,0 +1,83 @@
+"""Stage `evaluate`: closed-loop success of every trained policy in the simulator.
+
+Each method's policy (policy/<method>/, `policy_training.load_policy`) acts in `eval.num_episodes`
+episodes of the task, stepped `eval.batch_size` at a time by the sim's vectorised harness
+(`wmdagger_jax.sim.evaluate.evaluate`: the policy inside the jitted rollout, each chunk's first
+`policy.execute_steps` actions executed, then re-planning). The initial states come from `eval.seed`
+alone, so every method meets the same episodes. Success rates get Wilson 95% intervals.
+
+Outputs (out_dir):
+  results.json            {"num_episodes", "seed", "methods": {m: {"success": [bool], "length": [int]}}}
+  methods/<m>.json        the same per method as soon as it is done (resume after an interrupt)
+  videos/<m>_<i>.mp4|gif  the first `eval.num_videos` episodes of each method
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+from typing import Callable
+
+import numpy as np
+
+from wmdagger_jax import config as wm_config
+from wmdagger_jax import pipeline, stats
+from wmdagger_jax import policy_training
+from wmdagger_jax import report as wm_report
+
+
+def sim_harness(config) -> Callable:
+  """`harness(policy, *, num_episodes, seed, batch_size, num_videos) -> {"success" bool [N], "length"
+  int [N], "videos" uint8 [V, T, H, W, 3] (optional)}` over the sim's evaluation harness."""
+  from wmdagger_jax.sim import evaluate as sim_evaluate  # the sim issue's closed-loop harness
+
+  def harness(policy, *, num_episodes, seed, batch_size, num_videos):
+    out = sim_evaluate.evaluate(policy, config.sim, num_episodes=num_episodes, seed=seed, batch_size=batch_size,
+                                execute_steps=policy.execute_steps, num_videos=num_videos)
+    return {"success": np.asarray(out["success"], bool), "length": np.asarray(out["length"], np.int64),
+            "videos": out.get("videos")}
+
+  return harness
+
+
+def evaluate_methods(config, policy_dir, out_dir, harness: Callable, *, methods=None, log=None,
+                     progress=None) -> dict:
+  """Runs `harness` for every method; returns results.json's content (also written)."""
+  e = config.eval
+  policy_dir, out_dir = pathlib.Path(policy_dir), pathlib.Path(out_dir)
+  methods = wm_config.methods(config) if methods is None else methods
+  results = {}
+  it = progress(methods, total=len(methods), desc="methods") if progress is not None else methods
+  for m in it:
+    done = out_dir / "methods" / f"{m}.json"
+    if done.exists():
+      results[m] = json.loads(done.read_text())
+      continue
+    if not (policy_dir / m / policy_training.META_FILE).exists():
+      raise FileNotFoundError(f"no trained policy for method {m!r} in {policy_dir / m}: the policy stage "
+                              f"trains the methods of eval.methods (re-run it with run.overwrite=True if "
+                              f"eval.methods changed)")
+    policy = policy_training.load_policy(policy_dir / m)
+    out = harness(policy, num_episodes=e.num_episodes, seed=e.seed, batch_size=e.batch_size,
+                  num_videos=e.num_videos)
+    success, length = np.asarray(out["success"], bool), np.asarray(out["length"], np.int64)
+    if success.shape != (e.num_episodes,) or length.shape != (e.num_episodes,):
+      raise ValueError(f"the evaluation harness returned success {success.shape} / length {length.shape} "
+                       f"for method {m!r}, expected [{e.num_episodes}] each")
+    for i, clip in enumerate(out.get("videos") or []):
+      wm_report.write_video(np.asarray(clip, np.uint8), out_dir / "videos" / f"{m}_{i}", scale=2)
+    results[m] = {"success": success.tolist(), "length": length.tolist()}
+    pipeline.write_json_atomic(done, results[m])
+    if log is not None:
+      s = stats.success_summary(success)
+      log(m, {"success_rate": s["success_rate"], "ci_low": s["ci95"][0], "ci_high": s["ci95"][1]})
+  full = {"num_episodes": e.num_episodes, "seed": e.seed, "methods": results}
+  pipeline.write_json_atomic(out_dir / "results.json", full)
+  return full
+
+
+@pipeline.stage("evaluate", sections=("seed", "sim", "data", "policy", "eval"), deps=("policy",))
+def run(ctx) -> dict:
+  res = evaluate_methods(ctx.config, ctx.input_dir("policy"), ctx.out_dir, sim_harness(ctx.config),
+                         log=lambda m, v: ctx.log.write(f"evaluate.{m}", 0, v), progress=ctx.progress)
+  return {m: stats.success_summary(r["success"]) for m, r in res["methods"].items()}
