@@ -91,6 +91,22 @@ def test_policy_evaluate_report_stages(tmp_path, monkeypatch):
   again = pipeline.run(cfg, tmp_path, specs=specs, echo=lambda m: None)
   assert set(again.values()) == {"skipped", "not selected"}
 
+  # a sweep over policy.steps shares the unchanged upstream stages by link and re-runs the rest
+  import ml_collections
+
+  from wmdagger_jax import sweep
+  sw = ml_collections.ConfigDict({"base": cfg, "variant": "tiny", "axis": "steps", "key": "policy.steps",
+                                  "points": (30,), "overrides": {"eval": {"methods": "bc"}}})
+  out = sweep.run_sweep(sw, tmp_path, specs=specs, echo=lambda m: None)
+  assert out[30]["collect"] == out[30]["filter"] == "skipped" and out[30]["policy"] == "done"
+  cell = sweep.cell_dir(tmp_path, "steps", 30)
+  assert (cell / "collect").is_symlink() and not (cell / "policy").is_symlink()
+  assert json.loads((cell / "policy" / "methods.json").read_text())["bc"]["steps"] == 30
+  rep = json.loads((tmp_path / "report.json").read_text())
+  pts = rep["sweeps"]["steps"]["bc"]
+  assert [p["x"] for p in pts] == [30] and pts[0]["n_episodes"] == 24
+  assert "success_vs_steps.png" in (tmp_path / "report.md").read_text()
+
 
 @pytest.mark.slow
 def test_full_tiny_pipeline(tmp_path):

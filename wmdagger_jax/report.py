@@ -78,7 +78,7 @@ def success_table(methods: dict, order: Iterable[str], title: str) -> list[str]:
 
 def sweep_table(axis: str, sweep: dict) -> list[str]:
   """Methods as rows, the sweep's x values as columns (the paper's Table 1 / Table 2 layout)."""
-  xs = sorted({p["x"] for pts in sweep.values() for p in pts})
+  xs = sorted({p["x"] for pts in sweep.values() for p in pts}, key=lambda x: (isinstance(x, str), x))
   unit = {"demos": "-shot"}.get(axis, "")
   out = [f"**Success (%) vs {SWEEP_AXES.get(axis, axis).lower()}** (95% CI in brackets)", "",
          "| Method | " + " | ".join(f"{x}{unit}" for x in xs) + " |", "|---|" + "---:|" * len(xs)]
@@ -156,9 +156,10 @@ def render_markdown(report: dict, out_dir) -> str:
     if not sweep:
       continue
     lines += sweep_table(axis, sweep)
-    rel = pathlib.Path("plots") / f"success_vs_{axis}.png"
-    plot_sweep(axis, sweep, out_dir / rel)
-    lines += [f"![success vs {axis}]({rel.as_posix()})", ""]
+    if all(isinstance(p["x"], (int, float)) for pts in sweep.values() for p in pts):
+      rel = pathlib.Path("plots") / f"success_vs_{axis}.png"
+      plot_sweep(axis, sweep, out_dir / rel)
+      lines += [f"![success vs {axis}]({rel.as_posix()})", ""]
   stages = report.get("stages") or {}
   if stages:
     lines += ["## Upstream stages", ""]

@@ -98,13 +98,8 @@ def run_variant(ctx, method: str) -> pathlib.Path:
   cfg.run.overwrite = False
   cfg.lock()
   sub = ctx.out_dir / "variants" / method
-  sub.mkdir(parents=True, exist_ok=True)
-  fps = pipeline.fingerprints(cfg, pipeline.registered_stages())
-  for stage in SHARED_STAGES:
-    status = pipeline.stage_status(ctx.workdir, stage)
-    link = sub / stage
-    if status is not None and status["fingerprint"] == fps.get(stage) and not link.exists():
-      link.symlink_to((ctx.workdir / stage).absolute(), target_is_directory=True)
+  from wmdagger_jax import sweep
+  sweep.link_matching_stages(cfg, [ctx.workdir], sub, SHARED_STAGES)
   pipeline.run(cfg, sub, echo=lambda msg: print(f"[policy/{method}] {msg}"))
   return sub / "filter"
 

@@ -28,7 +28,7 @@ def _summary(workdir: pathlib.Path, stage: str) -> dict | None:
 
 def load_sweeps(workdir) -> dict:
   """{axis: {method: [{"x", "success_rate", "ci95", "n_episodes", "successes"}]}} from
-  DIR/sweeps/<axis>/<x>/report.json (x numeric)."""
+  DIR/sweeps/<axis>/<x>/report.json (x a number, or a name for categorical sweeps)."""
   out = {}
   root = pathlib.Path(workdir) / "sweeps"
   if not root.exists():
@@ -38,9 +38,9 @@ def load_sweeps(workdir) -> dict:
     for cell in sorted(p for p in axis_dir.iterdir() if (p / "report.json").exists()):
       try:
         x = float(cell.name)
+        x = int(x) if x.is_integer() else x
       except ValueError:
-        raise ValueError(f"sweep cell {cell}: its folder name must be the swept value (a number)") from None
-      x = int(x) if x.is_integer() else x
+        x = cell.name  # a categorical sweep (e.g. tasks): table only, no plot
       rep = json.loads((cell / "report.json").read_text())
       for m, e in rep.get("methods", {}).items():
         sweep.setdefault(m, []).append({"x": x, **{k: e[k] for k in ("success_rate", "ci95", "n_episodes")}})
@@ -91,13 +91,25 @@ def build_report(config, workdir, out_dir) -> dict:
           "methods": methods, "stages": stages, "sweeps": load_sweeps(workdir), "videos": videos}
 
 
+def copy_to_workdir(rep: dict, workdir) -> None:
+  """DESIGN.md: DIR/report.json and DIR/report.md (its links point into DIR/report/)."""
+  workdir = pathlib.Path(workdir)
+  pipeline.write_json_atomic(workdir / "report.json", rep)
+  text = (workdir / "report" / "report.md").read_text() if (workdir / "report" / "report.md").exists() else None
+  if text is None:
+    return
+  for sub in ("plots/", "videos/", "figures/"):
+    text = text.replace(f"]({sub}", f"](report/{sub}")
+  (workdir / "report.md").write_text(text)
+
+
 @pipeline.stage("report", sections=("seed", "sim", "data", "policy", "eval"), deps=("evaluate",))
 def run(ctx) -> dict:
   rep = build_report(ctx.config, ctx.workdir, ctx.out_dir)
-  js, md = wm_report.write_report(rep, ctx.out_dir)
-  if ctx.is_main:  # DESIGN.md: DIR/report.json; links in the copy of report.md point into report/
+  wm_report.write_report(rep, ctx.out_dir)
+  if ctx.is_main:
     pipeline.write_json_atomic(ctx.workdir / "report.json", rep)
-    text = md.read_text()
+    text = (ctx.out_dir / "report.md").read_text()
     for sub in ("plots/", "videos/", "figures/"):
       text = text.replace(f"]({sub}", f"](report/{sub}")
     (ctx.workdir / "report.md").write_text(text)

@@ -1,0 +1,121 @@
+"""Sweeps: one pipeline run per value of a config key, sharing every stage the value does not change.
+
+  python -m wmdagger_jax.sweep --sweep configs/sweeps/push_samples.py:tiny --workdir runs/push_tiny
+
+A sweep file's `get_config(variant)` returns {base (run-config file), variant, axis (a name: "demos",
+"samples", ...), key (dotted config key), points (tuple of values), overrides (a nested dict like the run config,
+e.g. {"eval": {"methods": "bc,wm_dagger"}}, applied to every cell)}. Cell v runs in WORKDIR/sweeps/<axis>/<v>/ with `key = v`. Before it runs, each stage
+directory of the base run (WORKDIR) or of an earlier cell whose fingerprint equals the cell's is
+linked into the cell, so the pipeline skips it: a samples sweep trains the tokenizer and the world
+model once and re-runs synthesis, filter, policy and evaluation per cell; a cell equal to the base run
+recomputes nothing. (A demos sweep re-runs everything per cell by design: the paper's k-shot world
+model sees only those k demos.) Afterwards WORKDIR/report.{json,md} are rebuilt with the sweep's
+tables and plots if the base run has been evaluated.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import pathlib
+from typing import Iterable
+
+from wmdagger_jax import config as wm_config
+from wmdagger_jax import pipeline
+
+STAGES_TO_SHARE = wm_config.STAGES
+
+
+def load_config_file(path: str, arg: str | None = None):
+  """get_config(arg) of a config file (as `--config path:arg` does)."""
+  p = pathlib.Path(path)
+  if not p.exists():
+    raise FileNotFoundError(f"config file {path} does not exist")
+  spec = importlib.util.spec_from_file_location(f"_cfg_{p.stem}", p)
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  return mod.get_config(arg)
+
+
+def with_overrides(config, overrides: dict):
+  """A locked copy of `config` with dotted keys set; KeyError naming an unknown key."""
+  cfg = config.copy_and_resolve_references()
+  cfg.unlock()
+  for key, value in overrides.items():
+    *secs, name = key.split(".")
+    node = cfg
+    for s in secs:
+      node = node[s]
+    if name not in node:
+      raise KeyError(f"sweep override {key!r}: no such config key")
+    node[name] = value
+  cfg.lock()
+  wm_config.validate_config(cfg)
+  return cfg
+
+
+def link_matching_stages(config, sources: Iterable[pathlib.Path], dest: pathlib.Path,
+                         stages: Iterable[str] = STAGES_TO_SHARE, specs=None) -> list[str]:
+  """Links into `dest` every completed stage dir of `sources` whose fingerprint equals the one
+  `config` gives it (so pipeline.run skips it); returns the linked stage names. Never replaces
+  anything in dest. specs: the stage registry (default pipeline.registered_stages())."""
+  dest.mkdir(parents=True, exist_ok=True)
+  fps = pipeline.fingerprints(config, pipeline.registered_stages() if specs is None else specs)
+  linked = []
+  for stage in stages:
+    link = dest / stage
+    if link.exists() or link.is_symlink() or stage not in fps:
+      continue
+    for src in sources:
+      status = pipeline.stage_status(src, stage)
+      if status is not None and status["fingerprint"] == fps[stage]:
+        link.symlink_to((pathlib.Path(src) / stage).resolve(), target_is_directory=True)
+        linked.append(stage)
+        break
+  return linked
+
+
+def cell_dir(workdir, axis: str, value) -> pathlib.Path:
+  return pathlib.Path(workdir) / "sweeps" / axis / str(value)
+
+
+def run_sweep(sweep, workdir, *, echo=print, specs=None) -> dict:
+  """Runs every cell of `sweep` (see the module docstring); returns {value: pipeline results}."""
+  workdir = pathlib.Path(workdir)
+  base = sweep.base if not isinstance(sweep.base, str) else load_config_file(sweep.base, sweep.variant)
+  overrides = wm_config.flatten(sweep.overrides) if "overrides" in sweep else {}
+  results, sources = {}, [workdir]
+  for value in sweep.points:
+    cfg = with_overrides(base, {**overrides, sweep.key: value})
+    d = cell_dir(workdir, sweep.axis, value)
+    linked = link_matching_stages(cfg, sources, d, specs=specs)
+    echo(f"[sweep {sweep.axis}={value}] shared stages: {', '.join(linked) or 'none'}")
+    results[value] = pipeline.run(cfg, d, specs=specs, echo=lambda m, v=value: echo(f"[{sweep.axis}={v}] {m}"))
+    sources.append(d)
+  if (workdir / "evaluate" / pipeline.MARKER).exists():
+    from wmdagger_jax import report as wm_report
+    from wmdagger_jax.stages import report as report_stage
+    base_cfg = with_overrides(base, overrides)
+    rep = report_stage.build_report(base_cfg, workdir, workdir / "report")
+    wm_report.write_report(rep, workdir / "report")
+    report_stage.copy_to_workdir(rep, workdir)
+  return results
+
+
+def main(argv):
+  from absl import flags
+  if len(argv) > 1:
+    raise SystemExit(f"unexpected arguments: {argv[1:]}")
+  sweep = flags.FLAGS.sweep
+  workdir = flags.FLAGS.workdir or str(pipeline.default_workdir(load_config_file(sweep.base, sweep.variant)))
+  wm_config.validate_config(load_config_file(sweep.base, sweep.variant))
+  out = run_sweep(sweep, workdir)
+  print("sweep:", ", ".join(f"{k}: {v.get('evaluate')}" for k, v in out.items()))
+
+
+if __name__ == "__main__":
+  from absl import app, flags
+  from ml_collections import config_flags
+  config_flags.DEFINE_config_file("sweep", None, "Sweep file, e.g. configs/sweeps/push_samples.py:tiny.")
+  flags.DEFINE_string("workdir", None, "The base run directory (default: runs/<name>_<variant>).")
+  flags.mark_flag_as_required("sweep")
+  app.run(main)
