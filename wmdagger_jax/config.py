@@ -134,6 +134,8 @@ def base_config() -> ml_collections.ConfigDict:
       grad_clip=1.0,
       ema_decay=0.999,           # the EMA weights are the ones saved for acting
       checkpoint_every=1000,
+      dagger_rounds=3,           # dagger_oracle: rounds of rollouts relabelled by the scripted expert
+      dagger_episodes=64,        # dagger_oracle: policy rollouts per round
   ))
   c.eval = ml_collections.ConfigDict(dict(
       methods="bc,wm_dagger,wm_dagger_no_filter,wm_dagger_no_dir,wm_dagger_no_play,dmd,dagger_oracle,oracle_wm",
@@ -163,7 +165,8 @@ def apply_tiny(c: ml_collections.ConfigDict) -> None:
   c.synthesis.update(num_samples=128, deviation_steps=4, batch_size=32, shard_size=64)
   c.filter.update(batch_size=64, candidates="pixels,tokenizer")
   c.policy.update(encoder_channels=(16, 32, 64, 64), hidden_size=256, steps=600, batch_size=64,
-                  warmup_steps=50, ema_decay=0.99, checkpoint_every=200)
+                  warmup_steps=50, ema_decay=0.99, checkpoint_every=200,
+                  dagger_rounds=1, dagger_episodes=8)
   c.eval.update(methods="bc,wm_dagger", num_episodes=32, batch_size=32, num_videos=2)
   c.run.log_every = 20
 
@@ -322,6 +325,8 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "policy.grad_clip": _positive,
     "policy.ema_decay": _in_range(0.0, 1.0),
     "policy.checkpoint_every": _positive_int,
+    "policy.dagger_rounds": _positive_int,
+    "policy.dagger_episodes": _positive_int,
     "eval.methods": _csv_of(METHODS),
     "eval.num_episodes": _positive_int,
     "eval.batch_size": _positive_int,

@@ -1,0 +1,120 @@
+"""Classic DAgger (Ross et al. 2011) with the scripted expert playing the human: the upper bound that
+WM-DAgger approximates without a human in the loop.
+
+Round r = 1..R (R = policy.dagger_rounds): the policy of round r-1 (round 0: behaviour cloning on D)
+acts in `policy.dagger_episodes` fresh episodes (initial states from seeds disjoint from eval.seed's);
+at every visited state the task's privileged expert, run alongside with its own phase state, labels
+the action it would command there (`task.expert_act`, noise-free). The visited observations with the
+expert's labels are aggregated, D_agg = D ∪ relabelled rollouts, and a fresh policy is trained on
+D_agg. Every label is counted: the report states how many expert labels DAgger used.
+
+Episodes are cut `TAIL` steps after the first success; failures keep every step. Source "expert"
+(the labels are the expert's), meta {"dagger_round", "policy_success"}.
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+TAIL = 3
+
+
+def make_labelled_rollout(env, policy, *, execute_steps: int, max_steps: int):
+  """jit(fn(keys [B], rng) -> {"image" [B, T, H, W, 3], "pose" [B, T, 7], "gripper" [B, T], "label"
+  [B, T, 8] (the expert's action at each visited state), "success" bool [B, T] (after step t)}).
+
+  The policy's chunk is re-planned every `execute_steps` steps, as in evaluation."""
+  n_plans = -(-max_steps // execute_steps)
+  no_noise = {"waypoint": 0.0, "timing": 0.0}
+
+  def run(keys, rng):
+    s = jax.vmap(env.reset)(keys)
+    es = jax.vmap(lambda k, st: env.task.expert_init(env, k, st, no_noise))(keys, s)
+
+    def plan(carry, i):
+      s, es = carry
+      chunk = policy(s.obs["image"], s.obs["pose"], gripper=s.obs["gripper"], rng=jax.random.fold_in(rng, i))
+
+      def act(carry, j):
+        s, es = carry
+        label, es = jax.vmap(lambda st, e: env.task.expert_act(env, st, e))(s, es)
+        rec = {"image": s.obs["image"], "pose": s.obs["pose"], "gripper": s.obs["gripper"], "label": label}
+        s = jax.vmap(env.step)(s, chunk[:, j])
+        rec["success"] = s.info["success"]
+        return (s, es), rec
+
+      return jax.lax.scan(act, (s, es), jnp.arange(execute_steps))
+
+    _, recs = jax.lax.scan(plan, (s, es), jnp.arange(n_plans))
+    # [n_plans, execute_steps, B, ...] -> [B, T, ...]
+    return jax.tree.map(lambda x: x.reshape((n_plans * execute_steps,) + x.shape[2:])[:max_steps].swapaxes(0, 1),
+                        recs)
+
+  return jax.jit(run)
+
+
+def relabelled_episodes(env, traj: dict, round_index: int) -> list[dict]:
+  """Episodes (DESIGN.md) of one batch of labelled rollouts (numpy)."""
+  from wmdagger_jax import geometry
+  from wmdagger_jax.sim import expert as sim_expert
+  cam = geometry.camera_to_dict(env.camera)
+  fs = sim_expert.first_success(traj["success"])
+  T = traj["label"].shape[1]
+  eps = []
+  for b in range(len(fs)):
+    end = T if fs[b] < 0 else min(T, fs[b] + 1 + TAIL)
+    action = np.asarray(traj["label"][b, :end], np.float32).copy()
+    action[:, 3:7] /= np.linalg.norm(action[:, 3:7], axis=-1, keepdims=True)
+    action[:, 7] = np.clip(action[:, 7], 0.0, 1.0)
+    eps.append({"image": np.asarray(traj["image"][b, :end], np.uint8),
+                "pose": np.asarray(traj["pose"][b, :end], np.float32),
+                "gripper": np.asarray(traj["gripper"][b, :end], np.float32), "action": action,
+                "task": env.task.name, "source": "expert", "camera": cam,
+                "hand_eye": np.asarray(env.hand_eye, np.float32),
+                "meta": {"dagger_round": int(round_index), "policy_success": bool(fs[b] >= 0)}})
+  return eps
+
+
+def collect_round(env, policy, config, round_index: int) -> list[dict]:
+  """policy.dagger_episodes relabelled rollouts of `policy` (seeds disjoint from the evaluation's)."""
+  pc, e = config.policy, config.eval
+  n, bs = pc.dagger_episodes, min(e.batch_size, pc.dagger_episodes)
+  fn = make_labelled_rollout(env, policy, execute_steps=policy.execute_steps, max_steps=env.max_episode_steps)
+  base = jax.random.fold_in(jax.random.PRNGKey(config.seed), 7_000 + round_index)  # never eval.seed's keys
+  out = []
+  for start in range(0, n, bs):
+    keys = jax.random.split(jax.random.fold_in(base, start), bs)
+    traj = jax.tree.map(np.asarray, fn(keys, jax.random.fold_in(base, -1 - start)))
+    out += relabelled_episodes(env, jax.tree.map(lambda x: x[:min(bs, n - start)], traj), round_index)
+  return out
+
+
+def training_set(ctx, demos: list[dict]) -> tuple[list[dict], dict]:
+  """D_agg after policy.dagger_rounds rounds (the stage trains the final dagger_oracle policy on it)."""
+  from wmdagger_jax import policy_training
+  from wmdagger_jax.sim.env import make_env
+  config = ctx.config
+  rounds = config.policy.dagger_rounds
+  root = pathlib.Path(ctx.out_dir) / "dagger_rounds"
+  env = make_env(config.sim, render=True)
+  data, labels, per_round = list(demos), 0, []
+  for r in range(rounds):
+    pdir = ctx.out_dir / "bc" if r == 0 and (ctx.out_dir / "bc" / policy_training.META_FILE).exists() \
+        else root / f"round_{r}"
+    if not (pdir / policy_training.META_FILE).exists():
+      policy_training.train_policy(data, pdir, config, seed=config.seed,
+                                   log=lambda s, v, r=r: ctx.log.write(f"policy.dagger_round{r}", s, v),
+                                   progress=ctx.progress)
+    policy = policy_training.load_policy(pdir)
+    new = collect_round(env, policy, config, r + 1)
+    n_labels = int(sum(len(ep["action"]) for ep in new))
+    labels += n_labels
+    per_round.append({"round": r + 1, "episodes": len(new), "labels": n_labels,
+                      "policy_success_rate": float(np.mean([ep["meta"]["policy_success"] for ep in new]))})
+    data += new
+  return data, {"demos": len(demos), "virtual": 0, "expert_labels": labels, "rounds": rounds,
+                "per_round": per_round}
