@@ -1,0 +1,126 @@
+"""DMD-style baseline (Diffusion Meets DAgger, Zhang et al. 2024): a single-frame novel-view generator.
+
+DMD synthesises each out-of-distribution observation independently from ONE real frame and the
+relative camera pose, then labels it with an action back toward the expert trajectory. Here:
+
+* Generator: the project's latent DiT with the SAME tokenizer, run with one context frame and one
+  target frame (data.context_frames = data.future_frames = 1) and a Plücker ray map of the target
+  camera relative to the source camera (world_model.condition = "plucker", condition_frame =
+  "anchor"), trained by the world-model training code on frame pairs (I_s, I_{s+d}) of the same
+  episodes as EAC-WM (demos, + play data if world_model.use_play_data), d in {1, 2, 4, ..} up to
+  synthesis.deviation_steps, with each frame's *observed* pose as its "action": so the condition is
+  exactly pose_{s+d} relative to pose_s, and there is no temporal rollout and no action dynamics.
+* Perturbations and labels: the same corrective plans as WM-DAgger (synthesize/plan.npz: pivots,
+  directions, recovery actions), so the two methods differ only in how the frames are made. Each
+  recovery frame Î_j (j = k+1..2k, after action a'_j) is generated directly from the real I_m at the
+  pose a'_j; the labels are the recovery actions back to the pivot and the expert's continuation
+  (`aggregation.rollout.virtual_episode`). No consistency filter (DMD has none).
+
+Outputs (policy/dmd_generator/): the generator's world_model.json, params/, checkpoints/, samples/.
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+import jax
+import numpy as np
+
+GENERATOR_DIR = "dmd_generator"
+
+
+def generator_config(config):
+  """The run config with the generator's overrides (one context frame, one target, Plücker, anchor frame)."""
+  cfg = config.copy_and_resolve_references()
+  cfg.unlock()
+  cfg.data.context_frames = 1
+  cfg.data.future_frames = 1
+  cfg.world_model.condition = "plucker"
+  cfg.world_model.condition_frame = "anchor"
+  cfg.lock()
+  return cfg
+
+
+def pose_pair_episodes(episodes, max_stride: int) -> list[dict]:
+  """Episodes strided by d = 1, 2, 4, ... <= max_stride, with action[t] := [pose[t], gripper[t]] (the
+  frame's own pose), so that consecutive frames form the generator's (source, target) training pairs."""
+  out, d = [], 1
+  while d <= max(1, max_stride):
+    for ep in episodes:
+      if len(ep["image"]) < 2 * d:
+        continue
+      sl = slice(None, None, d)
+      pose, grip = np.asarray(ep["pose"][sl], np.float32), np.asarray(ep["gripper"][sl], np.float32)
+      out.append({**{k: v for k, v in ep.items() if k not in ("sim_state", "meta", "reward")},
+                  "image": np.asarray(ep["image"][sl]), "pose": pose, "gripper": grip,
+                  "action": np.concatenate([pose, grip[:, None]], -1).astype(np.float32)})
+    d *= 2
+  if not out:
+    raise ValueError("no episode is long enough to make a DMD frame pair")
+  return out
+
+
+def train_generator(ctx, episodes) -> pathlib.Path:
+  """Trains (or resumes) the generator into policy/dmd_generator; returns that dir."""
+  from wmdagger_jax.stages.world_model import train_world_model
+  out = pathlib.Path(ctx.out_dir) / GENERATOR_DIR
+  if not (out / "world_model.json").exists():
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = generator_config(ctx.config)
+    pairs = pose_pair_episodes(episodes, cfg.synthesis.deviation_steps)
+    train_world_model(cfg, pairs, ctx.input_dir("tokenizer"), out,
+                      log=lambda stage, s, m: ctx.log.write("policy.dmd_generator", s, m), progress=ctx.progress)
+  return out
+
+
+def generate_recovery_frames(wm, params, camera, hand_eye, demos, plan, *, batch_size: int, num_steps: int,
+                             sampler: str, seed: int) -> np.ndarray:
+  """uint8 [N, 2k, H, W, 3]: frames[:, k:] are Î_{k+1..2k}, each generated from I_m alone (frames[:, :k]
+  repeat I_m: virtual_episode never uses them)."""
+  n, two_k = plan["actions"].shape[:2]
+  k = two_k // 2
+  src_img = np.stack([np.asarray(demos[plan["episode"][r]]["image"][plan["pivot"][r]]) for r in range(n)])
+  src_pose = np.stack([np.concatenate([demos[plan["episode"][r]]["pose"][plan["pivot"][r]],
+                                       [demos[plan["episode"][r]]["gripper"][plan["pivot"][r]]]])
+                       for r in range(n)]).astype(np.float32)
+  rows = np.repeat(np.arange(n), k)
+  js = np.tile(np.arange(k, two_k), n)
+  ctx_frames = src_img[rows][:, None]                                    # [M, 1, H, W, 3]
+  acts = np.stack([src_pose[rows], plan["actions"][rows, js]], 1).astype(np.float32)  # [M, 2, 8]
+  out = np.empty((len(rows),) + src_img.shape[1:], np.uint8)
+  bs = min(batch_size, len(rows))
+  for i in range(0, len(rows), bs):
+    c, a = ctx_frames[i:i + bs], acts[i:i + bs]
+    pad = bs - len(c)
+    if pad:
+      c, a = np.concatenate([c, np.repeat(c[-1:], pad, 0)]), np.concatenate([a, np.repeat(a[-1:], pad, 0)])
+    gen = wm.predict(params, c, a, camera, hand_eye, jax.random.fold_in(jax.random.key(seed), i),
+                     num_steps=num_steps, sampler=sampler)
+    out[i:i + bs - pad] = np.asarray(gen)[:bs - pad, 0]
+  frames = np.repeat(src_img[:, None], two_k, 1)
+  frames[rows, js] = out
+  return frames
+
+
+def training_set(ctx, demos: list[dict]) -> tuple[list[dict], dict]:
+  """D ∪ the DMD-style virtual episodes of every plan row."""
+  from wmdagger_jax.aggregation import rollout
+  from wmdagger_jax.stages.tokenizer import load_collect_episodes
+  from wmdagger_jax.stages.world_model import load_world_model
+  config = ctx.config
+  gen_eps = load_collect_episodes(ctx.input_dir("collect"), include_play=config.world_model.use_play_data)
+  gdir = train_generator(ctx, gen_eps)
+  wm, params, camera, hand_eye = load_world_model(gdir, ctx.input_dir("tokenizer"))
+  synth = ctx.input_dir("synthesize")
+  with np.load(synth / "plan.npz") as z:
+    plan = {k: z[k] for k in z.files}
+  frames = generate_recovery_frames(wm, params, camera, hand_eye, demos, plan,
+                                    batch_size=config.synthesis.batch_size,
+                                    num_steps=config.world_model.sample_steps, sampler=config.world_model.sampler,
+                                    seed=config.seed + 17)
+  virtual = [rollout.virtual_episode(demos[plan["episode"][r]], plan, r, frames[r],
+                                     continuation=config.synthesis.continuation_steps, similarity=0.0,
+                                     encoder="none (dmd: unfiltered)") for r in range(len(frames))]
+  for ep in virtual:
+    ep["meta"]["generator"] = "dmd_single_frame"
+  return demos + virtual, {"demos": len(demos), "virtual": len(virtual)}
