@@ -116,8 +116,6 @@ SHARDED = textwrap.dedent("""
   from wmdagger_jax.training.steps import make_train_step
   sys.path.insert(0, "tests")
   import synthetic_plane as sp
-  n = int(sys.argv[1])
-  mesh = parallel.make_mesh(jax.devices()[:n])
   tok = TokenizerSpec(4, 4, 8)
   dit_spec = DiTSpec(latent_channels=4, latent_hw=(4, 4), num_frames=3, patch_size=2, hidden_size=32, depth=1,
                      num_heads=2)
@@ -128,29 +126,32 @@ SHARDED = textwrap.dedent("""
   def loss_fn(p, batch, rng):
     cond = wm.scaled_conditions(batch["actions"], cam, he)
     return flow_training_loss(nnx.merge(graphdef, p), batch["latents"], cond, rng, context_frames=1)
-  opt, _ = make_optimizer(1e-3, 10, 1)
-  rep = parallel.replicated(mesh)
-  step = make_train_step(loss_fn, opt, state_sharding=rep)
-  state = jax.device_put(create_train_state(params, opt), rep)
-  r = np.random.default_rng(0)
-  poses = np.stack([sp.random_walk(r, 3) for _ in range(8)])
-  batch = {"latents": r.normal(size=(8, 3, 4, 4, 4)).astype(np.float32),
-           "actions": np.concatenate([poses, np.ones((8, 3, 1), np.float32)], -1)}
-  batch = parallel.shard_batch(batch, mesh)
-  assert len(batch["latents"].sharding.device_set) == n
-  losses = []
-  for i in range(2):
-    state, m = step(state, batch, jax.random.key(1))
-    losses.append(float(m["loss"]))
-  w = np.asarray(jax.tree.leaves(state.params)[0]).ravel()[:8].tolist()
-  print(json.dumps({"losses": losses, "w": w}))
+  def body(mesh, n):
+    opt, _ = make_optimizer(1e-3, 10, 1)
+    rep = parallel.replicated(mesh)
+    step = make_train_step(loss_fn, opt, state_sharding=rep)
+    state = jax.device_put(create_train_state(params, opt), rep)
+    r = np.random.default_rng(0)
+    poses = np.stack([sp.random_walk(r, 3) for _ in range(8)])
+    batch = {"latents": r.normal(size=(8, 3, 4, 4, 4)).astype(np.float32),
+             "actions": np.concatenate([poses, np.ones((8, 3, 1), np.float32)], -1)}
+    batch = parallel.shard_batch(batch, mesh)
+    assert len(batch["latents"].sharding.device_set) == n
+    losses = []
+    for i in range(2):
+      state, m = step(state, batch, jax.random.key(1))
+      losses.append(float(m["loss"]))
+    w = np.asarray(jax.tree.leaves(state.params)[0]).ravel()[:8].tolist()
+    return {"losses": losses, "w": w}
+  run = lambda n: body(parallel.make_mesh(jax.devices()[:n]), n)
+  print(json.dumps({"one": run(1), "four": run(4)}))
 """)
 
 
-def _run_sharded(n):
+def _run_sharded():
   env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
   root = pathlib.Path(__file__).resolve().parents[1]
-  out = subprocess.run([sys.executable, "-c", SHARDED, str(n)], cwd=root, env=env, capture_output=True, text=True,
+  out = subprocess.run([sys.executable, "-c", SHARDED], cwd=root, env=env, capture_output=True, text=True,
                        timeout=300)
   assert out.returncode == 0, out.stderr[-3000:]
   import json
@@ -158,6 +159,8 @@ def _run_sharded(n):
 
 
 def test_sharded_step_matches_single_device():
-  one, four = _run_sharded(1), _run_sharded(4)
+  out = _run_sharded()
+  one, four = out["one"], out["four"]
   np.testing.assert_allclose(four["losses"], one["losses"], rtol=1e-5)
   np.testing.assert_allclose(four["w"], one["w"], rtol=1e-4, atol=1e-6)
+  assert one["losses"][1] != one["losses"][0]  # the step changed the parameters

@@ -121,10 +121,14 @@ class WorldModel:
 
   # -- building blocks, usable inside other jitted code ------------------------------------------
   def init_params(self, rng) -> dict:
-    r1, r2 = jax.random.split(rng)
-    vae = VAE(self.spec.tokenizer, rngs=nnx.Rngs(r1))
-    dit = VideoDiT(self.spec.dit, rngs=nnx.Rngs(r2))
-    return {"tokenizer": nnx.state(vae, nnx.Param), "dit": nnx.state(dit, nnx.Param)}
+    """Fresh (untrained) parameters {"tokenizer", "dit"}, initialised in one jitted call."""
+    @jax.jit
+    def init(rng):
+      r1, r2 = jax.random.split(rng)
+      vae = VAE(self.spec.tokenizer, rngs=nnx.Rngs(r1))
+      dit = VideoDiT(self.spec.dit, rngs=nnx.Rngs(r2))
+      return {"tokenizer": nnx.state(vae, nnx.Param), "dit": nnx.state(dit, nnx.Param)}
+    return init(rng)
 
   def dit(self, dit_params) -> VideoDiT:
     return nnx.merge(self._dit_def, dit_params)

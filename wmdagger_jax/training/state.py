@@ -45,8 +45,10 @@ def make_optimizer(learning_rate: float, total_steps: int, warmup_steps: int, we
 
 
 def create_train_state(params, optimizer) -> TrainState:
-  params = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)
-                        else jnp.asarray(x), params)
+  """A fresh state at step 0. The params are copied (float leaves as float32), so donating the state to a
+  train step never deletes the caller's arrays."""
+  params = jax.tree.map(lambda x: jnp.array(x, jnp.float32) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)
+                        else jnp.array(x), params)
   return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=optimizer.init(params),
                     ema_params=jax.tree.map(jnp.copy, params))
 

@@ -1,0 +1,147 @@
+"""World model: tokens, ray-map conditions, FLOP count, predict/rollout consistency, metrics, and (slow)
+the key experiment: it learns the action condition."""
+
+import pathlib
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from wmdagger_jax import geometry
+from wmdagger_jax.models.dit import DiTSpec, VideoDiT, flops_per_clip, patchify, unpatchify
+from wmdagger_jax.models.tokenizer import LatentStats, TokenizerSpec
+from wmdagger_jax.models.world_model import WorldModel, WorldModelSpec, conditions, ssim, window_psnr_ssim
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import synthetic_plane as sp  # noqa: E402
+
+
+def _spec(p=1, q=2, size=16, injection="concat", attention="full"):
+  tok = TokenizerSpec(4, 4, 8)
+  dit = DiTSpec(latent_channels=4, latent_hw=(size // 4, size // 4), num_frames=p + q, patch_size=2, hidden_size=32,
+                depth=2, num_heads=2, cond_injection=injection, attention=attention)
+  return WorldModelSpec(p, q, (size, size), tok, dit)
+
+
+def _actions(b, t, seed=0):
+  r = np.random.default_rng(seed)
+  poses = np.stack([sp.random_walk(r, t) for _ in range(b)])
+  return np.concatenate([poses, np.ones((b, t, 1), np.float32)], -1)
+
+
+def test_patchify_roundtrip_and_layout():
+  x = np.random.default_rng(0).normal(size=(2, 3, 8, 6, 5)).astype(np.float32)
+  t = np.asarray(patchify(x, 2))
+  assert t.shape == (2, 3, 12, 20)
+  # token (row 1, col 2) of frame 1 = pixels [2:4, 4:6], flattened (dy, dx, c)
+  np.testing.assert_array_equal(t[0, 1, 1 * 3 + 2], x[0, 1, 2:4, 4:6].reshape(-1))
+  np.testing.assert_array_equal(np.asarray(unpatchify(jnp.asarray(t), 2, 8, 6)), x)
+
+
+def test_conditions_are_action2image_per_clip():
+  spec = _spec(p=2, q=3, size=32)
+  cam, he = sp.make_camera(32), np.eye(4, dtype=np.float32)
+  acts = _actions(3, 5)
+  got = np.asarray(jax.jit(lambda a: conditions(spec, a, cam, he))(acts))
+  for b in range(3):
+    ref = geometry.action2image(acts[b, 1], acts[b], cam, he, height=8, width=8)
+    np.testing.assert_allclose(got[b], np.asarray(ref), atol=1e-4)
+  np.testing.assert_allclose(got[:, 1, ..., :6], 0.0, atol=1e-6)  # the anchor frame has no motion
+
+
+@pytest.mark.parametrize("attention,injection", [("full", "concat"), ("factorized", "both")])
+def test_flop_count_matches_xla(attention, injection):
+  spec = _spec(p=2, q=2, size=32, injection=injection, attention=attention).dit
+  graphdef, params = nnx.split(VideoDiT(spec, rngs=nnx.Rngs(0)))
+  fwd = lambda p, z, c, lam: nnx.merge(graphdef, p)(z, c, lam)
+  z = jax.ShapeDtypeStruct((1, 4, 8, 8, 4), jnp.float32)
+  c = jax.ShapeDtypeStruct((1, 4, 8, 8, 7), jnp.float32)
+  lam = jax.ShapeDtypeStruct((1, 4), jnp.float32)
+  xla = jax.jit(fwd).lower(params, z, c, lam).compile().cost_analysis()["flops"]
+  np.testing.assert_allclose(flops_per_clip(spec), xla, rtol=0.15)
+
+
+@pytest.fixture(scope="module")
+def tiny_wm():
+  spec = _spec(p=1, q=2, size=16)
+  wm = WorldModel(spec, LatentStats((0.1,) * 4, (2.0,) * 4), np.full(7, 0.5, np.float32))
+  params = wm.init_params(jax.random.key(0))
+  # Make the (zero-initialised) output layers non-trivial so the prediction depends on the inputs.
+  perturb = jax.jit(lambda t: jax.tree.map(lambda x: x + 0.05 * jax.random.normal(jax.random.key(x.size), x.shape), t))
+  params["dit"] = perturb(params["dit"])
+  return wm, params
+
+
+def test_predict_and_rollout_consistent(tiny_wm):
+  wm, params = tiny_wm
+  cam, he = sp.make_camera(16), np.eye(4, dtype=np.float32)
+  ctx = np.random.default_rng(0).integers(0, 256, (2, 1, 16, 16, 3)).astype(np.uint8)
+  acts = _actions(2, 6)
+  key = jax.random.key(5)
+  one = np.asarray(wm.predict(params, ctx, acts[:, :3], cam, he, jax.random.fold_in(key, 0), num_steps=2))
+  assert one.shape == (2, 2, 16, 16, 3) and one.dtype == np.uint8
+  roll = np.asarray(wm.rollout(params, ctx, acts[:, :3], cam, he, key, num_steps=2))
+  np.testing.assert_array_equal(roll, one)  # one chunk of rollout == predict
+  long = np.asarray(wm.rollout(params, ctx, acts[:, :6], cam, he, key, num_steps=2))  # L = 5: chunks 2 + 2 + 1
+  assert long.shape == (2, 5, 16, 16, 3)
+  np.testing.assert_array_equal(long[:, :2], one)  # later chunks don't change earlier frames
+  other = np.asarray(wm.predict(params, ctx, _actions(2, 3, seed=9), cam, he, jax.random.fold_in(key, 0), num_steps=2))
+  assert np.abs(other.astype(int) - one).mean() > 0  # the actions reach the output
+  with pytest.raises(ValueError, match="context_frames"):
+    wm.predict(params, ctx[:, :, :8], acts[:, :3], cam, he, key)
+  with pytest.raises(ValueError, match="exactly"):
+    wm.predict(params, ctx, acts[:, :4], cam, he, key)
+
+
+def _ssim_bruteforce(x, y, win=11, sigma=1.5):
+  g = np.exp(-0.5 * ((np.arange(win) - (win - 1) / 2) / sigma) ** 2)
+  w = np.outer(g, g) / np.outer(g, g).sum()
+  c1, c2 = 0.01 ** 2, 0.03 ** 2
+  vals = []
+  for i in range(x.shape[0] - win + 1):
+    for j in range(x.shape[1] - win + 1):
+      a, b = x[i:i + win, j:j + win], y[i:i + win, j:j + win]
+      ma, mb = (w * a).sum(), (w * b).sum()
+      va, vb, cov = (w * (a - ma) ** 2).sum(), (w * (b - mb) ** 2).sum(), (w * (a - ma) * (b - mb)).sum()
+      vals.append((2 * ma * mb + c1) * (2 * cov + c2) / ((ma ** 2 + mb ** 2 + c1) * (va + vb + c2)))
+  return np.mean(vals)
+
+
+def test_psnr_ssim_against_bruteforce():
+  r = np.random.default_rng(0)
+  a = r.integers(0, 256, (1, 20, 18, 3)).astype(np.uint8)
+  b = np.clip(a + r.normal(0, 20, a.shape), 0, 255).astype(np.uint8)
+  psnr, s = window_psnr_ssim(b, a)
+  mse = np.mean((a / 255.0 - b / 255.0) ** 2)
+  np.testing.assert_allclose(psnr, 10 * np.log10(1 / mse), rtol=1e-5)
+  luma = lambda u: (u[0] / 255.0) @ np.array([0.299, 0.587, 0.114])
+  np.testing.assert_allclose(s, _ssim_bruteforce(luma(b), luma(a)), rtol=1e-4)
+  assert float(ssim(a / 255.0, a / 255.0)) == pytest.approx(1.0, abs=1e-6)
+
+
+def test_bench_sizes_mirror_config():
+  from wmdagger_jax import bench
+  from wmdagger_jax import config as wm_config
+  for name in ("gpu", "tiny"):
+    c = wm_config.get_variant(wm_config.base_config(), name)
+    s = bench.SIZES[name]
+    assert s["image_size"] == c.sim.image_size[0]
+    for k in ("downsample", "latent_channels", "base_channels"):
+      assert s[k] == c.tokenizer[k], k
+    for k in ("patch_size", "hidden_size", "depth", "num_heads", "mlp_ratio", "dtype", "batch_size", "sample_steps"):
+      assert s[k] == c.world_model[k], k
+    assert (s["context_frames"], s["future_frames"]) == (c.data.context_frames, c.data.future_frames)
+    assert (s["sample_batch"], s["deviation_steps"]) == (c.synthesis.batch_size, c.synthesis.deviation_steps)
+
+
+@pytest.mark.slow
+def test_learns_the_condition(tmp_path):
+  """Train tokenizer + world model on synthetic eye-in-hand videos; on held-out random walks, the true
+  actions must give clearly better predictions than shuffled or zero actions."""
+  import wm_condition_experiment as exp
+  r = exp.run(tmp_path, injection="concat", tok_steps=300, wm_steps=800, train_episodes=16, log=lambda *_: None)
+  assert r["psnr_true"] > r["psnr_shuffled"] + 1.0 and r["psnr_true"] > r["psnr_zero"] + 1.0, r
+  assert r["ssim_true"] > r["ssim_shuffled"] and r["ssim_true"] > r["ssim_zero"], r

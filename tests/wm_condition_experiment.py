@@ -1,0 +1,93 @@
+"""Does the world model learn the action condition? (issue 5, "it learns the condition")
+
+Trains the tokenizer and the world model (the real stage functions) on synthetic eye-in-hand videos
+(tests/synthetic_plane.py: a camera moved by a random walk over a textured plane, ray-cast exactly),
+then predicts q frames for held-out episodes (other random walks) from p context frames with
+  true     the recorded actions,
+  shuffled the actions of another held-out window (another motion),
+  zero     every action = the anchor (no motion),
+and reports PSNR / SSIM against the ground truth. A model that uses the condition must score clearly
+higher with the true actions.
+
+  python tests/wm_condition_experiment.py --injection concat --wm-steps 1500 --out /tmp/wmcond
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import synthetic_plane as sp  # noqa: E402
+
+
+def make_config(size=32, tok_steps=400, wm_steps=1500, injection="concat", batch=16, hidden=128, depth=4):
+  from wmdagger_jax import config as wm_config
+  c = wm_config.base_config()
+  wm_config.apply_tiny(c)
+  c.sim.image_size = (size, size)
+  c.data.update(context_frames=2, future_frames=4)
+  c.tokenizer.update(steps=tok_steps, batch_size=32, warmup_steps=min(50, tok_steps // 4), checkpoint_every=10**6)
+  c.world_model.update(steps=wm_steps, batch_size=batch, warmup_steps=min(100, wm_steps // 4), hidden_size=hidden,
+                       depth=depth, num_heads=4, cond_injection=injection, checkpoint_every=10**6,
+                       sample_every=10**6, ema_decay=0.995, learning_rate=5e-4, sample_steps=8)
+  c.run.progress = False
+  c.run.log_every = 100
+  wm_config.validate_config(c)
+  return c
+
+
+def run(out, *, injection="concat", tok_steps=400, wm_steps=1500, train_episodes=24, steps_per_episode=48,
+        test_episodes=8, size=32, tokenizer_dir=None, log=print):
+  import jax
+  from wmdagger_jax.stages.tokenizer import train_tokenizer
+  from wmdagger_jax.stages.world_model import (build_windows, evaluate_condition, load_world_model,
+                                               train_world_model)
+  from wmdagger_jax.stages.tokenizer import encode_frames, load_tokenizer
+  out = pathlib.Path(out)
+  c = make_config(size, tok_steps, wm_steps, injection)
+  t0 = time.time()
+  train = sp.make_episodes(train_episodes, steps_per_episode, size, seed=1)
+  test = sp.make_episodes(test_episodes, steps_per_episode, size, seed=2)
+  logger = lambda stage, step, m: log(f"[{stage}] {step}: " + ", ".join(f"{k}={v:.4g}" for k, v in m.items()))
+  tok_dir = pathlib.Path(tokenizer_dir) if tokenizer_dir else out / "tokenizer"
+  tok_summary = None
+  if not (tok_dir / "tokenizer.json").exists():
+    frames = np.concatenate([e["image"] for e in train])
+    tok_summary = train_tokenizer(c, frames, tok_dir, log=logger)
+    log(f"tokenizer: {tok_summary} ({time.time() - t0:.0f}s)")
+  t1 = time.time()
+  wm_dir = out / f"wm_{injection}"
+  summary = train_world_model(c, train, tok_dir, wm_dir, log=logger)
+  t2 = time.time()
+  wm, params, camera, hand_eye = load_world_model(wm_dir, tok_dir)
+  vae, stats = load_tokenizer(tok_dir)
+  frames = np.concatenate([e["image"] for e in test])
+  win = build_windows(test, np.asarray(stats.normalize(encode_frames(vae, frames))), 2, 4)
+  rows = np.arange(0, len(win.grid), 3)
+  res = evaluate_condition(wm, params, win, rows, camera, hand_eye, jax.random.key(0), num_steps=8, sampler="euler")
+  result = {"injection": injection, "held_out_windows": int(len(rows)), **{k: round(v, 3) for k, v in res.items()},
+            "train_summary": summary, "tokenizer": tok_summary, "wm_train_seconds": round(t2 - t1, 1),
+            "wm_steps": wm_steps, "tok_steps": tok_steps, "image_size": size}
+  log(json.dumps(result))
+  (out / f"result_{injection}.json").write_text(json.dumps(result, indent=2))
+  return result
+
+
+if __name__ == "__main__":
+  ap = argparse.ArgumentParser()
+  ap.add_argument("--out", default="/tmp/wm_condition")
+  ap.add_argument("--injection", default="concat")
+  ap.add_argument("--tok-steps", type=int, default=400)
+  ap.add_argument("--wm-steps", type=int, default=1500)
+  ap.add_argument("--train-episodes", type=int, default=24)
+  ap.add_argument("--tokenizer-dir", default=None)
+  a = ap.parse_args()
+  for inj in a.injection.split(","):
+    run(a.out, injection=inj, tok_steps=a.tok_steps, wm_steps=a.wm_steps, train_episodes=a.train_episodes,
+        tokenizer_dir=a.tokenizer_dir or (pathlib.Path(a.out) / "tokenizer"))

@@ -1,0 +1,172 @@
+"""Benchmarks: `python -m wmdagger_jax.bench world_model --size tiny|gpu [--image-size 64]`.
+
+Self-contained (no tfds / mujoco / ml_collections import): random latents and random valid actions.
+Prints the device, then
+  train: steps/s, clips/s and MFU of the jitted world-model train step (the stage's loss, optimiser,
+         EMA and NaN guard). FLOPs: analytic count of the DiT's matmuls (models.dit.flops_per_clip,
+         x3 for forward + backward), and XLA's own count (compiled.cost_analysis()) beside it.
+         MFU = analytic FLOPs / s / peak (989e12 dense bf16 for H100/H200 SXM).
+  sample: generated frames/s of WorldModel.rollout for B clips x 2k frames (VAE encode of the context,
+         ray maps, Euler steps, VAE decode: the synthesis stage's call).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# Mirrors config.base_config()/apply_tiny() (tests/test_world_model.py checks they agree): ml_collections
+# is not installed on the GPU machine, so the benchmark does not import the config module.
+SIZES = {
+    "gpu": dict(image_size=128, downsample=8, latent_channels=8, base_channels=64, patch_size=2, hidden_size=512,
+                depth=12, num_heads=8, mlp_ratio=4.0, context_frames=2, future_frames=8, batch_size=64,
+                sample_batch=256, deviation_steps=8, sample_steps=8, dtype="bfloat16"),
+    "tiny": dict(image_size=64, downsample=4, latent_channels=4, base_channels=16, patch_size=2, hidden_size=128,
+                 depth=4, num_heads=4, mlp_ratio=4.0, context_frames=2, future_frames=4, batch_size=16,
+                 sample_batch=32, deviation_steps=4, sample_steps=8, dtype="float32"),
+}
+
+PEAK_FLOPS = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
+
+
+def peak_flops(device) -> float | None:
+  kind = getattr(device, "device_kind", "")
+  for name, f in PEAK_FLOPS.items():
+    if name in kind:
+      return f
+  return None
+
+
+def _camera(size):
+  from wmdagger_jax import geometry
+  f = 0.5 * size / np.tan(np.deg2rad(75.0) / 2)
+  return geometry.pinhole(np.array([[f, 0, size / 2], [0, f, size / 2], [0, 0, 1]], np.float32), size, size)
+
+
+def _actions(rng, b, t):
+  """Random walks of valid actions [b, t, 8] (unit quaternions), a few mm per step."""
+  pos = np.cumsum(rng.normal(0, 0.005, (b, t, 3)), axis=1) + np.array([0, 0, 0.3])
+  aa = np.cumsum(rng.normal(0, 0.02, (b, t, 3)), axis=1)
+  ang = np.linalg.norm(aa, axis=-1, keepdims=True)
+  q = np.concatenate([np.cos(ang / 2), np.sin(ang / 2) * aa / np.maximum(ang, 1e-9)], -1)
+  return np.concatenate([pos, q, np.ones((b, t, 1))], -1).astype(np.float32)
+
+
+def build(size: str, image_size=None, attention_impl=None, attention="full", cond_injection="concat", dtype=None):
+  from wmdagger_jax.models.dit import DiTSpec
+  from wmdagger_jax.models.tokenizer import LatentStats, TokenizerSpec
+  from wmdagger_jax.models.world_model import WorldModel, WorldModelSpec
+  s = dict(SIZES[size])
+  img = image_size or s["image_size"]
+  dt = dtype or s["dtype"]
+  f = s["downsample"]
+  tok = TokenizerSpec(f, s["latent_channels"], s["base_channels"], dt)
+  dit = DiTSpec(latent_channels=s["latent_channels"], latent_hw=(img // f, img // f),
+                num_frames=s["context_frames"] + s["future_frames"], patch_size=s["patch_size"],
+                hidden_size=s["hidden_size"], depth=s["depth"], num_heads=s["num_heads"], mlp_ratio=s["mlp_ratio"],
+                cond_injection=cond_injection, attention=attention, dtype=dt, attention_impl=attention_impl)
+  spec = WorldModelSpec(s["context_frames"], s["future_frames"], (img, img), tok, dit)
+  return s, spec, WorldModel(spec, LatentStats.identity(s["latent_channels"]), np.ones(7, np.float32))
+
+
+def _time(fn, n):
+  jax.block_until_ready(fn())
+  t = time.perf_counter()
+  for _ in range(n):
+    out = fn()
+  jax.block_until_ready(out)
+  return (time.perf_counter() - t) / n
+
+
+def bench_train(size, steps=20, **kw) -> dict:
+  from flax import nnx
+  from wmdagger_jax.models.dit import VideoDiT, count_params, flops_per_clip
+  from wmdagger_jax.models.world_model import flow_training_loss
+  from wmdagger_jax.training.state import create_train_state, make_optimizer
+  from wmdagger_jax.training.steps import make_train_step
+  s, spec, wm = build(size, **kw)
+  b, t = s["batch_size"], spec.dit.num_frames
+  cam, he = _camera(spec.image_size[0]), jnp.eye(4)
+  graphdef, params = nnx.split(VideoDiT(spec.dit, rngs=nnx.Rngs(0)), nnx.Param)
+
+  def loss_fn(p, batch, rng):
+    cond = wm.scaled_conditions(batch["actions"], cam, he)
+    return flow_training_loss(nnx.merge(graphdef, p), batch["latents"], cond, rng, context_frames=spec.context_frames)
+
+  opt, _ = make_optimizer(1e-4, 10**6, 10)
+  step = make_train_step(loss_fn, opt)
+  rng = np.random.default_rng(0)
+  batch = {"latents": jnp.asarray(rng.normal(size=(b, t) + spec.latent_hw + (spec.tokenizer.latent_channels,)),
+                                  jnp.float32),
+           "actions": jnp.asarray(_actions(rng, b, t))}
+  state = create_train_state(params, opt)
+  key = jax.random.key(0)
+  t0 = time.perf_counter()
+  compiled = step.lower(state, batch, key).compile()
+  compile_s = time.perf_counter() - t0
+  try:
+    xla_flops = float(compiled.cost_analysis()["flops"])
+  except Exception:  # cost_analysis is best-effort per backend
+    xla_flops = float("nan")
+  holder = {"state": state}
+
+  def one():
+    holder["state"], m = compiled(holder["state"], batch, key)
+    return m["loss"]
+
+  sec = _time(one, steps)
+  analytic = 3.0 * flops_per_clip(spec.dit) * b
+  peak = peak_flops(jax.devices()[0])
+  return {"batch": b, "tokens_per_clip": spec.dit.tokens_per_frame * t, "params_M": count_params(params) / 1e6,
+          "step_ms": sec * 1e3, "steps_per_s": 1 / sec, "clips_per_s": b / sec, "compile_s": compile_s,
+          "analytic_tflop_per_step": analytic / 1e12, "xla_tflop_per_step": xla_flops / 1e12,
+          "achieved_tflops": analytic / sec / 1e12, "mfu": (analytic / sec / peak) if peak else None}
+
+
+def bench_sample(size, reps=3, **kw) -> dict:
+  s, spec, wm = build(size, **kw)
+  b, p, horizon = s["sample_batch"], spec.context_frames, 2 * s["deviation_steps"]
+  params = wm.init_params(jax.random.key(0))
+  cam, he = _camera(spec.image_size[0]), np.eye(4, dtype=np.float32)
+  rng = np.random.default_rng(1)
+  ctx = jnp.asarray(rng.integers(0, 255, (b, p) + spec.image_size + (3,)), jnp.uint8)
+  acts = jnp.asarray(_actions(rng, b, p + horizon))
+  key = jax.random.key(0)
+  t0 = time.perf_counter()
+  jax.block_until_ready(wm.rollout(params, ctx, acts, cam, he, key, num_steps=s["sample_steps"]))
+  first = time.perf_counter() - t0
+  sec = _time(lambda: wm.rollout(params, ctx, acts, cam, he, key, num_steps=s["sample_steps"]), reps)
+  return {"clips": b, "frames_per_clip": horizon, "image_size": spec.image_size[0], "sample_steps": s["sample_steps"],
+          "seconds": sec, "frames_per_s": b * horizon / sec, "first_call_s": first}
+
+
+def main(argv=None):
+  ap = argparse.ArgumentParser(prog="python -m wmdagger_jax.bench")
+  ap.add_argument("what", choices=["world_model"])
+  ap.add_argument("--size", choices=list(SIZES), default="tiny")
+  ap.add_argument("--image-size", type=int, default=None, help="override the image side (pixels)")
+  ap.add_argument("--attention-impl", default=None, choices=[None, "xla", "cudnn"])
+  ap.add_argument("--attention", default="full", choices=["full", "factorized"])
+  ap.add_argument("--steps", type=int, default=20)
+  ap.add_argument("--skip-sample", action="store_true")
+  a = ap.parse_args(argv)
+  dev = jax.devices()[0]
+  print(f"device: {dev.platform} {getattr(dev, 'device_kind', '')} x{jax.device_count()}, jax {jax.__version__}")
+  kw = dict(image_size=a.image_size, attention_impl=a.attention_impl, attention=a.attention)
+  res = {"size": a.size, "device": getattr(dev, "device_kind", dev.platform), **{k: v for k, v in kw.items() if v}}
+  res["train"] = bench_train(a.size, steps=a.steps, **kw)
+  print("train:", json.dumps(res["train"]))
+  if not a.skip_sample:
+    res["sample"] = bench_sample(a.size, **kw)
+    print("sample:", json.dumps(res["sample"]))
+  print(json.dumps(res))
+  return res
+
+
+if __name__ == "__main__":
+  main()
