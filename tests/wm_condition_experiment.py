@@ -26,16 +26,18 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import synthetic_plane as sp  # noqa: E402
 
 
-def make_config(size=32, tok_steps=400, wm_steps=1500, injection="concat", batch=16, hidden=128, depth=4):
+def make_config(size=32, tok_steps=400, wm_steps=1500, injection="concat", batch=16, hidden=128, depth=4,
+                tok_lr=1e-3, wm_lr=8e-4):
   from wmdagger_jax import config as wm_config
   c = wm_config.base_config()
   wm_config.apply_tiny(c)
   c.sim.image_size = (size, size)
   c.data.update(context_frames=2, future_frames=4)
-  c.tokenizer.update(steps=tok_steps, batch_size=32, warmup_steps=min(50, tok_steps // 4), checkpoint_every=10**6)
+  c.tokenizer.update(steps=tok_steps, batch_size=32, warmup_steps=min(50, tok_steps // 4), checkpoint_every=10**6,
+                     learning_rate=tok_lr)
   c.world_model.update(steps=wm_steps, batch_size=batch, warmup_steps=min(100, wm_steps // 4), hidden_size=hidden,
                        depth=depth, num_heads=4, cond_injection=injection, checkpoint_every=10**6,
-                       sample_every=10**6, ema_decay=0.995, learning_rate=5e-4, sample_steps=8)
+                       sample_every=10**6, ema_decay=0.995, learning_rate=wm_lr, sample_steps=8)
   c.run.progress = False
   c.run.log_every = 100
   wm_config.validate_config(c)
@@ -63,7 +65,10 @@ def run(out, *, injection="concat", tok_steps=400, wm_steps=1500, train_episodes
     log(f"tokenizer: {tok_summary} ({time.time() - t0:.0f}s)")
   t1 = time.time()
   wm_dir = out / f"wm_{injection}"
-  summary = train_world_model(c, train, tok_dir, wm_dir, log=logger)
+  if (wm_dir / "world_model.json").exists():  # trained before: evaluate only
+    summary = json.loads((wm_dir / "world_model.json").read_text())["summary"]
+  else:
+    summary = train_world_model(c, train, tok_dir, wm_dir, log=logger)
   t2 = time.time()
   wm, params, camera, hand_eye = load_world_model(wm_dir, tok_dir)
   vae, stats = load_tokenizer(tok_dir)
@@ -71,6 +76,9 @@ def run(out, *, injection="concat", tok_steps=400, wm_steps=1500, train_episodes
   win = build_windows(test, np.asarray(stats.normalize(encode_frames(vae, frames))), 2, 4)
   rows = np.arange(0, len(win.grid), 3)
   res = evaluate_condition(wm, params, win, rows, camera, hand_eye, jax.random.key(0), num_steps=8, sampler="euler")
+  # 1 Euler step from pure noise = z1 - v(z1, 1): the model's mean (MMSE) prediction of the frames.
+  res1 = evaluate_condition(wm, params, win, rows, camera, hand_eye, jax.random.key(0), num_steps=1, sampler="euler")
+  res.update({f"{k}_1step": v for k, v in res1.items() if not k.endswith(("copy_last", "recon"))})
   result = {"injection": injection, "held_out_windows": int(len(rows)), **{k: round(v, 3) for k, v in res.items()},
             "train_summary": summary, "tokenizer": tok_summary, "wm_train_seconds": round(t2 - t1, 1),
             "wm_steps": wm_steps, "tok_steps": tok_steps, "image_size": size}

@@ -52,6 +52,12 @@ def frame_sampler(num_frames: int, batch_size: int, seed: int):
   return indices
 
 
+def _local_rows(rows: np.ndarray) -> np.ndarray:
+  """This process's share of a global batch of indices (all of it on one process)."""
+  n = jax.process_count()
+  return rows.reshape(n, -1)[jax.process_index()] if n > 1 else rows
+
+
 def save_params(path, params) -> None:
   import orbax.checkpoint as ocp
   path = pathlib.Path(path).absolute()
@@ -132,7 +138,7 @@ def train_tokenizer(config, frames: np.ndarray, out_dir, *, log=None, progress=N
   ckpt = ckpt_lib.Checkpointer(out_dir / "checkpoints")
   try:
     state = train_loop(state=state, train_step=step_fn,
-                       get_batch=lambda s: parallel.shard_batch(frames[sampler(s)], mesh),
+                       get_batch=lambda s: parallel.shard_batch(frames[_local_rows(sampler(s))], mesh),
                        num_steps=cfg.steps, rng=jax.random.key(config.seed), checkpointer=ckpt,
                        checkpoint_every=cfg.checkpoint_every,
                        log=(lambda s, m: log("tokenizer", s, m)) if log else None,

@@ -71,6 +71,12 @@ def window_sampler(num_windows: int, batch_size: int, seed: int):
   return indices
 
 
+def local_rows(rows: np.ndarray) -> np.ndarray:
+  """This process's share of a global batch of row indices (all of it on one process)."""
+  n = jax.process_count()
+  return rows.reshape(n, -1)[jax.process_index()] if n > 1 else rows
+
+
 def make_loss_fn(wm: WorldModel, graphdef, camera, hand_eye, cfg):
   def loss_fn(params, batch, rng):
     cond = wm.scaled_conditions(batch["actions"], camera, hand_eye)
@@ -82,11 +88,15 @@ def make_loss_fn(wm: WorldModel, graphdef, camera, hand_eye, cfg):
 
 def evaluate_condition(wm: WorldModel, params, win: LatentWindows, rows: np.ndarray, camera, hand_eye, rng, *,
                        num_steps: int, sampler: str, batch: int = 32) -> dict:
-  """PSNR/SSIM of predictions for windows `rows` with their true actions vs. the same context with the
-  actions shuffled across windows (a derangement) and with zero motion (every action = the anchor)."""
+  """PSNR/SSIM against the ground truth of predictions for windows `rows` with
+    true      their own actions,
+    shuffled  the actions of the window half the list away (another motion, relative to its own anchor),
+    zero      every action = the anchor action (no motion),
+  plus two references without the DiT: copy_last (every target frame = the last context frame) and
+  recon (the tokenizer's reconstruction of the true target frames: the ceiling)."""
   p = wm.spec.context_frames
   acts = win.actions[rows]
-  shuffled = acts[np.roll(np.arange(len(rows)), 1)]  # another clip's motion (relative to its own anchor)
+  shuffled = acts[np.roll(np.arange(len(rows)), max(1, len(rows) // 2))]
   zero = np.repeat(acts[:, p - 1:p], acts.shape[1], axis=1)
   truth = win.images[win.grid[rows, p:]]
   ctx = win.images[win.grid[rows, :p]]
@@ -96,8 +106,12 @@ def evaluate_condition(wm: WorldModel, params, win: LatentWindows, rows: np.ndar
     for i in range(0, len(rows), batch):
       preds.append(np.asarray(wm.predict(params, ctx[i:i + batch], a[i:i + batch], camera, hand_eye,
                                          jax.random.fold_in(rng, i), num_steps=num_steps, sampler=sampler)))
-    psnr, ssim = window_psnr_ssim(np.concatenate(preds), truth)
-    out[f"psnr_{name}"], out[f"ssim_{name}"] = psnr, ssim
+    out[f"psnr_{name}"], out[f"ssim_{name}"] = window_psnr_ssim(np.concatenate(preds), truth)
+  copy = np.repeat(ctx[:, -1:], truth.shape[1], axis=1)
+  out["psnr_copy_last"], out["ssim_copy_last"] = window_psnr_ssim(copy, truth)
+  recon = jax.jit(lambda x: wm.decode(params["tokenizer"], wm.encode(params["tokenizer"], x)))
+  rec = np.concatenate([np.asarray(recon(truth[i:i + batch])) for i in range(0, len(rows), batch)])
+  out["psnr_recon"], out["ssim_recon"] = window_psnr_ssim(rec, truth)
   return out
 
 
@@ -145,7 +159,7 @@ def train_world_model(config, episodes, tokenizer_dir, out_dir, *, log=None, pro
   sampler = window_sampler(len(train_rows), cfg.batch_size, config.seed)
 
   def get_batch(step):
-    rows = train_rows[sampler(step)]
+    rows = local_rows(train_rows[sampler(step)])
     return parallel.shard_batch({"latents": win.latents[win.grid[rows]], "actions": win.actions[rows]}, mesh)
 
   vae_params = jax.device_put(nnx.state(vae, nnx.Param), rep)
