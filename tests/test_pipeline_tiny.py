@@ -87,6 +87,11 @@ def test_policy_evaluate_report_stages(tmp_path, monkeypatch):
   md = (tmp_path / "report.md").read_text()
   assert "| Standard BC |" in md and "](report/videos/bc_0.mp4)" in md
   assert (tmp_path / "report" / "videos" / "bc_0.mp4").stat().st_size > 0
+  import cv2  # the synthesised clip beside the simulator's frames: [2k, H, 2W + gap] at scale 2
+  cap = cv2.VideoCapture(str(tmp_path / "report" / "videos" / "synthesis_0.mp4"))
+  ok, frame = cap.read()
+  assert ok and frame.shape[:2] == (2 * IMG, 2 * (2 * IMG + 2))
+  assert "videos/synthesis_0.mp4" in rep["videos"]["synthesis"]
   # re-running skips every stage
   again = pipeline.run(cfg, tmp_path, specs=specs, echo=lambda m: None)
   assert set(again.values()) == {"skipped", "not selected"}

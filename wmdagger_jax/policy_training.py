@@ -127,15 +127,17 @@ def train_policy(episodes: Sequence[dict], out_dir, config, *, seed: int = 0, lo
                                log=on_log, log_every=config.run.log_every, progress=progress)
   finally:
     ckpt.close()
-  summary = {"steps": int(jax.device_get(state.step)), "samples": int(len(arrays["actions"]) if n >= batch_size else n),
+  summary = {"steps": int(jax.device_get(state.step)), "samples": int(n),
              "episodes": len(episodes), "params": n_params, "final_loss": last.get("loss")}
   meta = {"model": spec, "action_mode": dc.action_mode, "rotation_repr": dc.rotation_repr,
           "execute_steps": int(pc.execute_steps), "flow_steps": int(pc.flow_steps),
           "stats": _jsonable(stats), "summary": summary, **(extra_meta or {})}
-  windows.save_stats(str(out_dir / windows.STATS_FILE), stats)
-  save_params(out_dir / "params", jax.device_get(state.ema_params))
-  if jax.process_index() == 0:
-    (out_dir / META_FILE).write_text(json.dumps(meta, indent=1, sort_keys=True))
+  save_params(out_dir / "params", jax.device_get(state.ema_params))  # every process (orbax coordinates)
+  if jax.process_index() == 0:  # policy.json last: its presence marks a complete policy
+    windows.save_stats(str(out_dir / windows.STATS_FILE), stats)
+    tmp = out_dir / f".{META_FILE}.tmp"
+    tmp.write_text(json.dumps(meta, indent=1, sort_keys=True))
+    tmp.replace(out_dir / META_FILE)
   return summary
 
 

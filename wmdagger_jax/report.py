@@ -167,13 +167,16 @@ def render_markdown(report: dict, out_dir) -> str:
       if name in stages:
         lines += stage_table(name, stages[name])
   videos = report.get("videos") or {}
-  if videos.get("rollouts") or videos.get("synthesis"):
-    lines += ["## Videos", ""]
+  link = lambda paths: ", ".join(f"[{pathlib.Path(p).name}]({p})" for p in paths)
+  if videos.get("rollouts") or videos.get("synthesis") or videos.get("figures"):
+    lines += ["## Videos and figures", ""]
     for m, paths in (videos.get("rollouts") or {}).items():
-      lines.append(f"- {LABELS.get(m, m)} rollouts: " + ", ".join(f"[{pathlib.Path(p).name}]({p})" for p in paths))
+      lines.append(f"- {LABELS.get(m, m)} closed-loop rollouts: " + link(paths))
     if videos.get("synthesis"):
-      lines.append("- world-model samples beside ground truth: " +
-                   ", ".join(f"[{pathlib.Path(p).name}]({p})" for p in videos["synthesis"]))
+      lines.append("- synthesised clips (left: world model; right: the simulator's frames for the same actions): "
+                   + link(videos["synthesis"]))
+    if videos.get("figures"):
+      lines.append("- stage figures and videos: " + link(videos["figures"]))
     lines.append("")
   return "\n".join(lines)
 

@@ -49,6 +49,24 @@ def load_sweeps(workdir) -> dict:
   return out
 
 
+def synthesis_videos(workdir, out_dir, num: int) -> list[str]:
+  """The first `num` synthesised clips Î_1..Î_2k beside the simulator's frames for the same actions
+  (when the synthesize stage stored them), as out_dir/videos/synthesis_<i>.{mp4,gif}."""
+  import numpy as np
+  shard = pathlib.Path(workdir) / "synthesize" / "shards" / "shard_00000.npz"
+  if num <= 0 or not shard.exists():
+    return []
+  with np.load(shard) as z:
+    frames = z["frames"][:num]
+    truth = z["true_frames"][:num] if "true_frames" in z.files else None
+  out = []
+  for i in range(len(frames)):
+    clip = frames[i] if truth is None else wm_report.side_by_side(frames[i], truth[i])
+    for f in wm_report.write_video(clip, out_dir / "videos" / f"synthesis_{i}", fps=4, scale=2):
+      out.append(f"videos/{f.name}")
+  return out
+
+
 def build_report(config, workdir, out_dir) -> dict:
   """The report.json dict of a run directory (videos/figures copied under out_dir)."""
   workdir, out_dir = pathlib.Path(workdir), pathlib.Path(out_dir)
@@ -67,17 +85,18 @@ def build_report(config, workdir, out_dir) -> dict:
   stages = {s: _summary(workdir, s) for s in UPSTREAM}
   stages = {s: v for s, v in stages.items() if v}
   stages.pop("policy", None)  # per-method facts are in the method rows
-  videos = {"rollouts": {}, "synthesis": []}
+  videos = {"rollouts": {}, "synthesis": [], "figures": []}
   vid_src = workdir / "evaluate" / "videos"
   if vid_src.exists():
     for f in sorted(vid_src.iterdir()):
-      if f.suffix in (".mp4", ".gif"):
+      if f.suffix in (".mp4", ".gif") and not f.name.startswith("synthesis_"):
         dst = out_dir / "videos" / f.name
         dst.parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(f, dst)
         method = f.stem.rsplit("_", 1)[0]
         videos["rollouts"].setdefault(method, []).append(f"videos/{f.name}")
-  for stage in ("world_model", "synthesize", "filter"):
+  videos["synthesis"] += synthesis_videos(workdir, out_dir, config.eval.num_videos)
+  for stage in ("collect", "world_model", "synthesize", "filter"):
     src = workdir / stage
     if not src.exists():
       continue
@@ -85,7 +104,7 @@ def build_report(config, workdir, out_dir) -> dict:
       rel = pathlib.Path("figures") / stage / f.relative_to(src)
       (out_dir / rel).parent.mkdir(parents=True, exist_ok=True)
       shutil.copy2(f, out_dir / rel)
-      videos["synthesis"].append(rel.as_posix())
+      videos["figures"].append(rel.as_posix())
   return {"task": config.sim.task, "variant": config.variant, "name": config.name,
           "num_episodes": results.get("num_episodes"), "eval_seed": results.get("seed"),
           "methods": methods, "stages": stages, "sweeps": load_sweeps(workdir), "videos": videos}
