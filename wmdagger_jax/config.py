@@ -41,6 +41,7 @@ def base_config() -> ml_collections.ConfigDict:
       num_envs=256,              # environments stepped together when collecting
       demo_noise=0.01,           # metres of waypoint noise in scripted demos (human-like variation)
       timing_noise=0.15,         # relative jitter of the expert's segment durations
+      objects="seen",            # pick_place object variants drawn: "seen" (3), "unseen" (2) or "all"
   ))
   c.data = ml_collections.ConfigDict(dict(
       num_demos=20,              # few-shot task demos D kept (successful only)
@@ -250,6 +251,7 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "sim.num_envs": _positive_int,
     "sim.demo_noise": _nonneg,
     "sim.timing_noise": _in_range(0.0, 0.9),
+    "sim.objects": _one_of("seen", "unseen", "all"),
     "data.num_demos": _positive_int,
     "data.play_steps": _nonneg_int,
     "data.play_episode_steps": _positive_int,

@@ -1,0 +1,68 @@
+"""The evaluation harness (fast) and the collect stage end to end (slow)."""
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from wmdagger_jax.sim import env as sim_env
+from wmdagger_jax.sim import evaluate as sim_eval
+from wmdagger_jax.sim import tasks
+
+
+def hold_policy(horizon):
+  """Repeats the observed pose with the gripper closed: never moves the bag."""
+  def fn(image, pose, gripper=None, rng=None):
+    assert image.dtype == jnp.uint8 and image.ndim == 4
+    a = jnp.concatenate([pose, jnp.zeros_like(pose[:, :1])], -1)
+    return jnp.repeat(a[:, None], horizon, axis=1)
+  return fn
+
+
+def test_evaluate_hold_policy_fails_with_fixed_initial_states():
+  env = sim_env.Env(tasks.get_task("push"), image_size=(16, 16), max_episode_steps=6)
+  out = sim_eval.evaluate(hold_policy(4), env, num_episodes=3, seed=5, batch_size=2, execute_steps=3,
+                          num_videos=1)
+  assert out["success"].shape == (3,) and not out["success"].any()
+  np.testing.assert_array_equal(out["length"], [6, 6, 6])
+  assert out["videos"].shape == (1, 7, 16, 16, 3)
+  # the same seed gives the same initial states whatever the batching (episode i <- (seed, i))
+  import jax
+  keys = sim_eval.episode_keys(5, 3)
+  s = jax.jit(jax.vmap(env.reset))(keys)
+  np.testing.assert_array_equal(np.asarray(s.obs["image"][0]), out["videos"][0, 0])
+  # the episode's first frame is the hold policy's only view: it stays (gripper closed, hand still)
+  assert np.abs(out["videos"][0, -1].astype(int) - out["videos"][0, 0].astype(int)).mean() < 8
+
+
+@pytest.mark.slow
+def test_collect_stage_writes_demos_play_and_video(tmp_path):
+  from wmdagger_jax import pipeline
+  from wmdagger_jax.data import episodes, rlds
+  import importlib.util
+  spec = importlib.util.spec_from_file_location("push_cfg", "configs/push.py")
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  c = mod.get_config("tiny")
+  c.sim.image_size = (32, 32)
+  c.sim.num_envs = 4
+  c.data.num_demos = 2
+  c.data.play_steps = 40
+  c.data.play_episode_steps = 20
+  c.run.stages = "collect"
+  pipeline.run(c, tmp_path)
+  out = tmp_path / "collect"
+  demos = rlds.read_episodes(str(out / "demos"))
+  play = rlds.read_episodes(str(out / "play"))
+  assert len(demos) == 2 and len(play) == 2
+  for ep in demos + play:
+    episodes.validate_episode(ep)
+  assert all(ep["source"] == "expert" and ep["meta"]["success"] for ep in demos)
+  assert all(len(ep["action"]) == 20 and ep["source"] == "play" for ep in play)
+  assert "qpos" in demos[0]["sim_state"] and demos[0]["sim_state"]["qpos"].shape[0] == len(demos[0]["action"])
+  summary = json.loads((out / "collect.json").read_text())
+  assert summary["num_demos"] == 2 and summary["expert_success_rate"] > 0.5
+  assert (out / "videos" / "demo_0.gif").exists()
+  # play moves the gripper around: its poses span several centimetres
+  assert np.ptp(play[0]["pose"][:, :3], axis=0).max() > 0.03

@@ -1,0 +1,129 @@
+"""The env contract, the renderer and the camera geometry on the push scene (fast: one env module).
+
+Compiles a handful of programs once per module on few envs (notes/mjx.md: CPU compile ~10-60 s).
+"""
+
+import os
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from wmdagger_jax import geometry
+from wmdagger_jax.sim import env as sim_env
+from wmdagger_jax.sim import expert, tasks
+
+H = W = 32
+B = 4
+STEPS = 70
+
+
+@pytest.fixture(scope="module")
+def env():
+  return sim_env.Env(tasks.get_task("push"), image_size=(H, W), max_episode_steps=STEPS)
+
+
+@pytest.fixture(scope="module")
+def expert_traj(env):
+  """One compiled expert rollout of B envs (shared by several tests)."""
+  fn = expert.rollout_fn(env, lambda _: expert.expert_controller(env, {"waypoint": 0.01, "timing": 0.15}), STEPS)
+  return expert.run_batches(fn, jax.random.PRNGKey(3), B, B)
+
+
+def test_rollout_shapes_no_nan(env, expert_traj):
+  t = expert_traj
+  assert t["image"].shape == (B, STEPS, H, W, 3) and t["image"].dtype == np.uint8
+  assert t["pose"].shape == (B, STEPS, 7) and t["action"].shape == (B, STEPS, 8)
+  for k, v in t["sim_state"].items():
+    assert np.isfinite(v).all(), k
+  assert np.isfinite(t["pose"]).all()
+  np.testing.assert_allclose(np.linalg.norm(t["pose"][..., 3:], axis=-1), 1.0, atol=1e-4)
+  # the camera moves: consecutive frames differ while the gripper travels
+  assert np.abs(np.diff(t["image"][:, :10].astype(int), axis=1)).mean() > 1.0
+
+
+def test_expert_succeeds_fast(expert_traj):
+  assert expert_traj["success"][:, -1].sum() >= B - 1
+
+
+def test_hand_follows_action_and_camera_matches_geometry(env, expert_traj):
+  """After the gripper settles, obs pose == commanded action pose, and the env camera pose ==
+  geometry.camera_pose(action_to_matrix(action), hand_eye)."""
+  a = expert_traj["action"][0, 20].copy()
+  s = env.state_from_sim({k: v[0, 20] for k, v in expert_traj["sim_state"].items()})
+  step = jax.jit(env.step)
+  for _ in range(6):
+    s = step(s, a)
+  pose = np.asarray(s.obs["pose"])
+  np.testing.assert_allclose(pose[:3], a[:3], atol=1.5e-3)
+  assert abs(abs(np.dot(pose[3:], a[3:7] / np.linalg.norm(a[3:7]))) - 1) < 1e-4
+  T_env = np.asarray(env.camera_pose(s.data))
+  T_geo = np.asarray(geometry.camera_pose(geometry.action_to_matrix(jnp.asarray(a)), jnp.asarray(env.hand_eye)))
+  np.testing.assert_allclose(T_env, T_geo, atol=2e-3)
+  # and MuJoCo's own camera (mujoco.mj_forward of the same state) agrees, axes flipped to OpenCV
+  mj, d = env.mj_model, mujoco.MjData(env.mj_model)
+  d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = np.asarray(s.data.qpos), np.asarray(s.data.mocap_pos), np.asarray(s.data.mocap_quat)
+  mujoco.mj_forward(mj, d)
+  R_cv = d.cam_xmat[env.cam_id].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0])
+  np.testing.assert_allclose(R_cv, T_env[:3, :3], atol=1e-4)
+  np.testing.assert_allclose(d.cam_xpos[env.cam_id], T_env[:3, 3], atol=1e-4)
+
+
+def test_replay_from_reproduces_episode(env, expert_traj):
+  m, b = 15, 1
+  sim = {k: v[b, m] for k, v in expert_traj["sim_state"].items()}
+  fr = jax.jit(env.replay_from)(sim, expert_traj["action"][b, m:])
+  np.testing.assert_allclose(np.asarray(fr["pose"])[:-1], expert_traj["pose"][b, m + 1:], atol=2e-4)
+  diff = np.abs(np.asarray(fr["image"])[:-1].astype(int) - expert_traj["image"][b, m + 1:].astype(int))
+  assert (diff > 8).mean() < 0.002
+  assert bool(np.asarray(fr["success"])[-1]) == bool(expert_traj["success"][b, -1])
+
+
+def test_success_predicate_hand_placed(env):
+  task = env.task
+  s = jax.jit(env.reset)(jax.random.PRNGKey(0))
+  goal = np.asarray(s.info["task"]["goal"])
+  pred = jax.jit(lambda d: task.success(env, mujoco_forward(env, d), s.info["task"]))
+  for offset, want in [((0, 0), True), ((0.03, -0.02), True), ((0.045, 0), False), ((0, -0.06), False),
+                       ((0.2, 0.1), False)]:
+    d = task.place(env, s.data, jnp.asarray(goal + np.array(offset)), 0.3)
+    assert bool(pred(d)) == want, (offset, want)
+
+
+def mujoco_forward(env, d):
+  from mujoco import mjx
+  return mjx.forward(env.model, d)
+
+
+def test_render_matches_mujoco_renderer(env, expert_traj):
+  """Same camera, same state: depth and segmentation against mujoco.Renderer (OSMesa)."""
+  os.environ.setdefault("MUJOCO_GL", "osmesa")
+  os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+  try:
+    r = mujoco.Renderer(env.mj_model, H, W)
+  except Exception as e:  # no GL here: nothing to compare with
+    pytest.skip(f"mujoco.Renderer unavailable: {e}")
+  t = 30
+  sim = {k: v[0, t] for k, v in expert_traj["sim_state"].items()}
+  s = env.state_from_sim(sim)
+  out = jax.jit(lambda d: env.render(d, rgb=True, depth=True, segmentation=True))(s.data)
+  mj, d = env.mj_model, mujoco.MjData(env.mj_model)
+  d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = sim["qpos"], sim["mocap_pos"], sim["mocap_quat"]
+  mujoco.mj_forward(mj, d)
+  r.update_scene(d, camera="eye")
+  r.enable_depth_rendering()
+  depth_ref = r.render().copy()
+  r.disable_depth_rendering()
+  r.enable_segmentation_rendering()
+  seg_ref = r.render()[..., 0].copy()  # geom ids (objtype in [..., 1])
+  r.disable_segmentation_rendering()
+  depth = np.asarray(out["depth"])
+  seg = np.asarray(out["segmentation"])
+  hit = seg >= 0
+  agree = (seg == seg_ref)
+  assert agree.mean() > 0.97, agree.mean()
+  both = hit & agree
+  np.testing.assert_allclose(np.median(np.abs(depth[both] - depth_ref[both])), 0.0, atol=1e-3)
+  assert (np.abs(depth[both] - depth_ref[both]) < 5e-3).mean() > 0.98

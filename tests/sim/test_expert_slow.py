@@ -1,0 +1,76 @@
+"""Slow: the scripted expert over 100 random initial states per task, do-nothing, and "the problem is
+real" (open-loop replay of a demo's actions from a slightly moved object fails often).
+
+  timeout 3000 pytest tests/sim/test_expert_slow.py -m slow -q -s      # prints the measured rates
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from wmdagger_jax.sim import env as sim_env
+from wmdagger_jax.sim import expert, tasks
+
+pytestmark = pytest.mark.slow
+N = 100
+
+
+def _built(name):
+  try:
+    tasks.get_task(name)
+    return True
+  except ValueError:
+    return False
+
+
+TASKS = [t for t in tasks.TASK_MODULES if _built(t)]
+STEPS = {"push": 80, "pick_place": 100, "insert": 120, "fold": 120}
+
+
+@pytest.fixture(scope="module", params=TASKS)
+def setup(request):
+  name = request.param
+  env = sim_env.Env(tasks.get_task(name), image_size=(32, 32), max_episode_steps=STEPS[name])
+  fn = expert.rollout_fn(env, lambda _: expert.expert_controller(env, {"waypoint": 0.01, "timing": 0.15}),
+                         STEPS[name])
+  traj = expert.run_batches(fn, jax.random.PRNGKey(123), N, N)
+  return name, env, traj
+
+
+def test_expert_success_rate(setup):
+  name, env, traj = setup
+  rate = traj["success"][:, -1].mean()
+  print(f"\n[{name}] expert success over {N} initial states: {rate:.3f}")
+  assert rate >= 0.95
+
+
+def test_do_nothing_fails(setup):
+  name, env, traj = setup
+  hold = lambda a: expert.replay_controller(a)  # noqa: E731
+  fn = expert.rollout_fn(env, hold, STEPS[name])
+  first = traj["action"][:, :1]  # the first expert action, held: the gripper stays where it starts
+  acts = np.repeat(first, STEPS[name], axis=1)
+  out = expert.run_batches(fn, jax.random.PRNGKey(123), N, N, arg=jnp.asarray(acts))
+  rate = out["success"][:, -1].mean()
+  print(f"\n[{name}] do-nothing success: {rate:.3f}")
+  assert rate <= 0.02
+
+
+@pytest.mark.parametrize("shift", [0.01, 0.02, 0.04])
+def test_open_loop_replay_fails_often(setup, shift):
+  """Replay each demo's actions open loop from the same initial state with the object moved by
+  `shift` metres: compare with the closed-loop expert from those very states."""
+  name, env, traj = setup
+  ok = traj["success"][:, -1]
+  fn = expert.rollout_fn(env, expert.replay_controller, STEPS[name], perturb=shift)
+  out = expert.run_batches(fn, jax.random.PRNGKey(123), N, N, arg=jnp.asarray(traj["action"]))
+  open_loop = out["success"][:, -1][ok].mean()
+  fe = expert.rollout_fn(env, lambda _: expert.expert_controller(env, {"waypoint": 0.01, "timing": 0.15}),
+                         STEPS[name], perturb=shift)
+  closed = expert.run_batches(fe, jax.random.PRNGKey(123), N, N)["success"][:, -1].mean()
+  print(f"\n[{name}] object moved {shift * 100:.0f} cm: open-loop replay success {open_loop:.3f} "
+        f"(failure {1 - open_loop:.3f}), closed-loop expert {closed:.3f}")
+  assert closed >= 0.9
+  if shift >= 0.04:
+    assert open_loop <= 0.8

@@ -1,0 +1,103 @@
+"""Stage `collect`: few-shot expert demos D and goal-agnostic play data D_P from the MJX simulator.
+
+Outputs (out_dir):
+  demos/        RLDS (`data.rlds.write_episodes`): `data.num_demos` successful scripted-expert
+                episodes (source "expert", with sim_state for exact replay), seeds from `seed`
+  play/         RLDS: ceil(data.play_steps / data.play_episode_steps) play episodes of
+                data.play_episode_steps steps each (source "play"), omitted when play_steps = 0
+  videos/demo_<i>.mp4|gif   the first few demos
+  collect.json  counts, the expert's success rate over every attempted episode, timings
+
+Expert episodes are rolled out `sim.num_envs` at a time until enough succeeded (at most
+`MAX_ATTEMPT_FACTOR * num_demos` attempts); only successful ones are kept.
+"""
+
+from __future__ import annotations
+
+import math
+import pathlib
+import shutil
+import time
+
+import jax
+import numpy as np
+
+from wmdagger_jax import pipeline
+
+MAX_ATTEMPT_FACTOR = 10
+NUM_VIDEOS = 3
+
+
+def expert_noise(config) -> dict:
+  return {"waypoint": float(config.sim.demo_noise), "timing": float(config.sim.timing_noise)}
+
+
+def collect_demos(env, config, rng, *, log=None) -> tuple[list[dict], dict]:
+  """Successful expert episodes (exactly data.num_demos) and stats {attempted, succeeded}."""
+  from wmdagger_jax.sim import expert
+  want, B = config.data.num_demos, min(config.sim.num_envs, 256)
+  fn = expert.rollout_fn(env, lambda _: expert.expert_controller(env, expert_noise(config)),
+                         env.max_episode_steps)
+  kept, attempted, succeeded, b = [], 0, 0, 0
+  while len(kept) < want:
+    if attempted >= MAX_ATTEMPT_FACTOR * want:
+      raise RuntimeError(f"the {env.task.name} expert succeeded in only {succeeded}/{attempted} episodes; "
+                         f"cannot collect data.num_demos={want} (sim.max_episode_steps="
+                         f"{env.max_episode_steps} too short, or sim.demo_noise too large?)")
+    traj = expert.run_batches(fn, jax.random.fold_in(rng, b), B, B)
+    eps = expert.to_episodes(env, traj, source="expert", meta={"batch": b})
+    attempted += B
+    succeeded += len(eps)
+    kept += eps
+    if log:
+      log(b, {"expert_success_rate": succeeded / attempted})
+    b += 1
+  return kept[:want], {"attempted": attempted, "succeeded": succeeded}
+
+
+def collect_play(env, config, rng) -> list[dict]:
+  from wmdagger_jax.sim import expert, play
+  d = config.data
+  n = math.ceil(d.play_steps / d.play_episode_steps)
+  if n == 0:
+    return []
+  fn = expert.rollout_fn(env, lambda _: play.play_controller(env), d.play_episode_steps)
+  traj = expert.run_batches(fn, rng, n, min(n, config.sim.num_envs, 256))
+  return expert.to_episodes(env, traj, source="play", only_success=False)
+
+
+def _write(path: pathlib.Path, episodes):
+  from wmdagger_jax.data import rlds  # lazy: tfds
+  if path.exists():  # a partial write of an interrupted run: redo it
+    shutil.rmtree(path)
+  rlds.write_episodes(str(path), episodes)
+
+
+@pipeline.stage("collect", sections=("seed", "sim", "data"))
+def run(ctx) -> dict:
+  from wmdagger_jax.sim import env as sim_env
+  c = ctx.config
+  out = pathlib.Path(ctx.out_dir)
+  t0 = time.time()
+  env = sim_env.make_env(c.sim, render=True)
+  rng = jax.random.fold_in(jax.random.PRNGKey(c.seed), 7)
+  demos, stats = collect_demos(env, c, jax.random.fold_in(rng, 0),
+                               log=lambda step, m: ctx.log.write("collect", step, m))
+  t_demo = time.time() - t0
+  play = collect_play(env, c, jax.random.fold_in(rng, 1))
+  t_play = time.time() - t0 - t_demo
+  if ctx.is_main:
+    _write(out / "demos", demos)
+    if play:
+      _write(out / "play", play)
+    from wmdagger_jax import report
+    for i, ep in enumerate(demos[:NUM_VIDEOS]):
+      report.write_video(ep["image"], out / "videos" / f"demo_{i}", scale=2)
+  summary = {"task": c.sim.task, "num_demos": len(demos), "num_play_episodes": len(play),
+             "demo_steps": int(sum(len(e["action"]) for e in demos)),
+             "play_steps": int(sum(len(e["action"]) for e in play)),
+             "expert_attempted": stats["attempted"], "expert_succeeded": stats["succeeded"],
+             "expert_success_rate": stats["succeeded"] / max(1, stats["attempted"]),
+             "seconds_demos": t_demo, "seconds_play": t_play}
+  ctx.write_json("collect.json", summary)
+  return summary
