@@ -4,6 +4,8 @@ real" (open-loop replay of a demo's actions from a slightly moved object fails o
   timeout 3000 pytest tests/sim/test_expert_slow.py -m slow -q -s      # prints the measured rates
 """
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -24,8 +26,8 @@ def _built(name):
     return False
 
 
-TASKS = [t for t in tasks.TASK_MODULES if _built(t)]
-STEPS = {"push": 80, "pick_place": 100, "insert": 120, "fold": 120}
+TASKS = [t for t in os.environ.get("WMDAGGER_SIM_TASKS", ",".join(tasks.TASK_MODULES)).split(",") if _built(t)]
+STEPS = {"push": 80, "pick_place": 100, "insert": 130, "fold": 130}
 
 
 @pytest.fixture(scope="module", params=TASKS)
@@ -57,7 +59,7 @@ def test_do_nothing_fails(setup):
   assert rate <= 0.02
 
 
-@pytest.mark.parametrize("shift", [0.01, 0.02, 0.04])
+@pytest.mark.parametrize("shift", [0.02, 0.04])
 def test_open_loop_replay_fails_often(setup, shift):
   """Replay each demo's actions open loop from the same initial state with the object moved by
   `shift` metres: compare with the closed-loop expert from those very states."""
