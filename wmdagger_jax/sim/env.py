@@ -111,6 +111,7 @@ class Env:
     self.do_render = bool(render)
     self.max_speed, self.max_ang_speed = float(max_speed), float(max_ang_speed)
     self.workspace = np.asarray(workspace, np.float32)
+    self.workspace[0, 2] = getattr(task, "min_z", self.workspace[0, 2])  # task's lowest TCP height
 
     mj = mujoco.MjModel.from_xml_string(task.xml())
     mj.opt.timestep = self.control_dt / self.substeps
