@@ -4,7 +4,7 @@ Intentionally thin: flags -> config -> pipeline.run(config, workdir). Everything
 that tests and notebooks import.
 """
 
-from absl import app, flags
+from absl import app, flags, logging
 from ml_collections import config_flags
 
 from wmdagger_jax import config as wm_config
@@ -19,6 +19,8 @@ flags.mark_flag_as_required("config")
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  if not flags.FLAGS["verbosity"].present:
+    logging.set_verbosity(logging.WARNING)  # orbax/absl INFO lines would bury the progress bars
   config = _CONFIG.value
   try:
     wm_config.validate_config(config)
