@@ -28,23 +28,25 @@ def main(argv=None):
   p.add_argument("--n", type=int, default=100)
   p.add_argument("--shift", type=float, default=0.03)
   p.add_argument("--image", type=int, default=32)
+  p.add_argument("--batch", type=int, default=0, help="envs per call (default: sim.expert.safe_batch)")
   a = p.parse_args(argv)
   from wmdagger_jax.sim import env as sim_env
   from wmdagger_jax.sim import expert, tasks
   T = STEPS[a.task]
+  B = a.batch or expert.safe_batch(a.n)
   env = sim_env.Env(tasks.get_task(a.task), image_size=(a.image, a.image), max_episode_steps=T)
   noise = {"waypoint": 0.01, "timing": 0.15}
   rng = jax.random.PRNGKey(123)
   t0 = time.time()
   fe = expert.rollout_fn(env, lambda _: expert.expert_controller(env, noise), T)
-  traj = expert.run_batches(fe, rng, a.n, min(a.n, 128))
+  traj = expert.run_batches(fe, rng, a.n, B)
   ok = traj["success"][:, -1]
   t1 = time.time()
   fr = expert.rollout_fn(env, expert.replay_controller, T, perturb=a.shift)
-  rep = expert.run_batches(fr, rng, a.n, min(a.n, 128), arg=jnp.asarray(traj["action"]))["success"][:, -1]
+  rep = expert.run_batches(fr, rng, a.n, B, arg=jnp.asarray(traj["action"]))["success"][:, -1]
   t2 = time.time()
   fp = expert.rollout_fn(env, lambda _: expert.expert_controller(env, noise), T, perturb=a.shift)
-  closed = expert.run_batches(fp, rng, a.n, min(a.n, 128))["success"][:, -1]
+  closed = expert.run_batches(fp, rng, a.n, B)["success"][:, -1]
   t3 = time.time()
   print(json.dumps({"task": a.task, "n": a.n, "steps": T, "expert_success": float(ok.mean()),
                     "shift_m": a.shift, "open_loop_success": float(rep[ok].mean()),

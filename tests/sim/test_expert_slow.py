@@ -36,7 +36,7 @@ def setup(request):
   env = sim_env.Env(tasks.get_task(name), image_size=(32, 32), max_episode_steps=STEPS[name])
   fn = expert.rollout_fn(env, lambda _: expert.expert_controller(env, {"waypoint": 0.01, "timing": 0.15}),
                          STEPS[name])
-  traj = expert.run_batches(fn, jax.random.PRNGKey(123), N, N)
+  traj = expert.run_batches(fn, jax.random.PRNGKey(123), N, expert.safe_batch(N))
   return name, env, traj
 
 
@@ -53,7 +53,7 @@ def test_do_nothing_fails(setup):
   fn = expert.rollout_fn(env, hold, STEPS[name])
   first = traj["action"][:, :1]  # the first expert action, held: the gripper stays where it starts
   acts = np.repeat(first, STEPS[name], axis=1)
-  out = expert.run_batches(fn, jax.random.PRNGKey(123), N, N, arg=jnp.asarray(acts))
+  out = expert.run_batches(fn, jax.random.PRNGKey(123), N, expert.safe_batch(N), arg=jnp.asarray(acts))
   rate = out["success"][:, -1].mean()
   print(f"\n[{name}] do-nothing success: {rate:.3f}")
   assert rate <= 0.02
@@ -66,11 +66,11 @@ def test_open_loop_replay_fails_often(setup, shift):
   name, env, traj = setup
   ok = traj["success"][:, -1]
   fn = expert.rollout_fn(env, expert.replay_controller, STEPS[name], perturb=shift)
-  out = expert.run_batches(fn, jax.random.PRNGKey(123), N, N, arg=jnp.asarray(traj["action"]))
+  out = expert.run_batches(fn, jax.random.PRNGKey(123), N, expert.safe_batch(N), arg=jnp.asarray(traj["action"]))
   open_loop = out["success"][:, -1][ok].mean()
   fe = expert.rollout_fn(env, lambda _: expert.expert_controller(env, {"waypoint": 0.01, "timing": 0.15}),
                          STEPS[name], perturb=shift)
-  closed = expert.run_batches(fe, jax.random.PRNGKey(123), N, N)["success"][:, -1].mean()
+  closed = expert.run_batches(fe, jax.random.PRNGKey(123), N, expert.safe_batch(N))["success"][:, -1].mean()
   print(f"\n[{name}] object moved {shift * 100:.0f} cm: open-loop replay success {open_loop:.3f} "
         f"(failure {1 - open_loop:.3f}), closed-loop expert {closed:.3f}")
   assert closed >= 0.9

@@ -86,7 +86,8 @@ def evaluate(policy_fn, task, num_episodes: int = 32, seed: int = 0, *, batch_si
 
   task: an `Env`, a task name (+ env_kwargs) or the `sim` config section. Returns {"success" bool
   [N], "length" int [N], "success_rate" float, "videos" uint8 [V, T+1, H, W, 3] (if num_videos)}.
-  On CPU keep batch_size <= 256 (notes/mjx.md).
+  On the CPU backend batch_size is capped at `expert.CPU_MAX_BATCH` (larger batches deadlocked
+  XLA:CPU here); results do not depend on the batching.
   """
   if num_episodes <= 0 or batch_size <= 0:
     raise ValueError(f"num_episodes={num_episodes} and batch_size={batch_size} must be positive")
@@ -94,7 +95,9 @@ def evaluate(policy_fn, task, num_episodes: int = 32, seed: int = 0, *, batch_si
   if not env.do_render:
     raise ValueError("evaluate needs an env that renders images (render=True)")
   mesh = parallel.make_mesh()
-  batch_size = min(batch_size, num_episodes) if mesh.size == 1 else batch_size
+  if mesh.size == 1:
+    from wmdagger_jax.sim import expert
+    batch_size = expert.safe_batch(min(batch_size, num_episodes))  # CPU: <= 8 (XLA:CPU deadlock)
   parallel.check_divisible(batch_size, mesh, "eval batch_size")
   fn = make_rollout(env, policy_fn, execute_steps=execute_steps, max_steps=max_steps, record_video=False)
   vfn = make_rollout(env, policy_fn, execute_steps=execute_steps, max_steps=max_steps,

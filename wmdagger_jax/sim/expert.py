@@ -17,6 +17,17 @@ import jax.numpy as jnp
 import numpy as np
 
 
+CPU_MAX_BATCH = 8  # see safe_batch
+
+
+def safe_batch(n: int) -> int:
+  """Envs per jitted call: n, but at most CPU_MAX_BATCH on the CPU backend. Measured here (jax
+  0.10.2, 2 cores): scans of vmapped MJX steps + render deadlocked in XLA:CPU's thread pool at 16,
+  100 and 512 envs (0 % CPU, threads parked; the XLA_FLAGS of sim/__init__.py did not prevent it
+  at 100), while 4 and 8 envs always finished. GPU backends are not capped."""
+  return min(n, CPU_MAX_BATCH) if jax.default_backend() == "cpu" else n
+
+
 def expert_controller(env, noise: dict):
   """(init(rng, state) -> cstate, act(state, cstate) -> (action [8], cstate)) of the task's expert.
   noise: {"waypoint": metres, "timing": relative jitter}."""

@@ -8,7 +8,8 @@ Outputs (out_dir):
   videos/demo_<i>.mp4|gif   the first few demos
   collect.json  counts, the expert's success rate over every attempted episode, timings
 
-Expert episodes are rolled out `sim.num_envs` at a time until enough succeeded (at most
+Expert episodes are rolled out `sim.num_envs` at a time (at most `expert.CPU_MAX_BATCH` on CPU,
+where larger batches deadlocked XLA:CPU) until enough succeeded (at most
 `MAX_ATTEMPT_FACTOR * num_demos` attempts); only successful ones are kept.
 """
 
@@ -35,7 +36,7 @@ def expert_noise(config) -> dict:
 def collect_demos(env, config, rng, *, log=None) -> tuple[list[dict], dict]:
   """Successful expert episodes (exactly data.num_demos) and stats {attempted, succeeded}."""
   from wmdagger_jax.sim import expert
-  want, B = config.data.num_demos, min(config.sim.num_envs, 256)
+  want, B = config.data.num_demos, expert.safe_batch(min(config.sim.num_envs, 256))
   fn = expert.rollout_fn(env, lambda _: expert.expert_controller(env, expert_noise(config)),
                          env.max_episode_steps)
   kept, attempted, succeeded, b = [], 0, 0, 0
@@ -62,7 +63,7 @@ def collect_play(env, config, rng) -> list[dict]:
   if n == 0:
     return []
   fn = expert.rollout_fn(env, lambda _: play.play_controller(env), d.play_episode_steps)
-  traj = expert.run_batches(fn, rng, n, min(n, config.sim.num_envs, 256))
+  traj = expert.run_batches(fn, rng, n, expert.safe_batch(min(n, config.sim.num_envs, 256)))
   return expert.to_episodes(env, traj, source="play", only_success=False)
 
 
