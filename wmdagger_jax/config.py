@@ -168,8 +168,7 @@ def apply_tiny(c: ml_collections.ConfigDict) -> None:
   c.policy.update(encoder_channels=(16, 32, 64, 64), hidden_size=256, steps=600, batch_size=64,
                   warmup_steps=50, ema_decay=0.99, checkpoint_every=200,
                   dagger_rounds=1, dagger_episodes=8)
-  # batch 16: jitted closed-loop MJX rollouts of 32 envs deadlocked in XLA:CPU here (jax 0.10.2, 2 cores;
-  # 4 and 16 envs x 80 steps completed), see wmdagger_jax/sim/__init__.py
+  # on CPU the sim caps envs per jitted call (sim.expert.safe_batch: XLA:CPU deadlocks)
   c.eval.update(methods="bc,wm_dagger", num_episodes=32, batch_size=16, num_videos=2)
   c.run.log_every = 20
 

@@ -81,8 +81,10 @@ def relabelled_episodes(env, traj: dict, round_index: int) -> list[dict]:
 
 def collect_round(env, policy, config, round_index: int) -> list[dict]:
   """policy.dagger_episodes relabelled rollouts of `policy` (seeds disjoint from the evaluation's)."""
+  from wmdagger_jax.sim import expert as sim_expert
   pc, e = config.policy, config.eval
-  n, bs = pc.dagger_episodes, min(e.batch_size, pc.dagger_episodes)
+  n = pc.dagger_episodes
+  bs = sim_expert.safe_batch(min(e.batch_size, n))  # CPU: <= 8 envs per call (XLA:CPU deadlock)
   fn = make_labelled_rollout(env, policy, execute_steps=policy.execute_steps, max_steps=env.max_episode_steps)
   base = jax.random.fold_in(jax.random.PRNGKey(config.seed), 7_000 + round_index)  # never eval.seed's keys
   out = []
