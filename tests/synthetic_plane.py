@@ -62,15 +62,17 @@ def random_walk(rng: np.random.Generator, steps: int, speed: float = 0.015, yaw_
   return np.asarray(out, np.float32)
 
 
-def make_episodes(num: int, steps: int, size: int = 32, seed: int = 0, source: str = "play"):
-  """num episodes of `steps` frames, images uint8 [steps, size, size, 3]."""
+def make_episodes(num: int, steps: int, size: int = 32, seed: int = 0, source: str = "play", *,
+                  speed: float = 0.015, tiles: int = TILES):
+  """num episodes of `steps` frames, images uint8 [steps, size, size, 3]; speed: metres per step (scale
+  of the random walk), tiles: texture tiles per metre."""
   rng = np.random.default_rng(seed)
   camera = make_camera(size)
   hand_eye = np.eye(4, dtype=np.float32)
-  texture = make_texture(0)
+  texture = make_texture(0, tiles)
   eps = []
   for _ in range(num):
-    poses = random_walk(rng, steps + 1)
+    poses = random_walk(rng, steps + 1, speed=speed)
     actions = np.concatenate([poses[1:], np.ones((steps, 1), np.float32)], axis=1)
     eps.append({"image": render(poses[:steps], camera, hand_eye, texture), "pose": poses[:steps],
                 "gripper": np.ones(steps, np.float32), "action": actions.astype(np.float32), "task": "plane",

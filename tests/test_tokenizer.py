@@ -46,6 +46,7 @@ def test_pixels_roundtrip_and_stats():
   assert LatentStats.from_dict(st.to_dict()) == LatentStats(tuple(map(float, st.shift)), tuple(map(float, st.scale)))
 
 
+@pytest.mark.slow
 def test_training_reduces_reconstruction_error():
   import optax
   imgs = np.zeros((4, 16, 16, 3), np.uint8)

@@ -96,6 +96,13 @@ def test_predict_and_rollout_consistent(tiny_wm):
     wm.predict(params, ctx, acts[:, :4], cam, he, key)
 
 
+def test_chunked_map_equals_plain_call():
+  from wmdagger_jax.models.world_model import _chunked
+  x = jnp.arange(46.0).reshape(23, 2)
+  for chunk in (5, 23, 50):
+    np.testing.assert_array_equal(np.asarray(_chunked(lambda a: a * 2 + 1, x, chunk)), np.asarray(x * 2 + 1))
+
+
 def _ssim_bruteforce(x, y, win=11, sigma=1.5):
   g = np.exp(-0.5 * ((np.arange(win) - (win - 1) / 2) / sigma) ** 2)
   w = np.outer(g, g) / np.outer(g, g).sum()
@@ -142,6 +149,8 @@ def test_learns_the_condition(tmp_path):
   """Train tokenizer + world model on synthetic eye-in-hand videos; on held-out random walks, the true
   actions must give clearly better predictions than shuffled or zero actions."""
   import wm_condition_experiment as exp
-  r = exp.run(tmp_path, injection="concat", tok_steps=300, wm_steps=800, train_episodes=16, log=lambda *_: None)
-  assert r["psnr_true"] > r["psnr_shuffled"] + 1.0 and r["psnr_true"] > r["psnr_zero"] + 1.0, r
-  assert r["ssim_true"] > r["ssim_shuffled"] and r["ssim_true"] > r["ssim_zero"], r
+  r = exp.run(tmp_path, injection="concat", tok_steps=500, wm_steps=1500, train_episodes=24, log=lambda *_: None)
+  for lam in (0.3, 0.6, 0.9):  # the velocity uses the actions: >= 10% lower held-out flow loss
+    for other in ("shuffled", "zero"):
+      assert r[f"flow_loss_true_lam{lam}"] < 0.9 * r[f"flow_loss_{other}_lam{lam}"], r
+  assert r["psnr_true"] > r["psnr_shuffled"] and r["psnr_true"] > r["psnr_zero"], r

@@ -44,8 +44,34 @@ def make_config(size=32, tok_steps=400, wm_steps=1500, injection="concat", batch
   return c
 
 
+def flow_loss_gap(wm, params, win, rows, camera, hand_eye, lams=(0.3, 0.6, 0.9), seeds=3) -> dict:
+  """Held-out rectified-flow loss (latent velocity MSE) at fixed noise levels with true / shuffled / zero
+  actions: the most direct measure of whether the DiT's velocity uses the condition."""
+  import jax
+  import jax.numpy as jnp
+  from wmdagger_jax import flow
+  p = wm.spec.context_frames
+  lat = jnp.asarray(win.latents[win.grid[rows]])
+  acts = win.actions[rows]
+  variants = {"true": acts, "shuffled": acts[np.roll(np.arange(len(rows)), max(1, len(rows) // 2))],
+              "zero": np.repeat(acts[:, p - 1:p], acts.shape[1], axis=1)}
+  dit = wm.dit(params["dit"])
+
+  @jax.jit
+  def loss(a, lam, key):
+    cond = wm.scaled_conditions(a, camera, hand_eye)
+    x = lat[:, p:]
+    eps = jax.random.normal(key, x.shape)
+    z = jnp.concatenate([lat[:, :p], flow.interpolate(x, eps, jnp.full((len(rows),), lam))], axis=1)
+    lam_frames = jnp.concatenate([jnp.zeros((len(rows), p)), jnp.full((len(rows), x.shape[1]), lam)], axis=1)
+    return flow.flow_loss(dit(z, cond, lam_frames)[:, p:], x, eps).mean()
+
+  return {f"flow_loss_{name}_lam{lam}": round(float(np.mean([loss(a, lam, jax.random.key(k)) for k in range(seeds)])), 4)
+          for lam in lams for name, a in variants.items()}
+
+
 def run(out, *, injection="concat", tok_steps=400, wm_steps=1500, train_episodes=24, steps_per_episode=48,
-        test_episodes=8, size=32, tokenizer_dir=None, log=print):
+        test_episodes=8, size=32, tokenizer_dir=None, speed=0.03, tiles=4, log=print):
   import jax
   from wmdagger_jax.stages.tokenizer import train_tokenizer
   from wmdagger_jax.stages.world_model import (build_windows, evaluate_condition, load_world_model,
@@ -54,8 +80,8 @@ def run(out, *, injection="concat", tok_steps=400, wm_steps=1500, train_episodes
   out = pathlib.Path(out)
   c = make_config(size, tok_steps, wm_steps, injection)
   t0 = time.time()
-  train = sp.make_episodes(train_episodes, steps_per_episode, size, seed=1)
-  test = sp.make_episodes(test_episodes, steps_per_episode, size, seed=2)
+  train = sp.make_episodes(train_episodes, steps_per_episode, size, seed=1, speed=speed, tiles=tiles)
+  test = sp.make_episodes(test_episodes, steps_per_episode, size, seed=2, speed=speed, tiles=tiles)
   logger = lambda stage, step, m: log(f"[{stage}] {step}: " + ", ".join(f"{k}={v:.4g}" for k, v in m.items()))
   tok_dir = pathlib.Path(tokenizer_dir) if tokenizer_dir else out / "tokenizer"
   tok_summary = None
@@ -79,9 +105,11 @@ def run(out, *, injection="concat", tok_steps=400, wm_steps=1500, train_episodes
   # 1 Euler step from pure noise = z1 - v(z1, 1): the model's mean (MMSE) prediction of the frames.
   res1 = evaluate_condition(wm, params, win, rows, camera, hand_eye, jax.random.key(0), num_steps=1, sampler="euler")
   res.update({f"{k}_1step": v for k, v in res1.items() if not k.endswith(("copy_last", "recon"))})
+  res.update(flow_loss_gap(wm, params, win, rows[:64], camera, hand_eye))
   result = {"injection": injection, "held_out_windows": int(len(rows)), **{k: round(v, 3) for k, v in res.items()},
             "train_summary": summary, "tokenizer": tok_summary, "wm_train_seconds": round(t2 - t1, 1),
-            "wm_steps": wm_steps, "tok_steps": tok_steps, "image_size": size}
+            "wm_steps": wm_steps, "tok_steps": tok_steps, "image_size": size, "speed_m_per_step": speed,
+            "tiles_per_m": tiles}
   log(json.dumps(result))
   (out / f"result_{injection}.json").write_text(json.dumps(result, indent=2))
   return result
@@ -95,7 +123,9 @@ if __name__ == "__main__":
   ap.add_argument("--wm-steps", type=int, default=1500)
   ap.add_argument("--train-episodes", type=int, default=24)
   ap.add_argument("--tokenizer-dir", default=None)
+  ap.add_argument("--speed", type=float, default=0.03)
+  ap.add_argument("--tiles", type=int, default=4)
   a = ap.parse_args()
   for inj in a.injection.split(","):
     run(a.out, injection=inj, tok_steps=a.tok_steps, wm_steps=a.wm_steps, train_episodes=a.train_episodes,
-        tokenizer_dir=a.tokenizer_dir or (pathlib.Path(a.out) / "tokenizer"))
+        tokenizer_dir=a.tokenizer_dir or (pathlib.Path(a.out) / "tokenizer"), speed=a.speed, tiles=a.tiles)

@@ -136,19 +136,21 @@ class WorldModel:
   def vae(self, vae_params) -> VAE:
     return nnx.merge(self._vae_def, vae_params)
 
-  def encode(self, vae_params, frames_u8):
-    """uint8 [..., H, W, 3] -> normalised latents [..., h, w, C] (posterior means)."""
+  def encode(self, vae_params, frames_u8, chunk: int = 512):
+    """uint8 [..., H, W, 3] -> normalised latents [..., h, w, C] (posterior means), `chunk` frames at a time."""
     lead = frames_u8.shape[:-3]
-    x = to_pixels(frames_u8.reshape((-1,) + frames_u8.shape[-3:]))
-    mean, _ = self.vae(vae_params).encode(x)
-    z = self.latent_stats.normalize(mean)
+    vae = self.vae(vae_params)
+    fn = lambda x: self.latent_stats.normalize(vae.encode(to_pixels(x))[0])
+    z = _chunked(fn, frames_u8.reshape((-1,) + frames_u8.shape[-3:]), chunk)
     return z.reshape(lead + z.shape[1:])
 
-  def decode(self, vae_params, latents):
-    """Normalised latents [..., h, w, C] -> uint8 [..., H, W, 3]."""
+  def decode(self, vae_params, latents, chunk: int = 512):
+    """Normalised latents [..., h, w, C] -> uint8 [..., H, W, 3], `chunk` frames at a time (bounds the
+    decoder's full-resolution activations for big rollout batches)."""
     lead = latents.shape[:-3]
-    z = self.latent_stats.denormalize(latents.reshape((-1,) + latents.shape[-3:]))
-    img = to_uint8(self.vae(vae_params).decode(z))
+    vae = self.vae(vae_params)
+    fn = lambda z: to_uint8(vae.decode(self.latent_stats.denormalize(z)))
+    img = _chunked(fn, latents.reshape((-1,) + latents.shape[-3:]), chunk)
     return img.reshape(lead + img.shape[1:])
 
   def scaled_conditions(self, actions, camera, hand_eye):
@@ -228,6 +230,18 @@ class WorldModel:
     _, lats = jax.lax.scan(chunk, ctx0, jnp.arange(n_chunks))  # [n_chunks, B, q, h, w, C]
     lats = jnp.moveaxis(lats, 0, 1).reshape((lats.shape[1], n_chunks * q) + lats.shape[3:])[:, :horizon]
     return self.decode(params["tokenizer"], lats)
+
+
+def _chunked(fn, x, chunk: int):
+  """fn over the leading axis of x in chunks (lax.map), padding the last chunk; one chunk: a plain call."""
+  n = x.shape[0]
+  if n <= chunk:
+    return fn(x)
+  k = -(-n // chunk)
+  pad = k * chunk - n
+  xp = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
+  out = jax.lax.map(fn, xp.reshape((k, chunk) + x.shape[1:]))
+  return out.reshape((k * chunk,) + out.shape[2:])[:n]
 
 
 def window_psnr_ssim(pred_u8, target_u8):
