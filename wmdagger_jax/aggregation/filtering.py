@@ -14,8 +14,12 @@ Encoders (`filter.encoder`): "dinov2" (CLS token of DINOv2 ViT-S/14, the paper's
   "tokenizer"  the trained VAE's normalised posterior-mean latent [h, w, C], flattened (spatial layout
                kept: mean pooling would leave C numbers and no notion of where things are).
 "auto" picks "dinov2" when `filter.dinov2_weights` is set, else `filter.fallback`. The chosen name is
-recorded in every output. A randomly initialised DINOv2 is not offered as a fallback (its features
-carry no learned notion of similarity; measured in the filter stage's report when the sim is there).
+recorded in every output. A randomly initialised DINOv2 is not offered as a fallback unless measured
+to help: the filter stage measures it ("dinov2_random" in `filter.candidates`) against the simulator's
+ground truth beside the fallbacks (precision/recall, AUROC, Spearman of similarity vs terminal PSNR).
+Measured so far (push:tiny, 128 clips, a world model of 60 steps whose every terminal frame diverges,
+PSNR ~12.5 dB vs truth): Spearman(similarity, true terminal PSNR) pixels 0.97, tokenizer 0.84, so
+the ranking signal is there for both; the choice of default fallback awaits a trained world model.
 """
 
 from __future__ import annotations
