@@ -73,7 +73,7 @@ def make_rollout(env, policy_fn, *, execute_steps: int, max_steps: int | None = 
     (s, first), frames = jax.lax.scan(plan, (s, first0), jnp.arange(n_plans))
     out = {"success": first >= 0, "length": jnp.where(first >= 0, first, max_steps)}
     if record_video:
-      v = frames.reshape((n_plans * execute_steps, B) + frames.shape[2:])[:max_steps]
+      v = frames.reshape((n_plans * execute_steps, B) + frames.shape[3:])[:max_steps]
       out["video"] = jnp.concatenate([img0[None], v], 0).swapaxes(0, 1)
     return out
 

@@ -4,7 +4,8 @@ The soft body (MJX has no flex): 9 sphere particles (3 slide joints each) joined
 springs (structural + shear), self-collision off. Success: the particles' mean xy lies inside the
 target zone shrunk by `SUCCESS_MARGIN` (|dx|, |dy| < 0.04 m). The scripted expert (closed loop,
 privileged object state) lowers its closed fingers behind the bag, pushes it towards the zone centre
-correcting laterally every step, stops near the centre and lifts.
+correcting laterally every step, approaches again from above if it slipped around the bag, stops
+near the centre and lifts.
 """
 
 from __future__ import annotations
@@ -160,6 +161,10 @@ class PushTask:
     aligned = jnp.linalg.norm(rv) < 0.05
     nxt = jnp.where((phase <= 1) & reached & aligned, phase + 1, phase)
     nxt = jnp.where((phase == 2) & (gdist < es["stop_tol"]), 3, nxt)
+    # slipped around the bag (no longer behind it, or off its side): lift and approach again
+    rel = tcp[:2] - c
+    lost = (jnp.dot(rel, u) > -0.035) | (jnp.abs(jnp.dot(rel, lat)) > 0.035)
+    nxt = jnp.where((phase == 2) & (nxt == 2) & lost, 0, nxt)
     action = jnp.concatenate([pos, quat, jnp.zeros(1)])
     return action, dict(es, phase=nxt)
 
