@@ -57,7 +57,7 @@ def open_loop_harness(demos):
     target = np.stack([demos[e]["action"][s] for e, s in zip(ep, t)])
     chunk = np.asarray(policy.jitted(jnp.asarray(img), jnp.asarray(pose)))
     ok = np.linalg.norm(chunk[:, 0, :3] - target[:, :3], axis=-1) < 0.02
-    videos = [demos[ep[i]]["image"][:6] for i in range(num_videos)]
+    videos = np.stack([demos[ep[i]]["image"][:6] for i in range(num_videos)])  # an array, as the sim's
     return {"success": ok, "length": np.full(num_episodes, 1), "videos": videos}
   return harness
 

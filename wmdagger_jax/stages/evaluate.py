@@ -65,7 +65,8 @@ def evaluate_methods(config, policy_dir, out_dir, harness: Callable, *, methods=
     if success.shape != (e.num_episodes,) or length.shape != (e.num_episodes,):
       raise ValueError(f"the evaluation harness returned success {success.shape} / length {length.shape} "
                        f"for method {m!r}, expected [{e.num_episodes}] each")
-    for i, clip in enumerate(out.get("videos") or []):
+    videos = out.get("videos")
+    for i, clip in enumerate([] if videos is None else videos):
       wm_report.write_video(np.asarray(clip, np.uint8), out_dir / "videos" / f"{m}_{i}", scale=2)
     results[m] = {"success": success.tolist(), "length": length.tolist()}
     pipeline.write_json_atomic(done, results[m])
