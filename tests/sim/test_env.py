@@ -97,7 +97,7 @@ def mujoco_forward(env, d):
   return mjx.forward(env.model, d)
 
 
-def test_render_matches_mujoco_renderer(env, expert_traj):
+def test_render_matches_mujoco_renderer(env):
   """Same camera, same state: depth and segmentation against mujoco.Renderer (OSMesa)."""
   os.environ.setdefault("MUJOCO_GL", "osmesa")
   os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
@@ -105,9 +105,8 @@ def test_render_matches_mujoco_renderer(env, expert_traj):
     r = mujoco.Renderer(env.mj_model, H, W)
   except Exception as e:  # no GL here: nothing to compare with
     pytest.skip(f"mujoco.Renderer unavailable: {e}")
-  t = 30
-  sim = {k: v[0, t] for k, v in expert_traj["sim_state"].items()}
-  s = env.state_from_sim(sim)
+  s = jax.jit(env.reset)(jax.random.PRNGKey(11))  # the hand above the table, the bag and zone in view
+  sim = {k: np.asarray(v) for k, v in env.sim_state(s).items()}
   out = jax.jit(lambda d: env.render(d, rgb=True, depth=True, segmentation=True))(s.data)
   mj, d = env.mj_model, mujoco.MjData(env.mj_model)
   d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = sim["qpos"], sim["mocap_pos"], sim["mocap_quat"]
@@ -122,6 +121,7 @@ def test_render_matches_mujoco_renderer(env, expert_traj):
   depth = np.asarray(out["depth"])
   seg = np.asarray(out["segmentation"])
   hit = seg >= 0
+  assert len(np.unique(seg[hit])) >= 3  # table, bag particles, target zone / fingers
   agree = (seg == seg_ref)
   assert agree.mean() > 0.97, agree.mean()
   both = hit & agree
