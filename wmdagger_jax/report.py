@@ -151,7 +151,8 @@ def render_markdown(report: dict, out_dir) -> str:
     lines += [f"Closed-loop evaluation in the simulator: {n} episodes per method from the same fixed initial "
               "states (eval.seed); success rates with Wilson 95% intervals.", ""]
   lines += success_table(methods, MAIN_ORDER, "Success rates")
-  lines += success_table(methods, ABLATION_ORDER, "Ablations")
+  if any(m in methods for m in ABLATION_ORDER[1:]):
+    lines += success_table(methods, ABLATION_ORDER, "Ablations")
   for axis, sweep in (report.get("sweeps") or {}).items():
     if not sweep:
       continue
