@@ -104,7 +104,7 @@ KILL_SCRIPT = textwrap.dedent("""
   import os, signal, sys
   import numpy as np
   sys.path.insert(0, {tests!r})
-  from conftest import random_episode
+  from episode_factory import random_episode
   from wmdagger_jax.data import rlds
   eps = [random_episode(np.random.default_rng(i), 5) for i in range(6)]
   n = [0]

@@ -9,10 +9,10 @@ from wmdagger_jax.data import windows as W
 
 @pytest.fixture(scope="module")
 def episodes():
-  import conftest
+  import episode_factory
   rng = np.random.default_rng(3)
-  return [conftest.random_episode(rng, int(T), sim_state=False) for T in rng.integers(1, 12, size=9)] + \
-         [conftest.random_episode(rng, 1, sim_state=False), conftest.random_episode(rng, 15, sim_state=False)]
+  return [episode_factory.random_episode(rng, int(T), sim_state=False) for T in rng.integers(1, 12, size=9)] + \
+         [episode_factory.random_episode(rng, 1, sim_state=False), episode_factory.random_episode(rng, 15, sim_state=False)]
 
 
 def _mat(t, q_wxyz):
