@@ -27,6 +27,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from wmdagger_jax import geometry
 from wmdagger_jax.sim import render as sim_render
 
 FINGER_RANGE = 0.04  # metres of travel per finger (fully open)
@@ -44,40 +45,14 @@ class State:
 
 
 # --------------------------------------------------------------------------------------------------
-# Quaternion helpers (w, x, y, z), jnp, used inside jitted code.
+# Quaternion helpers (w, x, y, z), jnp, used inside jitted code: geometry.py's, under the short names
+# the tasks use.
 
-def quat_mul(a, b):
-  aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-  bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-  return jnp.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                    aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
-
-
-def quat_conj(q):
-  return q * jnp.array([1.0, -1.0, -1.0, -1.0])
-
-
-def quat_to_rotvec(q):
-  """Rotation vector [..., 3] (axis * angle, angle in [0, pi]) of unit quaternion q."""
-  q = jnp.where(q[..., :1] < 0, -q, q)
-  v = q[..., 1:]
-  s = jnp.linalg.norm(v, axis=-1, keepdims=True)
-  angle = 2.0 * jnp.arctan2(s, q[..., :1])
-  return v * jnp.where(s > 1e-9, angle / jnp.maximum(s, 1e-9), 2.0)
-
-
-def rotvec_to_quat(r):
-  a = jnp.linalg.norm(r, axis=-1, keepdims=True)
-  k = jnp.where(a > 1e-9, jnp.sin(a / 2) / jnp.maximum(a, 1e-9), 0.5)
-  return jnp.concatenate([jnp.cos(a / 2), r * k], -1)
-
-
-def quat_to_mat(q):
-  w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-  return jnp.stack([
-      jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-      jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-      jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+quat_mul = geometry.quat_multiply
+quat_conj = geometry.quat_conjugate
+quat_to_rotvec = geometry.quat_to_axis_angle  # angle in [0, pi]
+rotvec_to_quat = geometry.axis_angle_to_quat
+quat_to_mat = geometry.quat_to_matrix
 
 
 def yaw_down_quat(yaw):
@@ -149,7 +124,6 @@ class Env:
   @property
   def camera(self):
     """`geometry.pinhole(K, H, W)` of the eye-in-hand camera."""
-    from wmdagger_jax import geometry
     return geometry.pinhole(jnp.asarray(self.K, jnp.float32), self.height, self.width)
 
   def camera_pose(self, data: mjx.Data):
