@@ -44,14 +44,19 @@ def first_shard(x):
   return np.asarray(x.addressable_data(0))
 
 
-def main(out_path):
-  mesh = parallel.make_mesh()
+def world_model_setup():
+  """A tiny world model (16 px, 1 context + 2 target frames) on the synthetic plane camera."""
   tok = TokenizerSpec(4, 4, 8)
   dit_spec = DiTSpec(latent_channels=4, latent_hw=(4, 4), num_frames=3, patch_size=2, hidden_size=32, depth=1,
                      num_heads=2)
-  spec = WorldModelSpec(1, 2, (16, 16), tok, dit_spec)
-  wm = WorldModel(spec, LatentStats.identity(4), np.ones(7))
-  cam, he = sp.make_camera(16), jnp.eye(4)
+  wm = WorldModel(WorldModelSpec(1, 2, (16, 16), tok, dit_spec), LatentStats.identity(4), np.ones(7))
+  return wm, dit_spec, sp.make_camera(16), jnp.eye(4)
+
+
+def train_steps(mesh, num_steps=3):
+  """`num_steps` jitted world-model train steps on a fixed global batch of 8, split over `mesh`;
+  returns (losses, first 16 parameters of the first leaf)."""
+  wm, dit_spec, cam, he = world_model_setup()
   graphdef, params = nnx.split(VideoDiT(dit_spec, rngs=nnx.Rngs(0)), nnx.Param)
 
   def loss_fn(p, batch, rng):
@@ -68,11 +73,19 @@ def main(out_path):
            "actions": np.concatenate([poses, np.ones((GLOBAL_BATCH, 3, 1), np.float32)], -1)}
   batch = parallel.shard_batch(jax.tree.map(local_rows, batch), mesh)
   assert batch["latents"].shape[0] == GLOBAL_BATCH
+  assert len(batch["latents"].sharding.device_set) == mesh.devices.size
   losses = []
-  for _ in range(3):
+  for _ in range(num_steps):
     state, metrics = step(state, batch, jax.random.key(1))
     losses.append(float(first_shard(metrics["loss"])))
-  w = first_shard(jax.tree.leaves(state.params)[0]).ravel()[:16].tolist()
+  return losses, first_shard(jax.tree.leaves(state.params)[0]).ravel()[:16].tolist()
+
+
+def main(out_path):
+  mesh = parallel.make_mesh()
+  losses, w = train_steps(mesh)
+  wm, _, cam, he = world_model_setup()
+  r = np.random.default_rng(1)
 
   # Sharded synthesis: every process passes the full plan; BatchedRollout feeds each its slice.
   wm_params = wm.init_params(jax.random.key(2))

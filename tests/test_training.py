@@ -106,46 +106,16 @@ def test_resume_matches_uninterrupted(tmp_path):
 
 SHARDED = textwrap.dedent("""
   import json, sys
-  import jax, jax.numpy as jnp, numpy as np
-  from flax import nnx
-  from wmdagger_jax import parallel
-  from wmdagger_jax.models.dit import DiTSpec, VideoDiT
-  from wmdagger_jax.models.tokenizer import LatentStats, TokenizerSpec
-  from wmdagger_jax.models.world_model import WorldModel, WorldModelSpec, flow_training_loss
-  from wmdagger_jax.training.state import create_train_state, make_optimizer
-  from wmdagger_jax.training.steps import make_train_step
+  import jax
   sys.path.insert(0, "tests")
-  import synthetic_plane as sp
-  tok = TokenizerSpec(4, 4, 8)
-  dit_spec = DiTSpec(latent_channels=4, latent_hw=(4, 4), num_frames=3, patch_size=2, hidden_size=32, depth=1,
-                     num_heads=2)
-  spec = WorldModelSpec(1, 2, (16, 16), tok, dit_spec)
-  wm = WorldModel(spec, LatentStats.identity(4), np.ones(7))
-  cam, he = sp.make_camera(16), jnp.eye(4)
-  graphdef, params = nnx.split(VideoDiT(dit_spec, rngs=nnx.Rngs(0)), nnx.Param)
-  def loss_fn(p, batch, rng):
-    cond = wm.scaled_conditions(batch["actions"], cam, he)
-    return flow_training_loss(nnx.merge(graphdef, p), batch["latents"], cond, rng, context_frames=1)
-  def body(mesh, n):
-    opt, _ = make_optimizer(1e-3, 10, 1)
-    rep = parallel.replicated(mesh)
-    step = make_train_step(loss_fn, opt, state_sharding=rep)
-    state = jax.device_put(create_train_state(params, opt), rep)
-    r = np.random.default_rng(0)
-    poses = np.stack([sp.random_walk(r, 3) for _ in range(8)])
-    batch = {"latents": r.normal(size=(8, 3, 4, 4, 4)).astype(np.float32),
-             "actions": np.concatenate([poses, np.ones((8, 3, 1), np.float32)], -1)}
-    batch = parallel.shard_batch(batch, mesh)
-    assert len(batch["latents"].sharding.device_set) == n
-    losses = []
-    for i in range(2):
-      state, m = step(state, batch, jax.random.key(1))
-      losses.append(float(m["loss"]))
-    w = np.asarray(jax.tree.leaves(state.params)[0]).ravel()[:8].tolist()
+  from multihost_worker import train_steps
+  from wmdagger_jax import parallel
+  def run(n):
+    losses, w = train_steps(parallel.make_mesh(jax.devices()[:n]), num_steps=2)
     return {"losses": losses, "w": w}
-  run = lambda n: body(parallel.make_mesh(jax.devices()[:n]), n)
   print(json.dumps({"one": run(1), "four": run(4)}))
 """)
+
 
 
 def _run_sharded():
