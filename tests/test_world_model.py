@@ -52,6 +52,35 @@ def test_conditions_are_action2image_per_clip():
   np.testing.assert_allclose(got[:, 1, ..., :6], 0.0, atol=1e-6)  # the anchor frame has no motion
 
 
+def test_window_conditions_place_each_frame_at_its_own_camera():
+  """condition_source="pose": the ray map of window frame i is camera i relative to the last context
+  frame's camera (numpy: ΔO = o_i - o_{p-1}, ΔD = unit(R_i d - R_{p-1} d) per pixel); "action" is one step ahead."""
+  from wmdagger_jax.stages.world_model import build_windows
+  p, q, size = 2, 3, 16
+  eps = sp.make_episodes(2, 9, size=size, seed=3)
+  lat = np.zeros((sum(len(e["image"]) for e in eps), 4, 4, 4), np.float32)
+  spec = _spec(p=p, q=q, size=size)
+  cam, he = sp.make_camera(size), np.eye(4, dtype=np.float32)
+  rays = np.asarray(geometry.pixel_rays(cam.resize(4, 4)))  # [4, 4, 3] the latent grid's rays
+  for source, shift in (("pose", 0), ("action", 1)):
+    win = build_windows(eps, lat, p, q, source)
+    cond = np.asarray(conditions(spec, jnp.asarray(win.actions), cam, he))  # [N, p+q, 4, 4, 7]
+    for n in (0, 4, len(win.grid) - 1):
+      ep = eps[win.episode[n]]
+      t0 = int(win.grid[n, 0]) - (0 if win.episode[n] == 0 else len(eps[0]["image"]))
+      poses = np.concatenate([ep["pose"], ep["action"][-1:, :7]])  # pose[T] := the last action's target
+      T = np.asarray(geometry.pose_to_matrix(poses[:, :3], poses[:, 3:7]))
+      anchor = t0 + p - 1 + shift
+      for i in range(p + q):
+        ti = t0 + i + shift
+        np.testing.assert_allclose(cond[n, i, ..., :3], np.broadcast_to(T[ti, :3, 3] - T[anchor, :3, 3], (4, 4, 3)),
+                                   atol=1e-5)
+        dd = rays @ T[ti, :3, :3].T - rays @ T[anchor, :3, :3].T  # the paper's unit direction shift
+        nrm = np.linalg.norm(dd, axis=-1, keepdims=True)
+        d_ref = np.where(nrm > 1e-6, dd / np.maximum(nrm, 1e-12), 0.0)
+        np.testing.assert_allclose(cond[n, i, ..., 3:6], d_ref, atol=1e-5)
+
+
 @pytest.mark.parametrize("attention,injection", [("full", "concat"), ("factorized", "both")])
 def test_flop_count_matches_xla(attention, injection):
   spec = _spec(p=2, q=2, size=32, injection=injection, attention=attention).dit

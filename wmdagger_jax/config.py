@@ -77,6 +77,10 @@ def base_config() -> ml_collections.ConfigDict:
       mlp_ratio=4.0,
       condition="action2image",  # "action2image" ([dO, dD, g]) or "plucker" ([o x d, d, g])
       condition_frame="world",   # vectors of the ray map in "world" (the paper) or "anchor" camera frame
+      # The [t, q, g] that places each frame's camera: "pose" (the frame's own recorded EE pose and
+      # gripper: the ray map of frame i describes image i) or "action" (action[i], the target commanded
+      # after frame i = roughly the pose of frame i+1: one step ahead of its image; kept to measure it).
+      condition_source="pose",
       cond_injection="concat",   # "concat" (channels, GE-Sim), "add" (after patch embedding) or "both"
       attention="full",          # "full" spatio-temporal attention or "factorized" (spatial, then temporal)
       steps=20000,
@@ -281,6 +285,7 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "world_model.mlp_ratio": _positive,
     "world_model.condition": _one_of("action2image", "plucker"),
     "world_model.condition_frame": _one_of("world", "anchor"),
+    "world_model.condition_source": _one_of("pose", "action"),
     "world_model.cond_injection": _one_of("concat", "add", "both"),
     "world_model.attention": _one_of("full", "factorized"),
     "world_model.steps": _positive_int,

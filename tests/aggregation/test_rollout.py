@@ -43,12 +43,20 @@ def _hand_plan(m=3, k=2):
 
 def test_rollout_inputs_by_hand():
   ep, plan = _hand_episode(), _hand_plan(m=3, k=2)
-  acts = rollout.rollout_actions([ep], plan, [0], context=2)
+  acts = rollout.rollout_actions([ep], plan, [0], context=2)  # condition_source="pose"
   assert acts.shape == (1, 2 + 4, 8)
-  # context frames I_2, I_3 with actions a_2 (x 2.5) and a'_1 (the action after I_3 = I_m); then
+  # context frames I_2, I_3 with their own poses (x 2, 3; the anchor is the pivot pose x 3), then
+  # Î_1 .. Î_4 at a'_1 .. a'_4 (y 101 .. 104).
+  np.testing.assert_array_equal(acts[0, :, 0], [2, 3, 0, 0, 0, 0])
+  np.testing.assert_array_equal(acts[0, :, 1], [0, 0, 101, 102, 103, 104])
+  np.testing.assert_array_equal(acts[0, :2, 7], [1, 1])  # the context frames' observed gripper
+  old = rollout.rollout_actions([ep], plan, [0], context=2, condition_source="action")
+  # frame i paired with action[i]: a_2 (x 2.5) and a'_1 (the action after I_3 = I_m); then
   # a'_2 .. a'_4 for Î_1 .. Î_3 and a_m (x 3.5) after Î_4, which is back at the pivot.
-  np.testing.assert_array_equal(acts[0, :, 0], [2.5, 0, 0, 0, 0, 3.5])
-  np.testing.assert_array_equal(acts[0, :, 1], [0, 101, 102, 103, 104, 0])
+  np.testing.assert_array_equal(old[0, :, 0], [2.5, 0, 0, 0, 0, 3.5])
+  np.testing.assert_array_equal(old[0, :, 1], [0, 101, 102, 103, 104, 0])
+  with pytest.raises(ValueError, match="condition_source"):
+    rollout.rollout_actions([ep], plan, [0], context=2, condition_source="next")
   ctx = rollout.context_frames([ep], plan, [0], context=2)
   np.testing.assert_array_equal(ctx[0, :, 0, 0, 0], [2, 3])
   np.testing.assert_array_equal(rollout.real_frames([ep], plan)[0, 0, 0, 0], 3)
@@ -79,11 +87,11 @@ def test_virtual_episode_labels_by_hand(m, continuation, expected_len):
 
 class PlaneWorld:
   """Oracle world model of the plane scene (WorldModel.rollout's signature): future frame j is rendered
-  at the pose of the action before it (DESIGN.md alignment). corrupt: clip indices whose last frame is
-  replaced by noise (a hallucination the filter must catch)."""
+  at its own per-frame vector (condition_source="pose": the frame's camera pose). corrupt: clip indices
+  whose last frame is replaced by noise (a hallucination the filter must catch)."""
 
   def __init__(self, context, corrupt_every=0):
-    self.spec = ml_collections.ConfigDict({"context_frames": context})
+    self.spec = ml_collections.ConfigDict({"context_frames": context, "condition_source": "pose"})
     self.texture = sp.make_texture(0)
     self.corrupt_every = corrupt_every
     self.calls = 0
@@ -92,7 +100,7 @@ class PlaneWorld:
     self.calls += 1
     p = self.spec.context_frames
     acts = np.asarray(actions)
-    out = np.stack([sp.render(a[p - 1:-1, :7], camera, np.asarray(hand_eye), self.texture) for a in acts])
+    out = np.stack([sp.render(a[p:, :7], camera, np.asarray(hand_eye), self.texture) for a in acts])
     if self.corrupt_every:
       noise = np.random.default_rng(int(acts[0, 0, 0] * 1e6) % 2 ** 31).integers(0, 256, out.shape[2:], np.uint8)
       for i in range(len(out)):

@@ -81,7 +81,7 @@ def main(argv=None) -> dict:
                                 sampler=config.world_model.sampler)
   rows = np.arange(args.num_clips)
   ctx = rollout.context_frames(demos, plan, rows, p)
-  acts = rollout.rollout_actions(demos, plan, rows, p)
+  acts = rollout.rollout_actions(demos, plan, rows, p, spec.condition_source)
   t0 = time.time()
   roll(ctx[:s.batch_size], acts[:s.batch_size], jax.random.key(2))
   res["wm_first_batch_incl_compile_s"] = round(time.time() - t0, 2)

@@ -1,13 +1,17 @@
 """Batched world-model rollout of corrective plans, sim ground truth, shards, and D_virtual clips.
 
-Alignment (DESIGN.md: action[t] is the target commanded after observation t; the world model's
-windows pair frame i with action[i], `models/world_model.py`). The synthesised trajectory is
+Alignment (DESIGN.md: action[t] is the target commanded after observation t). The synthesised
+trajectory is
   frames   I_{m-p+1} .. I_m,  Î_1 .. Î_2k
   actions  a_{m-p+1} .. a_{m-1}, a'_1,  a'_2 .. a'_2k, a_m
-so the world model is called with the p real context frames and the p + 2k actions above
-(`rollout_actions`): the last context frame's action, the Action2Image anchor, is a'_1, and the action
-after Î_2k (back at the pivot pose) is the expert's a_m. With 2k > q the model rolls out
-autoregressively (`WorldModel.rollout`).
+where Î_j is the frame once the arm has reached a'_j, so Î_j's camera sits at a'_j. The world model is
+called with the p real context frames and, per frame, the [t, q, g] of its own camera
+(`rollout_actions`, world_model.condition_source = "pose", the default):
+  [pose_{m-p+1}, g_{m-p+1}] .. [pose_m, g_m],  a'_1 .. a'_2k
+with the Action2Image anchor the pivot pose (the last context frame's). With the older
+condition_source = "action" (frame i paired with action[i], one step ahead of its image) the vectors
+are the actions row above: a_{m-p+1} .. a_{m-1}, a'_1, a'_2 .. a'_2k, a_m. With 2k > q the model rolls
+out autoregressively (`WorldModel.rollout`).
 
 D_virtual keeps the recovery phase only (`virtual_episode`): frames Î_{k+1} .. Î_2k labelled a'_{k+2} ..
 a'_2k, a_m, followed by the expert's next `continuation` frames I_{m+1} .. with their actions, so a
@@ -28,14 +32,23 @@ import numpy as np
 from wmdagger_jax import parallel
 
 
-def rollout_actions(episodes: Sequence[dict], plan: dict, rows, context: int) -> np.ndarray:
-  """[n, p + 2k, 8] world-model actions for plan rows (see the module docstring)."""
+def rollout_actions(episodes: Sequence[dict], plan: dict, rows, context: int,
+                    condition_source: str = "pose") -> np.ndarray:
+  """[n, p + 2k, 8] per-frame world-model vectors for plan rows (see the module docstring)."""
+  if condition_source not in ("pose", "action"):
+    raise ValueError(f"condition_source={condition_source!r}; expected 'pose' or 'action'")
   out = []
   for r in np.asarray(rows):
     ep, m = episodes[plan["episode"][r]], int(plan["pivot"][r])
-    a = np.asarray(ep["action"], np.float32)
     syn = plan["actions"][r]
-    out.append(np.concatenate([a[m - context + 1:m], syn, a[m:m + 1]], axis=0))
+    if condition_source == "pose":
+      sl = slice(m - context + 1, m + 1)
+      ctx = np.concatenate([np.asarray(ep["pose"][sl], np.float32), np.asarray(ep["gripper"][sl], np.float32)[:, None]],
+                           axis=1)
+      out.append(np.concatenate([ctx, syn], axis=0))
+    else:
+      a = np.asarray(ep["action"], np.float32)
+      out.append(np.concatenate([a[m - context + 1:m], syn, a[m:m + 1]], axis=0))
   return np.stack(out).astype(np.float32)
 
 

@@ -3,10 +3,19 @@
 f_theta(I_{t-p:t}, a_{t-p:t+q}) -> I_{t:t+q}   (paper eq. 1)
 
 Latents: frames are encoded by the VAE (posterior mean) and normalised by `LatentStats`. The condition
-C_geo of a window is `geometry.action2image(anchor = action of the last context frame, actions of all
-p + q frames, camera, hand_eye)` computed directly on the latent grid (camera.resize), vmapped over the
-batch (camera and hand_eye shared), then divided by per-channel RMS `cond_scale` measured on the
-training windows (translations are centimetres; this makes every channel O(1)).
+C_geo of a window is `geometry.action2image(anchor = the [t, q, g] of the last context frame, the
+[t, q, g] of all p + q frames, camera, hand_eye)` computed directly on the latent grid (camera.resize),
+vmapped over the batch (camera and hand_eye shared), then divided by per-channel RMS `cond_scale`
+measured on the training windows (translations are centimetres; this makes every channel O(1)).
+
+Which [t, q, g] places frame i's camera is `spec.condition_source` (`frame_actions`):
+  "pose"    [pose[i], gripper[i]], the frame's own recorded end-effector pose: the ray map of frame i
+            describes image i, and the anchor is the pose of the last context frame (the paper's
+            "relative to the last context frame"). The default.
+  "action"  action[i], the target commanded after frame i (DESIGN.md), i.e. about the pose of frame
+            i+1: every ray map is one step ahead of its image. Measured worse (RESULTS.md); kept so
+            that the comparison can be rerun and for datasets whose poses are unreliable.
+The `actions` arguments below are these per-frame vectors, whichever the source.
 
 Functional API (params = {"tokenizer": nnx.State, "dit": nnx.State}):
   wm = WorldModel(spec, latent_stats, cond_scale)
@@ -43,6 +52,7 @@ class WorldModelSpec:
   dit: DiTSpec
   condition: str = "action2image"
   condition_frame: str = "world"
+  condition_source: str = "pose"
 
   @property
   def latent_hw(self) -> tuple[int, int]:
@@ -63,7 +73,21 @@ class WorldModelSpec:
                   num_frames=data.context_frames + data.future_frames, patch_size=wm.patch_size,
                   hidden_size=wm.hidden_size, depth=wm.depth, num_heads=wm.num_heads, mlp_ratio=wm.mlp_ratio,
                   cond_injection=wm.cond_injection, attention=wm.attention, dtype=wm.dtype)
-    return cls(data.context_frames, data.future_frames, image_size, tok, dit, wm.condition, wm.condition_frame)
+    return cls(data.context_frames, data.future_frames, image_size, tok, dit, wm.condition, wm.condition_frame,
+               wm.condition_source)
+
+
+CONDITION_SOURCES = ("pose", "action")
+
+
+def frame_actions(pose, gripper, action, source: str):
+  """The per-frame [t, q, g] vectors [..., 8] that place each frame's camera in C_geo (module
+  docstring): pose [..., 7], gripper [...], action [..., 8] of the same frames."""
+  if source == "pose":
+    return np.concatenate([np.asarray(pose, np.float32), np.asarray(gripper, np.float32)[..., None]], axis=-1)
+  if source == "action":
+    return np.asarray(action, np.float32)
+  raise ValueError(f"world_model.condition_source={source!r}; expected one of {CONDITION_SOURCES}")
 
 
 def conditions(spec: WorldModelSpec, actions, camera, hand_eye):

@@ -84,7 +84,7 @@ def synthesize(config, demos, out_dir, *, world_model, replay=None, progress=Non
   for i in it:
     rows = np.arange(i * s.shard_size, min(n, (i + 1) * s.shard_size))
     ctx = rollout.context_frames(demos, plan, rows, p)
-    acts = rollout.rollout_actions(demos, plan, rows, p)
+    acts = rollout.rollout_actions(demos, plan, rows, p, wm.spec.condition_source)
     t0 = time.time()
     frames = roll(ctx, acts, jax.random.fold_in(rng, i))
     dt = time.time() - t0

@@ -27,7 +27,7 @@ from wmdagger_jax import geometry, parallel, pipeline
 from wmdagger_jax.models.dit import DiTSpec, VideoDiT
 from wmdagger_jax.models.tokenizer import TokenizerSpec
 from wmdagger_jax.models.world_model import (WorldModel, WorldModelSpec, condition_scale, flow_training_loss,
-                                             window_psnr_ssim)
+                                             frame_actions, window_psnr_ssim)
 from wmdagger_jax.stages.tokenizer import (encode_frames, load_collect_episodes, load_params, load_tokenizer,
                                            save_params, write_png)
 from wmdagger_jax.training import checkpoint as ckpt_lib
@@ -57,12 +57,14 @@ class LatentWindows:
   episode: np.ndarray
 
 
-def build_windows(episodes, latents_flat, p: int, q: int) -> LatentWindows:
+def build_windows(episodes, latents_flat, p: int, q: int, condition_source: str = "pose") -> LatentWindows:
+  """Windows of p + q frames; `actions` are the per-frame condition vectors of `condition_source`
+  (models/world_model.py `frame_actions`)."""
   from wmdagger_jax.data import windows as wlib
   w = wlib.wm_windows(episodes, p, q, lazy_images=True, short="skip")
   images = w["images"]
-  return LatentWindows(latents_flat, images.grid, np.asarray(w["actions"], np.float32), images.flat,
-                       np.asarray(w["episode"]))
+  acts = frame_actions(w["poses"], w["gripper"], w["actions"], condition_source)
+  return LatentWindows(latents_flat, images.grid, acts, images.flat, np.asarray(w["episode"]))
 
 
 def window_sampler(num_windows: int, batch_size: int, seed: int):
@@ -91,7 +93,7 @@ def evaluate_condition(wm: WorldModel, params, win: LatentWindows, rows: np.ndar
   """PSNR/SSIM against the ground truth of predictions for windows `rows` with
     true      their own actions,
     shuffled  the actions of the window half the list away (another motion, relative to its own anchor),
-    zero      every action = the anchor action (no motion),
+    zero      every frame's vector = the anchor's, the last context frame's (no motion),
   plus two references without the DiT: copy_last (every target frame = the last context frame) and
   recon (the tokenizer's reconstruction of the true target frames: the ceiling)."""
   p = wm.spec.context_frames
@@ -141,7 +143,7 @@ def train_world_model(config, episodes, tokenizer_dir, out_dir, *, log=None, pro
                      f"{spec.tokenizer}")
   frames = np.concatenate([np.asarray(ep["image"]) for ep in episodes])
   latents = np.asarray(stats.normalize(jnp.asarray(encode_frames(vae, frames))), np.float32)
-  win = build_windows(episodes, latents, p, q)
+  win = build_windows(episodes, latents, p, q, spec.condition_source)
   # Hold out the windows of the last episode for sample videos / the condition check (when > 1 episode).
   held = win.episode == win.episode.max() if len(episodes) > 1 else np.zeros(len(win.episode), bool)
   train_rows, held_rows = np.flatnonzero(~held), np.flatnonzero(held)
@@ -206,6 +208,7 @@ def spec_from_dict(d: dict) -> WorldModelSpec:
   tok = TokenizerSpec(**d.pop("tokenizer"))
   dd = dict(d.pop("dit"))
   dd["latent_hw"] = tuple(dd["latent_hw"])
+  d.setdefault("condition_source", "action")  # world models saved before the key existed paired action[i]
   return WorldModelSpec(tokenizer=tok, dit=DiTSpec(**dd), image_size=tuple(d.pop("image_size")), **d)
 
 

@@ -114,8 +114,9 @@ class FoldTask:
     arc = centre + radius * (jnp.cos(theta) * u + jnp.sin(theta) * jnp.array([0.0, 0.0, 1.0]))
     q_arc = sim_env.quat_mul(sim_env.rotvec_to_quat(-theta * w), q_grasp)
     up = tcp.at[2].set(jnp.minimum(tcp[2] + 0.03, 0.15))
+    pinch = tcp.at[2].set(GRASP_Z)  # keep (or finish) the descent while the fingers close
     # phases: 0 above, 1 down, 2 close, 3 arc, 4 open, 5 up
-    way = jnp.select([phase == 0, phase == 1, phase == 3, phase == 5], [above, down, arc, up], tcp)
+    way = jnp.select([phase == 0, phase == 1, phase == 2, phase == 3, phase == 5], [above, down, pinch, arc, up], tcp)
     vmax = es["speed"] * jnp.select([phase == 0, phase == 1, phase == 3], [0.3, 0.1, 0.5], 0.1)
     pos = tcp + sim_env.clip_norm(way - tcp, vmax * env.control_dt)
     q_des = jnp.select([phase <= 2, phase == 3], [q_grasp, q_arc], q_cur)
@@ -124,9 +125,13 @@ class FoldTask:
     quat = sim_env.quat_mul(q_cur, sim_env.rotvec_to_quat(rv))
     g = jnp.where((phase <= 1) | (phase >= 4), 1.0, 0.0)
     reached = jnp.linalg.norm(way - pos) < 0.003
+    # the pinch height must be exact: with the TCP >= ~1 mm above GRASP_Z the fingertips meet the
+    # segment's round collision capsule above its equator and squeeze it into the table (measured:
+    # every failed fold had stopped 1.3-3 mm high under the 3 mm tolerance of `reached`)
+    at_grasp = jnp.linalg.norm(way - pos) < 3e-4
     aligned = jnp.linalg.norm(rv) < 0.03
     adv = jnp.select([phase == 0, phase == 1, phase == 2, phase == 3, phase == 4],
-                     [reached & aligned, reached & aligned, timer + 1 >= es["wait"],
+                     [reached & aligned, at_grasp & aligned, timer + 1 >= es["wait"],
                       (theta >= es["theta_max"]) & reached, timer >= 4], False)
     nxt = jnp.where(adv, jnp.minimum(phase + 1, 5), phase)
     es = dict(es, phase=nxt, timer=jnp.where(adv, 0, timer + 1), theta=theta, centre=centre, radius=radius)
