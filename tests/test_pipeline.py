@@ -150,6 +150,9 @@ def test_stage_selection_and_missing_dependency(tmp_path):
     ("filter.threshold", "median", r"filter\.threshold='median' is invalid"),
     ("eval.methods", "bc,magic", r"eval\.methods='bc,magic' is invalid"),
     ("run.stages", "collect,train", r"run\.stages"),
+    ("synthesis.workspace", "0,0,0,1,1", r"synthesis\.workspace='0,0,0,1,1' is invalid: expected 'sim', 'none' or six"),
+    ("synthesis.workspace", "0,0,0.5,1,1,0.2", r"synthesis\.workspace=.* x0 < x1, y0 < y1, z0 < z1"),
+    ("world_model.condition_source", "next_pose", r"world_model\.condition_source='next_pose' is invalid: expected one of 'pose', 'action'"),
 ])
 def test_impossible_values_are_named(path, value, match):
   cfg = load_config()

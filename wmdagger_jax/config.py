@@ -109,6 +109,9 @@ def base_config() -> ml_collections.ConfigDict:
       shard_size=512,            # clips per shard written (restart skips complete shards)
       continuation_steps=15,     # expert steps after m appended to each D_virtual clip (>= policy.horizon - 1)
       ground_truth=True,         # replay the simulator from sim_state at m (sim demos) for fidelity / P-R
+      # Box every deviation stays in: "sim" (the sim task's reachable TCP box, for sim data), "none",
+      # or six comma-separated numbers "x0,y0,z0,x1,y1,z1" (metres, world frame) for your robot.
+      workspace="sim",
   ))
   c.filter = ml_collections.ConfigDict(dict(
       encoder="auto",            # "auto" (dinov2 if weights given, else fallback), "dinov2", or a fallback name
@@ -214,6 +217,30 @@ def _in_range(lo, hi):
   return check
 
 
+def parse_workspace(v):
+  """synthesis.workspace -> "sim", None, or (lo [3], hi [3]); ValueError naming the problem."""
+  if v == "sim":
+    return "sim"
+  if v == "none":
+    return None
+  try:
+    x = [float(s) for s in str(v).split(",")]
+  except ValueError:
+    x = []
+  if len(x) != 6 or not all(math.isfinite(a) for a in x) or not all(x[i] < x[i + 3] for i in range(3)):
+    raise ValueError(f"synthesis.workspace={v!r}: expected 'sim', 'none' or 'x0,y0,z0,x1,y1,z1' (metres) "
+                     f"with x0 < x1, y0 < y1, z0 < z1")
+  return (tuple(x[:3]), tuple(x[3:]))
+
+
+def _workspace(v):
+  try:
+    parse_workspace(v)
+    return True, ""
+  except ValueError:
+    return False, "'sim', 'none' or six comma-separated numbers x0,y0,z0,x1,y1,z1 with x0 < x1, y0 < y1, z0 < z1"
+
+
 def _one_of(*options):
   def check(v):
     return v in options, "one of " + ", ".join(repr(o) for o in options)
@@ -310,6 +337,7 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "synthesis.batch_size": _positive_int,
     "synthesis.shard_size": _positive_int,
     "synthesis.continuation_steps": _nonneg_int,
+    "synthesis.workspace": _workspace,
     "filter.encoder": _one_of("auto", "dinov2", "tokenizer", "pixels"),
     "filter.fallback": _one_of("tokenizer", "pixels"),
     "filter.threshold": _one_of("mean", "quantile", "fixed", "none"),

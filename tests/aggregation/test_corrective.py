@@ -169,3 +169,60 @@ def test_synthesize_plan_shapes_and_constraint():
     assert _angles_deg(plan["direction"][i][None], motion[None])[0] >= 120.0 - 1e-3
     np.testing.assert_array_equal(plan["actions"][i, -1, :7], eps[e]["pose"][m])
   assert plan["step_length"] == pytest.approx(corrective.mean_step_length(eps))
+
+
+def test_feasible_directions_match_rejection_in_the_box():
+  """Near the table (the box floor 2 cm below the pivot, reach 3 cm: 42% of the cap is feasible) the
+  chosen directions are the cap restricted to directions whose deviation end stays in the box,
+  compared with brute-force rejection."""
+  n, reach = 3000, 0.03
+  m = np.array([0.0, 0.01, 0.02])  # the expert lifts and moves sideways: the cap points down
+  lo, hi = np.array([-1.0, -1.0, 0.0]), np.array([1.0, 1.0, 1.0])
+  pivot = np.array([0.1, 0.0, 0.02])
+  v, scale = corrective.feasible_directions(jax.random.key(3), jnp.tile(jnp.asarray(m, jnp.float32), (n, 1)),
+                                            jnp.tile(jnp.asarray(pivot, jnp.float32), (n, 1)), reach, 120.0, (lo, hi))
+  v, scale = np.asarray(v, np.float64), np.asarray(scale)
+  assert (scale == 1.0).all()  # 32 candidates all fail with probability 0.58^32 = 2e-8
+  end = pivot + reach * v
+  assert (end[:, 2] >= -1e-7).all() and (_angles_deg(v, np.broadcast_to(m, v.shape)) >= 120 - 1e-3).all()
+  ref = _rejection(np.random.default_rng(4), m, 120.0, 4 * n)
+  ref = ref[pivot[2] + reach * ref[:, 2] >= 0.0][:n]
+  for axis in range(3):
+    assert stats.ks_2samp(v[:, axis], ref[:, axis]).pvalue > 1e-3, axis
+  # Without the box the same cap puts a large share of the ends below the floor (what the box prevents).
+  free = np.asarray(corrective.sample_deviation_directions(jax.random.key(3), jnp.tile(jnp.asarray(m, jnp.float32),
+                                                                                         (n, 1)), 120.0))
+  assert np.mean(pivot[2] + reach * free[:, 2] < 0) > 0.2
+
+
+def test_feasible_directions_shorten_when_nothing_fits():
+  """A pivot in a tight box: no direction of the cap reaches 5 cm, so the step is scaled so the
+  deviation ends on the box (numpy: the first wall hit along the direction)."""
+  m = np.array([[0.0, 0.0, 0.01]])
+  pivot = np.array([[0.0, 0.0, 0.0]])
+  lo, hi = np.array([-0.01, -0.01, -0.01]), np.array([0.01, 0.01, 0.01])
+  v, scale = corrective.feasible_directions(jax.random.key(0), jnp.asarray(m, jnp.float32),
+                                            jnp.asarray(pivot, jnp.float32), 0.05, 120.0, (lo, hi))
+  v, s = np.asarray(v[0], np.float64), float(scale[0])
+  assert 0 < s < 1
+  t_hit = min((hi[i] if v[i] > 0 else lo[i]) / v[i] for i in range(3) if v[i] != 0)  # metres to the first wall
+  assert s * 0.05 == pytest.approx(t_hit, rel=1e-4)
+
+
+def test_synthesize_plan_keeps_every_action_in_the_workspace():
+  rng = np.random.default_rng(2)
+  t = 30
+  pos = (np.array([0.0, 0.0, 0.015]) + np.cumsum(rng.normal(scale=0.004, size=(t, 3)) * [1, 1, 0], 0)).astype(np.float32)
+  q = np.tile([1, 0, 0, 0], (t, 1)).astype(np.float32)
+  act = np.concatenate([np.roll(pos, -1, 0), q, np.ones((t, 1))], -1).astype(np.float32)
+  eps = [{"pose": np.concatenate([pos, q], -1), "gripper": np.ones(t, np.float32), "action": act}]
+  box = ((-0.5, -0.5, 0.008), (0.5, 0.5, 0.45))
+  plan = corrective.synthesize_plan(jax.random.key(1), eps, 500, 4, min_angle_deg=120.0, context=2, horizon=3,
+                                    step_length=0.01, workspace=box)
+  a = plan["actions"][..., :3]
+  assert (a >= np.array(box[0]) - 1e-6).all() and (a <= np.array(box[1]) + 1e-6).all()
+  for i in range(500):
+    np.testing.assert_array_equal(plan["actions"][i, -1, :7], eps[0]["pose"][plan["pivot"][i]])
+  free = corrective.synthesize_plan(jax.random.key(1), eps, 500, 4, min_angle_deg=120.0, context=2, horizon=3,
+                                    step_length=0.01)
+  assert (free["actions"][..., 2] < box[0][2]).any()  # the box mattered

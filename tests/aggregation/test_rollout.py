@@ -127,7 +127,8 @@ def _config(tmp_threshold="mean"):
   c = wm_config.base_config()
   wm_config.apply_tiny(c)
   c.data.context_frames = 2
-  c.synthesis.update(num_samples=24, deviation_steps=3, batch_size=4, shard_size=10, continuation_steps=15)
+  c.synthesis.update(num_samples=24, deviation_steps=3, batch_size=4, shard_size=10, continuation_steps=15,
+                     workspace="none")  # the plane scene is not a sim task
   c.filter.update(encoder="pixels", threshold=tmp_threshold, batch_size=8, candidates="pixels",
                   divergence_psnr=15.0)
   return c

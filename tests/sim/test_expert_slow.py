@@ -2,6 +2,9 @@
 real" (open-loop replay of a demo's actions from a slightly moved object fails often).
 
   timeout 3000 pytest tests/sim/test_expert_slow.py -m slow -q -s      # prints the measured rates
+  WMDAGGER_SIM_TASKS=fold timeout 1800 pytest tests/sim/test_expert_slow.py -m slow -q -s -k "rate or nothing"
+
+On CPU every rollout runs in batches of `expert.safe_batch` (8) envs (XLA:CPU deadlock, see there).
 """
 
 import os
@@ -33,7 +36,9 @@ STEPS = {"push": 80, "pick_place": 100, "insert": 130, "fold": 130}
 @pytest.fixture(scope="module", params=TASKS)
 def setup(request):
   name = request.param
-  env = sim_env.Env(tasks.get_task(name), image_size=(32, 32), max_episode_steps=STEPS[name])
+  # no rendering: success depends on physics only (the renderer reads the state after an
+  # optimization barrier and feeds nothing back), and it keeps the 600 CPU rollouts per task short
+  env = sim_env.Env(tasks.get_task(name), render=False, max_episode_steps=STEPS[name])
   fn = expert.rollout_fn(env, lambda _: expert.expert_controller(env, {"waypoint": 0.01, "timing": 0.15}),
                          STEPS[name])
   traj = expert.run_batches(fn, jax.random.PRNGKey(123), N, expert.safe_batch(N))

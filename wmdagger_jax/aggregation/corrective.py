@@ -14,6 +14,15 @@ target that follows observation t. Here:
   - the step length is the mean distance between consecutive commanded positions over the task data
     (`mean_step_length`), the displacement every synthesised action makes.
 
+Workspace: with a box `workspace = (lo [3], hi [3])` (the sim's reachable TCP positions, see
+`sim.env.Env.workspace`), a clip's deviation must stay inside it — otherwise the simulator clips the
+commanded pose while the world model renders the unclipped one, and the labels point at unreachable
+poses. `feasible_directions` draws `candidates` directions per clip on the cap at once and keeps the
+first whose furthest point t_m + k s v_d is inside the box: that is an exact draw from the cap
+restricted to the feasible directions (the first success of i.i.d. draws), with a fixed amount of work
+and no loop. A clip with no feasible candidate (a pivot in a corner) keeps its first candidate and
+shortens its step so that the deviation ends on the box (`step_scale` < 1 in the plan).
+
 Everything here is pure jnp and vmaps; `synthesize_plan` draws the whole plan of N clips at once.
 """
 
@@ -72,6 +81,32 @@ def sample_deviation_directions(rng: jax.Array, next_motion: jax.Array, min_angl
   s = jnp.sqrt(jnp.maximum(1.0 - c * c, 0.0))[:, None]
   v = c[:, None] * axis + s * (jnp.cos(phi)[:, None] * e1 + jnp.sin(phi)[:, None] * e2)
   return v / jnp.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def feasible_directions(rng: jax.Array, next_motion: jax.Array, pivot_t: jax.Array, reach: float,
+                        min_angle_deg: float, workspace, candidates: int = 32):
+  """Directions on the cap (`sample_deviation_directions`) whose deviation end pivot_t + reach v stays in
+  the box (module docstring). next_motion, pivot_t: [B, 3]; reach: k * step_length (metres);
+  workspace: (lo [3], hi [3]), widened per clip to hold its pivot (an observed pose may sit a hair
+  outside the commanded box). Returns (unit [B, 3], step_scale [B] in [0, 1]: 1 where a feasible
+  candidate exists, else the fraction of `reach` that ends on the box along the first candidate)."""
+  next_motion = jnp.asarray(next_motion, jnp.float32)
+  pivot_t = jnp.asarray(pivot_t, jnp.float32)
+  lo, hi = (jnp.asarray(x, jnp.float32) for x in workspace)
+  lo, hi = jnp.minimum(lo, pivot_t), jnp.maximum(hi, pivot_t)  # [B, 3]
+  b = next_motion.shape[0]
+  v = sample_deviation_directions(rng, jnp.repeat(next_motion, candidates, axis=0), min_angle_deg)
+  v = v.reshape(b, candidates, 3)
+  end = pivot_t[:, None] + reach * v
+  ok = jnp.all((end >= lo[:, None]) & (end <= hi[:, None]), axis=-1)  # [B, C]
+  first = jnp.argmax(ok, axis=1)
+  any_ok = ok.any(axis=1)
+  chosen = jnp.where(any_ok[:, None], v[jnp.arange(b), first], v[:, 0])
+  # Largest s in [0, 1] with pivot_t + s reach v inside the box, per axis (the pivot itself is inside).
+  room = jnp.where(chosen > 0, hi - pivot_t, jnp.where(chosen < 0, lo - pivot_t, jnp.inf))
+  with_room = jnp.where(chosen != 0, room / (reach * chosen), jnp.inf)
+  scale = jnp.clip(jnp.min(with_room, axis=-1), 0.0, 1.0)
+  return chosen, jnp.where(any_ok, 1.0, scale)
 
 
 def recovery_actions(pivot_action: jax.Array, direction: jax.Array, step_length: float, k: int, *,
@@ -168,14 +203,16 @@ def pivot_actions(episodes: Sequence[dict], episode_idx, pivot) -> np.ndarray:
 
 def synthesize_plan(rng: jax.Array, episodes: Sequence[dict], n: int, k: int, *, min_angle_deg: float,
                     context: int, horizon: int, step_length: float | None = None,
-                    rotation_deg: float = 0.0) -> dict[str, np.ndarray]:
+                    rotation_deg: float = 0.0, workspace=None) -> dict[str, np.ndarray]:
   """The plan of n synthesised clips over the expert `episodes`.
 
   context / horizon: see `sample_pivots` (horizon >= 1 steps must follow m). step_length: metres per
-  action, default `mean_step_length(episodes)`. Returns numpy arrays:
+  action, default `mean_step_length(episodes)`. workspace: None or (lo [3], hi [3]) metres, the box
+  every deviation stays in (module docstring). Returns numpy arrays:
     episode [n] int32, pivot [n] int32, direction [n, 3] unit, next_motion [n, 3] metres,
     pivot_action [n, 8], actions [n, 2k, 8] (a'_{1:2k}), rotation_axis [n, 3],
-    step_length [] metres, min_angle_deg [].
+    step_scale [n] (1, or < 1 where the box forced a shorter deviation), step_length [] metres,
+    min_angle_deg [].
   """
   if n < 1:
     raise ValueError(f"synthesis.num_samples must be >= 1, got {n}")
@@ -184,14 +221,22 @@ def synthesize_plan(rng: jax.Array, episodes: Sequence[dict], n: int, k: int, *,
   k_piv, k_dir, k_rot = jax.random.split(rng, 3)
   ep, pv = sample_pivots(k_piv, [len(e["action"]) for e in episodes], n, context, horizon)
   motion = next_motions(episodes, ep, pv)
-  direction = sample_deviation_directions(k_dir, jnp.asarray(motion), min_angle_deg)
+  pivots = jnp.asarray(pivot_actions(episodes, ep, pv))
+  if workspace is None:
+    direction = sample_deviation_directions(k_dir, jnp.asarray(motion), min_angle_deg)
+    scale = jnp.ones((n,), jnp.float32)
+  else:
+    lo, hi = (np.asarray(x, np.float32).reshape(3) for x in workspace)
+    if not (lo < hi).all():
+      raise ValueError(f"workspace lo {lo.tolist()} must be below hi {hi.tolist()} on every axis")
+    direction, scale = feasible_directions(k_dir, jnp.asarray(motion), pivots[:, :3], k * step_length,
+                                           min_angle_deg, (lo, hi))
   rot_axis = jax.random.normal(k_rot, (n, 3))
   rot_axis = rot_axis / jnp.linalg.norm(rot_axis, axis=-1, keepdims=True)
-  pivots = jnp.asarray(pivot_actions(episodes, ep, pv))
-  build = jax.vmap(lambda p, d, ax: recovery_actions(p, d, step_length, k, rotation_axis=ax,
-                                                     rotation_deg=rotation_deg))
-  actions = build(pivots, direction, rot_axis)
+  build = jax.vmap(lambda p, d, s, ax: recovery_actions(p, d, s * step_length, k, rotation_axis=ax,
+                                                        rotation_deg=rotation_deg))
+  actions = build(pivots, direction, scale, rot_axis)
   return dict(episode=np.asarray(ep), pivot=np.asarray(pv), direction=np.asarray(direction),
               next_motion=motion, pivot_action=np.asarray(pivots), actions=np.asarray(actions),
-              rotation_axis=np.asarray(rot_axis), step_length=np.float32(step_length),
-              min_angle_deg=np.float32(min_angle_deg))
+              rotation_axis=np.asarray(rot_axis), step_scale=np.asarray(scale, np.float32),
+              step_length=np.float32(step_length), min_angle_deg=np.float32(min_angle_deg))

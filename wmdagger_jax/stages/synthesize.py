@@ -32,12 +32,27 @@ def load_demos(collect_dir) -> list[dict]:
   return eps
 
 
+def plan_workspace(config, demos):
+  """The box deviations stay in (config `synthesis.workspace`): None, or (lo [3], hi [3]) metres.
+  "sim" is the sim task's reachable TCP box (`sim.env.Env.workspace`) for sim demos, None otherwise."""
+  from wmdagger_jax import config as wm_config
+  ws = wm_config.parse_workspace(config.synthesis.workspace)
+  if ws != "sim":
+    return ws
+  if not rollout.has_sim_state(demos):
+    return None
+  from wmdagger_jax.sim.env import make_env
+  box = make_env(config.sim, render=False).workspace
+  return (tuple(map(float, box[0])), tuple(map(float, box[1])))
+
+
 def make_plan(config, demos) -> dict:
   s = config.synthesis
   return corrective.synthesize_plan(
       jax.random.fold_in(jax.random.key(config.seed), 6), demos, s.num_samples, s.deviation_steps,
       min_angle_deg=s.min_angle_deg, context=config.data.context_frames,
-      horizon=max(1, s.continuation_steps), rotation_deg=s.rotation_deviation_deg)
+      horizon=max(1, s.continuation_steps), rotation_deg=s.rotation_deviation_deg,
+      workspace=plan_workspace(config, demos))
 
 
 def load_or_make_plan(out_dir, config, demos) -> dict:
@@ -103,6 +118,7 @@ def synthesize(config, demos, out_dir, *, world_model, replay=None, progress=Non
           "deviation_steps": int(s.deviation_steps), "context_frames": int(p),
           "continuation_steps": int(s.continuation_steps), "step_length_m": float(plan["step_length"]),
           "min_angle_deg": float(s.min_angle_deg), "ground_truth": replay is not None,
+          "shortened_by_workspace": int(np.sum(plan.get("step_scale", np.ones(n)) < 1.0)),
           "world_model_seconds": round(t_wm, 2), "ground_truth_seconds": round(t_gt, 2),
           "world_model_clips_per_s": round(done / t_wm, 2) if done and t_wm else None}
   if parallel.is_main_process():

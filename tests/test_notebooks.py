@@ -1,0 +1,197 @@
+"""The Colab-style notebooks of notebooks/: committed clean, and executed top to bottom (slow).
+
+Each notebook runs with nbclient on the `python3` kernel in a fresh temporary directory (its run
+directories land there), with WMDAGGER_REPO pointing at this checkout so that the install cell finds
+the package and the config files. What a notebook produced is then checked against independent
+references: files it wrote (report.json against the per-episode flags and the Wilson formula), its
+outputs (the figures and videos it displayed), and, through a check cell appended to the executed copy
+and run in the same kernel, the arrays it computed (numpy / scipy / zarr recomputations).
+
+Measured on the shared 2-core machine: each notebook takes several minutes (MJX and XLA compiles on
+CPU dominate), so every execution test is `slow`.
+"""
+
+import json
+import math
+import os
+import pathlib
+
+import nbformat
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+NB_DIR = ROOT / "notebooks"
+EXPECTED = ("01_quickstart.ipynb", "02_world_model.ipynb", "03_bring_your_own_data.ipynb")
+
+
+def _code_cells(nb):
+  return [c for c in nb.cells if c.cell_type == "code"]
+
+
+@pytest.mark.parametrize("name", EXPECTED)
+def test_committed_notebook_is_clean(name):
+  """nbformat 4, valid, no outputs, no execution counts, the python3 kernel, an install cell first."""
+  path = NB_DIR / name
+  nb = nbformat.read(path, as_version=4)
+  nbformat.validate(nb)
+  assert nb.nbformat == 4
+  assert nb.metadata["kernelspec"]["name"] == "python3"
+  for i, c in enumerate(nb.cells):
+    if c.cell_type == "code":
+      assert c.outputs == [], f"{name}: code cell {i} has outputs"
+      assert c.execution_count is None, f"{name}: code cell {i} has execution_count {c.execution_count}"
+    assert "attachments" not in c or not c.attachments, f"{name}: cell {i} has attachments"
+  first = _code_cells(nb)[0].source
+  assert "%pip install" in first and "find_spec(\"wmdagger_jax\")" in first
+
+
+def test_no_other_notebooks_uncleaned():
+  """Every notebook in notebooks/ is one of the tested ones (a new one needs its test)."""
+  assert sorted(p.name for p in NB_DIR.glob("*.ipynb")) == sorted(EXPECTED)
+
+
+# ------------------------------------------------------------------------------------------ execution
+
+
+def execute(name, cwd, monkeypatch, check_cell: str | None = None):
+  """Runs notebooks/<name> in cwd (and check_cell after it, in the same kernel); returns the executed
+  notebook. A failing cell raises nbclient's CellExecutionError with the cell's traceback."""
+  from nbclient import NotebookClient
+  nb = nbformat.read(NB_DIR / name, as_version=4)
+  if check_cell:
+    nb.cells.append(nbformat.v4.new_code_cell(check_cell))
+  monkeypatch.setenv("WMDAGGER_REPO", str(ROOT))
+  monkeypatch.setenv("JAX_PLATFORMS", "cpu")
+  client = NotebookClient(nb, timeout=1500, kernel_name="python3", resources={"metadata": {"path": str(cwd)}})
+  client.execute()
+  return nb
+
+
+def outputs_of(nb, marker: str) -> list:
+  """Outputs of the code cell whose source contains `marker` (exactly one)."""
+  cells = [c for c in _code_cells(nb) if marker in c.source]
+  assert len(cells) == 1, f"{len(cells)} cells contain {marker!r}"
+  return cells[0].outputs
+
+
+def has_mime(outputs, mime: str) -> bool:
+  return any(mime in o.get("data", {}) for o in outputs if o.get("output_type") in ("display_data", "execute_result"))
+
+
+def wilson(k: int, n: int, z: float = 1.959963984540054):
+  """Wilson score interval, written out (independent of wmdagger_jax.stats)."""
+  p = k / n
+  centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+  half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+  return max(0.0, centre - half), min(1.0, centre + half)
+
+
+@pytest.mark.slow
+def test_quickstart_notebook(tmp_path, monkeypatch):
+  nb = execute("01_quickstart.ipynb", tmp_path, monkeypatch)
+  wd = tmp_path / "runs" / "quickstart_tiny_fast"
+  for stage in ("collect", "tokenizer", "world_model", "synthesize", "filter", "policy", "evaluate", "report"):
+    assert (wd / stage / "_stage.json").exists(), f"stage {stage} did not complete"
+  rep = json.loads((wd / "report.json").read_text())
+  results = json.loads((wd / "evaluate" / "results.json").read_text())
+  assert set(rep["methods"]) == {"bc", "wm_dagger"}
+  for m, e in rep["methods"].items():
+    flags = results["methods"][m]["success"]
+    assert len(flags) == e["n_episodes"] == 8
+    assert e["successes"] == sum(flags) and 0.0 <= e["success_rate"] <= 1.0
+    assert e["success_rate"] == pytest.approx(sum(flags) / 8)
+    assert e["ci95"] == pytest.approx(list(wilson(sum(flags), 8)), abs=1e-9)
+  assert rep["methods"]["wm_dagger"]["train"]["virtual"] == json.loads(
+      (wd / "filter" / "_stage.json").read_text())["summary"]["num_virtual_episodes"]
+  # what the notebook showed: the demo and rollout GIFs, the report table, the loss curves
+  assert has_mime(outputs_of(nb, 'run_stages("collect")'), "image/gif")
+  shown = outputs_of(nb, "display(Markdown(")
+  md = [o["data"]["text/markdown"] for o in shown if "text/markdown" in o.get("data", {})]
+  assert md and "| Standard BC |" in md[0] and "| WM-DAgger (ours) |" in md[0]
+  text = "".join(o.get("text", "") for o in shown if o.get("output_type") == "stream")
+  assert f"success {rep['methods']['bc']['successes']}/8" in text
+  assert has_mime(outputs_of(nb, 'videos = report["videos"]'), "image/gif")
+  assert has_mime(outputs_of(nb, "metrics.jsonl"), "image/png")
+
+
+CHECK_02 = r'''
+from scipy.spatial.transform import Rotation
+# ray maps: ΔO of "right 5 cm" is the camera's x axis times 5 cm, in the world frame; ΔD of a translation is 0
+R_ee = Rotation.from_quat(np.asarray(anchor[3:7], np.float64), scalar_first=True).as_matrix()
+R_ref = R_ee @ np.asarray(hand_eye, np.float64)[:3, :3]
+np.testing.assert_allclose(maps["right 5 cm"][-1, ..., :3], np.broadcast_to(R_ref[:, 0] * 0.05, (camera.height, camera.width, 3)), atol=1e-5)
+assert np.abs(maps["right 5 cm"][..., 3:6]).max() == 0 and np.abs(maps["roll 30 deg"][-1, ..., 3:6]).max() > 0.1
+np.testing.assert_allclose(maps["close gripper"][-1, ..., 6], 0.0)
+# six motions: the simulator's tool moved along the camera axes (within 1 cm, workspace limits applied)
+assert true_frames.shape == pred_frames.shape == (6, L) + demos[0]["image"].shape[1:]
+assert pred_frames.dtype == true_frames.dtype == np.uint8
+target = np.clip(anchor[:3] + np.stack([sign * L * step * R_ref[:, axis] for axis, sign in axes_cam]),
+                 env.workspace[0], env.workspace[1])
+moved = np.asarray(true["pose"])[:, -1, :3]
+assert np.abs(moved - target).max() < 0.01, (moved, target)
+finals = true_frames[:, -1].astype(np.float64)
+assert min(np.abs(finals[i] - finals[j]).mean() for i in range(6) for j in range(i)) > 0.5  # six different views
+# PSNR per step, written out
+mse = ((pred_frames.astype(np.float64) - true_frames) ** 2).mean(axis=(2, 3, 4))
+np.testing.assert_allclose(psnr_model, (10 * np.log10(255.0 ** 2 / mse)).mean(0), rtol=1e-9)
+assert psnr_model.shape == (L,) and np.all((psnr_model > 3) & (psnr_model < 60))
+print("CHECK_OK")
+'''
+
+
+@pytest.mark.slow
+def test_world_model_notebook_trains_its_own_model(tmp_path, monkeypatch):
+  """Run alone (no quickstart run directory): the notebook trains the short world model itself."""
+  nb = execute("02_world_model.ipynb", tmp_path, monkeypatch, CHECK_02)
+  wd = tmp_path / "runs" / "quickstart_tiny_fast"
+  assert (wd / "world_model" / "_stage.json").exists() and not (wd / "synthesize").exists()
+  assert has_mime(outputs_of(nb, "maps = {k:"), "image/png")  # the ray maps
+  assert has_mime(outputs_of(nb, "env.replay_from"), "image/png")  # the six-direction figure
+  fid = outputs_of(nb, "psnr_model = ")
+  assert has_mime(fid, "image/png")
+  lines = [ln for o in fid if o.get("output_type") == "stream" for ln in o["text"].splitlines() if ln.startswith("step")]
+  assert len(lines) == 8
+  assert "CHECK_OK" in "".join(o.get("text", "") for o in nb.cells[-1].outputs)
+
+
+CHECK_03 = r'''
+import zarr
+from scipy.spatial.transform import Rotation
+from wmdagger_jax.data.episodes import episodes_equal
+store = zarr.storage.ZipStore(str(UMI_ZIP), mode="r")
+root = zarr.open_group(store=store, mode="r")
+ends = root["meta/episode_ends"][:]
+pos, rotvec = root["data/robot0_eef_pos"][:], root["data/robot0_eef_rot_axis_angle"][:]
+width, rgb = root["data/robot0_gripper_width"][:, 0], root["data/camera0_rgb"][:]
+store.close()
+assert ends.tolist() == [40, 80, 120, 160] and len(episodes) == 4
+assert all(episodes_equal(a, b) for a, b in zip(episodes, umi.read_umi(str(UMI_ZIP), INTRINSICS, task="reach")))
+flat = {k: np.concatenate([e[k] for e in episodes]) for k in ("image", "pose", "gripper")}
+np.testing.assert_array_equal(flat["image"], rgb)  # lossless JPEG-XL
+np.testing.assert_array_equal(flat["pose"][:, :3], pos)
+np.testing.assert_allclose(Rotation.from_quat(flat["pose"][:, 3:7], scalar_first=True).as_matrix(),
+                           Rotation.from_rotvec(rotvec.astype(np.float64)).as_matrix(), atol=1e-5)
+np.testing.assert_allclose(flat["gripper"], width / width.max(), rtol=1e-6)
+# aggregation: the plan, the rolled-out clips, the filter's choice and D_virtual agree
+k = config.synthesis.deviation_steps
+assert frames.shape == (config.synthesis.num_samples, 2 * k, H, W, 3) and frames.dtype == np.uint8
+assert len(d_virtual) == int(keep.sum()) == filt["num_kept"] > 0
+np.testing.assert_array_equal(keep, sim >= np.mean(np.asarray(sim, np.float64)))  # the "mean" threshold
+for v in d_virtual:
+  r = v["meta"]["clip"]
+  assert keep[r] and v["source"] == "virtual"
+  np.testing.assert_array_equal(v["image"][:k], frames[r, k:])  # the recovery phase
+  np.testing.assert_allclose(v["pose"][k - 1], plan["pivot_action"][r, :7], atol=1e-6)  # back at the pivot
+print("CHECK_OK")
+'''
+
+
+@pytest.mark.slow
+def test_bring_your_own_data_notebook(tmp_path, monkeypatch):
+  nb = execute("03_bring_your_own_data.ipynb", tmp_path, monkeypatch, CHECK_03)
+  out = tmp_path / "runs" / "byod"
+  assert (out / "dataset.zarr.zip").exists() and (out / "rlds" / "round_000").is_dir()
+  assert (out / "filter" / "d_virtual").is_dir()
+  assert has_mime(outputs_of(nb, "np.linspace(0, len(ep[\"image\"]) - 1, 4)"), "image/png")
+  assert has_mime(outputs_of(nb, "show = [int(np.argmax(sim))"), "image/png")
+  assert "CHECK_OK" in "".join(o.get("text", "") for o in nb.cells[-1].outputs)
