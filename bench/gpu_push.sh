@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# The push comparison on one GPU: the whole pipeline in WORKDIR, then its small artefacts (stage
+# summaries, report, sample images, videos, metrics) copied to $OUT (the device tool's return folder).
+#   bash bench/gpu_push.sh WORKDIR SECONDS [--config.key=value ...]
+# Stage times are in WORKDIR/<stage>/_stage.json ("seconds"); the run resumes if started again.
+set -u
+W=$1; LIMIT=$2; shift 2
+OUT=${OUT:-/tmp/gpu_push_out}
+mkdir -p "$OUT"
+python - <<'PY' | tee "$OUT/device.txt"
+import jax; d = jax.devices()[0]
+print("device:", d.platform, d.device_kind, "x", jax.device_count(), "jax", jax.__version__)
+PY
+start=$(date +%s)
+timeout "$LIMIT" python -m wmdagger_jax.train --config configs/push.py:gpu --workdir "$W" "$@" \
+  > >(tee "$OUT/train.log" | grep --line-buffered -v "it/s]$" | tail -c 20000) 2> "$OUT/train.err"
+echo "rc=$? wall=$(( $(date +%s) - start ))s" | tee -a "$OUT/train.log"
+tail -c 6000 "$OUT/train.err"
+# small artefacts back: everything except datasets, checkpoints, parameters and shards
+(cd "$W" && find . -type f \( -name '*.json' -o -name '*.jsonl' -o -name '*.md' -o -name '*.png' \
+   -o -name '*.gif' -o -name '*.mp4' -o -name '*.txt' \) -size -8M \
+   -not -path '*/checkpoints/*' -not -path '*/ckpt/*' -not -path '*/params/*' -not -path '*/shards/*' \
+   -not -path '*/demos/*' -not -path '*/play/*' | tar -cf - -T - ) | (mkdir -p "$OUT/run" && cd "$OUT/run" && tar -xf -)
+du -sh "$OUT/run"
+for f in "$W"/*/_stage.json; do python -c "
+import json,sys; d=json.load(open('$f')); print('$f'.split('/')[-2], round(d.get('seconds',0),1), json.dumps(d.get('summary',{}))[:600])"; done
