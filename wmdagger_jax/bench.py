@@ -57,11 +57,16 @@ def _actions(rng, b, t):
   return np.concatenate([pos, q, np.ones((b, t, 1))], -1).astype(np.float32)
 
 
-def build(size: str, image_size=None, attention_impl=None, attention="full", cond_injection="concat", dtype=None):
+def build(size: str, image_size=None, attention_impl=None, attention="full", cond_injection="concat", dtype=None,
+          overrides=None):
   from wmdagger_jax.models.dit import DiTSpec
   from wmdagger_jax.models.tokenizer import LatentStats, TokenizerSpec
   from wmdagger_jax.models.world_model import WorldModel, WorldModelSpec
   s = dict(SIZES[size])
+  unknown = set(overrides or {}) - set(s)
+  if unknown:
+    raise ValueError(f"unknown size keys {sorted(unknown)}; expected some of {sorted(s)}")
+  s.update(overrides or {})
   img = image_size or s["image_size"]
   dt = dtype or s["dtype"]
   f = s["downsample"]
@@ -154,10 +159,20 @@ def main(argv=None):
   ap.add_argument("--attention", default="full", choices=["full", "factorized"])
   ap.add_argument("--steps", type=int, default=20)
   ap.add_argument("--skip-sample", action="store_true")
+  ap.add_argument("--set", action="append", default=[], metavar="KEY=INT",
+                  help="override a size key, e.g. --set batch_size=128 --set hidden_size=768 (repeatable)")
   a = ap.parse_args(argv)
+  overrides = {}
+  for kv in a.set:
+    k, _, v = kv.partition("=")
+    try:
+      overrides[k] = float(v) if k == "mlp_ratio" else int(v)
+    except ValueError:
+      raise SystemExit(f"--set {kv!r}: expected KEY=INTEGER") from None
   dev = jax.devices()[0]
   print(f"device: {dev.platform} {getattr(dev, 'device_kind', '')} x{jax.device_count()}, jax {jax.__version__}")
-  kw = dict(image_size=a.image_size, attention_impl=a.attention_impl, attention=a.attention)
+  kw = dict(image_size=a.image_size, attention_impl=a.attention_impl, attention=a.attention,
+            overrides=overrides or None)
   res = {"size": a.size, "device": getattr(dev, "device_kind", dev.platform), **{k: v for k, v in kw.items() if v}}
   res["train"] = bench_train(a.size, steps=a.steps, **kw)
   print("train:", json.dumps(res["train"]))
