@@ -81,3 +81,18 @@ def test_open_loop_replay_fails_often(setup, shift):
   assert closed >= 0.9
   if shift >= 0.04:
     assert open_loop <= 0.8
+
+
+@pytest.mark.skipif("pick_place" not in TASKS, reason="pick_place not selected")
+def test_pick_place_unseen_objects_expert_success_rate():
+  """The expert on the 2 held-out object variants (sphere, flat box), same 100 initial-state keys."""
+  env = sim_env.Env(tasks.get_task("pick_place", objects="unseen"), render=False,
+                    max_episode_steps=STEPS["pick_place"])
+  fn = expert.rollout_fn(env, lambda _: expert.expert_controller(env, {"waypoint": 0.01, "timing": 0.15}),
+                         STEPS["pick_place"])
+  traj = expert.run_batches(fn, jax.random.PRNGKey(123), N, expert.safe_batch(N))
+  var = traj["sim_state"]["task_variant"][:, 0]
+  assert set(np.round(var).astype(int)) <= {3, 4}
+  rate = traj["success"][:, -1].mean()
+  print(f"\n[pick_place unseen] expert success over {N} initial states: {rate:.3f}")
+  assert rate >= 0.95

@@ -1,7 +1,12 @@
 <!-- Insert a thin plate (7 x 1.2 x 6 cm) into a narrow slot (gap 18 mm: 3 mm each side; 10.4 cm
      long for the 7 cm plate). The slot (walls 4 cm high on a 8 mm base) is a mocap body so its pose
      is randomised per episode. Collision bits as pick_place.xml; the gripper does not collide with
-     the slot. -->
+     the slot. Left off on purpose (see pick_place.xml): giving the 5 slot boxes conaffinity 6 raised
+     MJX's contact slots 36 -> 96 and the HLO flops of one mjx.step 2.6e6 -> 6.6e6 (+153%; fingers vs
+     the 4 walls only: 68 slots, +82%), and CPU physics steps/s fell 64% (2465 -> 880, 8 envs,
+     interleaved runs). With the plate fully inserted the expert's fingertips stay 3-7 mm above the
+     wall tops (TCP 15 mm above the plate centre), so the expert never needs these contacts; the
+     plate itself collides with the slot. -->
 <mujoco model="insert">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="0.005" iterations="4" ls_iterations="8" integrator="implicitfast" cone="pyramidal">

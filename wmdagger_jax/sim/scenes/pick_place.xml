@@ -1,6 +1,14 @@
 <!-- Pick a rigid object (one of 5 variants: 3 seen, 2 unseen) and drop it into a bin.
      Table top at z = 0, metres. Collision bits: 1 = table and bin, 2 = objects, 4 = gripper (the
-     gripper does not collide with the table or the bin walls). Unused variants are parked off-table
+     gripper does not collide with the table or the bin walls). Gripper-bin contacts are left off on
+     purpose: MJX (impl="jax") has no dynamic broadphase, so every candidate geom pair costs a full
+     narrowphase and solver rows on every step, touching or not. Measured (2026-12-13, CPU, mjx 3.17):
+     giving the 5 bin boxes conaffinity 6 (palm + 2 fingers x 5 boxes = 15 box-box pairs) raised the
+     contact slots 135 -> 195 and the HLO flops of one mjx.step 3.5e7 -> 5.0e7 (+43%; fingers vs the
+     4 side walls only: 167 slots, +23%), CPU physics steps/s fell 23% (8 envs, interleaved runs) and
+     the rollout's compile time doubled. The experts never bring the gripper near the walls (they carry
+     at 11 cm and drop from above), so only play data and learned policies can pass a finger through a
+     wall; objects do collide with the bin. Unused variants are parked off-table
      at x >= 1 m (out of view, resting on the infinite table plane). The bin is a mocap body so its
      position is randomised per episode. Gripper: see push.xml. -->
 <mujoco model="pick_place">

@@ -5,7 +5,9 @@ segment (seg5) lies upside down (its normal pointing down, R_zz < -0.5) with its
 (xy) of the root segment's centre, i.e. the white half folded onto the blue half. The scripted expert
 pinches the end segment across its width, then turns it like a book page: the TCP follows an arc
 about the fold line while the hand rotates about the strip's width axis by the same angle (up to
-~145 degrees, so the palm stays above the table), and releases.
+~145 degrees, so the palm stays above the table), and releases. The pinch needs the TCP within
+~1 mm of GRASP_Z (fingertips below the segment capsule's equator); expert success over 100 random
+initial states: 100/100 (tests/sim/test_expert_slow.py), success after 59 steps on average (max 70).
 """
 
 from __future__ import annotations

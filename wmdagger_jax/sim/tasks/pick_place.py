@@ -5,7 +5,9 @@ Variants (shape, size, colour): 0 red cube, 1 blue bar, 2 green capsule (seen); 
 draws from; unused variants stay parked off the table. Success: the object's centre lies inside the
 bin (|dx|, |dy| < 0.055 m of the bin centre) below the wall tops (z < 0.045 m). The scripted expert
 (privileged object pose) aligns the fingers with the object's narrow axis, descends, closes, lifts,
-carries the object over the bin and opens.
+carries the object over the bin and opens. Expert success over 100 random initial states
+(PRNGKey(123), tests/sim/test_expert_slow.py): seen 100/100, unseen 99/100 (the failure: a flat box
+shot out of the closing fingers).
 """
 
 from __future__ import annotations
