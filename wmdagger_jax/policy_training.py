@@ -108,8 +108,7 @@ def train_policy(episodes: Sequence[dict], out_dir, config, *, seed: int = 0, lo
                                                 pc.weight_decay, pc.grad_clip)
   repl = parallel.replicated(mesh)
   state = jax.device_put(wm_state.create_train_state(params, optimizer), repl)
-  step_fn = wm_steps.make_train_step(make_loss(graphdef, pc), optimizer, ema_decay=pc.ema_decay,
-                                     schedule=schedule, state_sharding=repl)
+  step_fn = _train_step(graphdef, spec, pc, optimizer, schedule, repl, mesh)
   it = wm_loader.BatchIterator(arrays, batch_size, seed=seed, process_index=jax.process_index(),
                                process_count=jax.process_count(), prefetch=0)
   get_batch = lambda step: parallel.shard_batch(it.batch(step), mesh)
@@ -139,6 +138,24 @@ def train_policy(episodes: Sequence[dict], out_dir, config, *, seed: int = 0, lo
     tmp.write_text(json.dumps(meta, indent=1, sort_keys=True))
     tmp.replace(out_dir / META_FILE)
   return summary
+
+
+_STEP_CACHE: dict = {}
+
+
+def _train_step(graphdef, spec: dict, pc, optimizer, schedule, repl, mesh):
+  """The jitted train step, shared by every policy of the same architecture and optimiser settings
+  (the methods of a run differ only in their data), so it is compiled once per process, not once per
+  method (each compile of the tiny step costs seconds to tens of seconds of CPU)."""
+  keys = ("learning_rate", "steps", "warmup_steps", "weight_decay", "grad_clip", "ema_decay", "augment_shift",
+          "color_jitter")
+  key = (graphdef, json.dumps(spec, sort_keys=True), tuple(float(pc[k]) for k in keys), mesh, repl)
+  if key not in _STEP_CACHE:
+    if len(_STEP_CACHE) >= 8:
+      _STEP_CACHE.clear()
+    _STEP_CACHE[key] = wm_steps.make_train_step(make_loss(graphdef, pc), optimizer, ema_decay=pc.ema_decay,
+                                                schedule=schedule, state_sharding=repl)
+  return _STEP_CACHE[key]
 
 
 def _jsonable(v):
@@ -175,9 +192,21 @@ class Policy:
     self.use_proprio = bool(meta["model"]["use_proprio"])
     self.jitted = jax.jit(self.__call__)
 
-  def normalized_chunk(self, image, pose, gripper=None, rng=None):
+  @property
+  def variables(self) -> dict:
+    """Everything a method's policy differs in: {"params", "action_stats", "proprio_stats"} (a pytree)."""
+    return {"params": self.params, "action_stats": self.action_stats, "proprio_stats": self.proprio_stats}
+
+  @property
+  def signature(self) -> tuple:
+    """Hashable key of the static structure: policies with equal signatures share one compiled
+    program that takes `variables` as an argument (`apply`), e.g. every method's policy of a run."""
+    return (self.graphdef, self.horizon, self.action_mode, self.rotation_repr, self.flow_steps, self.use_proprio)
+
+  def normalized_chunk(self, image, pose, gripper=None, rng=None, variables=None):
     """The network's normalised chunk [B, horizon, D]."""
-    model = nnx.merge(self.graphdef, self.params)
+    v = self.variables if variables is None else variables
+    model = nnx.merge(self.graphdef, v["params"])
     proprio = None
     if self.use_proprio:
       if gripper is None:
@@ -185,17 +214,22 @@ class Policy:
       R = windows.geometry.quat_to_matrix(pose[:, 3:7])
       raw = jnp.concatenate([pose[:, :3], windows.encode_rotation(R, self.rotation_repr),
                              jnp.asarray(gripper, jnp.float32)[:, None]], -1)
-      proprio = windows.normalize(raw, {k: jnp.asarray(v) for k, v in self.proprio_stats.items()})
+      proprio = windows.normalize(raw, {k: jnp.asarray(x) for k, x in v["proprio_stats"].items()})
     return policy_model.predict(model, image, proprio, rng, self.flow_steps)
 
-  def __call__(self, image, pose, gripper=None, rng=None):
+  def apply(self, variables, image, pose, gripper=None, rng=None):
+    """`__call__` with the weights and statistics given as `variables` (traced inside a jitted rollout,
+    so one compilation serves every policy of the same `signature`)."""
     image = jnp.asarray(image)
     if image.dtype != jnp.uint8 or image.ndim != 4 or image.shape[-1] != 3:
       raise ValueError(f"policy expects uint8 images [B, H, W, 3], got {image.dtype} {tuple(image.shape)}")
     pose = jnp.asarray(pose, jnp.float32)
-    chunk = self.normalized_chunk(image, pose, gripper, rng)
-    chunk = windows.unnormalize(chunk, {k: jnp.asarray(v) for k, v in self.action_stats.items()})
+    chunk = self.normalized_chunk(image, pose, gripper, rng, variables)
+    chunk = windows.unnormalize(chunk, {k: jnp.asarray(x) for k, x in variables["action_stats"].items()})
     return windows.chunk_to_absolute(pose, chunk, self.action_mode, self.rotation_repr)
+
+  def __call__(self, image, pose, gripper=None, rng=None):
+    return self.apply(self.variables, image, pose, gripper, rng)
 
 
 def load_policy(directory) -> Policy:

@@ -66,3 +66,38 @@ def test_collect_stage_writes_demos_play_and_video(tmp_path):
   assert (out / "videos" / "demo_0.gif").exists()
   # play moves the gripper around: its poses span several centimetres
   assert np.ptp(play[0]["pose"][:, :3], axis=0).max() > 0.03
+
+
+def _constant_policy(step_x: float):
+  """A policy_training.Policy whose network outputs 0 (zero weights), so its chunk is the action mean:
+  the relative target `step_x` metres along the TCP's x axis, rotation unchanged, gripper closed."""
+  import jax
+  from wmdagger_jax import policy_training
+  from wmdagger_jax.data import windows
+  spec = dict(image_size=[16, 16], horizon=4, action_dim=windows.action_dim("6d"), encoder_channels=[4, 8],
+              hidden_size=16, head="mse", use_proprio=False)
+  graphdef, params = __import__("flax").nnx.split(policy_training.build_model(spec))
+  params = jax.tree.map(jnp.zeros_like, params)
+  mean = np.concatenate([[step_x, 0.0, 0.0], windows.encode_rotation(np.eye(3), "6d"), [0.0]])
+  stats = {"action": {"mean": mean.tolist(), "std": [1e-3] * len(mean)},
+           "proprio": {"mean": [0.0] * len(mean), "std": [1.0] * len(mean)}}
+  meta = {"model": spec, "action_mode": "relative", "rotation_repr": "6d", "execute_steps": 3, "flow_steps": 1,
+          "stats": stats}
+  return policy_training.Policy(graphdef, params, meta)
+
+
+def test_policies_of_one_architecture_share_one_compiled_rollout():
+  env = sim_env.Env(tasks.get_task("push"), image_size=(16, 16), max_episode_steps=6)
+  hold, move = _constant_policy(0.0), _constant_policy(0.03)
+  assert hold.signature == move.signature
+  before = len(sim_eval._PROGRAMS)
+  a = sim_eval.evaluate(hold, env, num_episodes=3, seed=5, batch_size=2, execute_steps=3, num_videos=1)
+  b = sim_eval.evaluate(move, env, num_episodes=3, seed=5, batch_size=2, execute_steps=3, num_videos=1)
+  assert len(sim_eval._PROGRAMS) == before + 1  # one program for both policies, videos included
+  prog = next(reversed(sim_eval._PROGRAMS.values()))
+  assert prog._cache_size() == 1  # compiled once: the second policy's weights are arguments, not constants
+  # same initial states; each policy's own weights and statistics acted
+  np.testing.assert_array_equal(a["videos"][:, 0], b["videos"][:, 0])
+  still = np.abs(a["videos"][0, -1].astype(int) - a["videos"][0, 0].astype(int)).mean()
+  moved = np.abs(b["videos"][0, -1].astype(int) - b["videos"][0, 0].astype(int)).mean()
+  assert still < 8 and moved > still + 4, (still, moved)

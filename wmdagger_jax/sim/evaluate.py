@@ -36,21 +36,26 @@ def episode_keys(seed: int, num_episodes: int):
   return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(num_episodes))
 
 
-def make_rollout(env, policy_fn, *, execute_steps: int, max_steps: int | None = None, record_video=False):
-  """jit(fn(keys [B], rng) -> {"success" bool [B], "length" int [B], "video" uint8 [B, T, H, W, 3]?}).
+def _program(env, apply_fn, *, execute_steps: int, max_steps: int | None, video_envs: int | None):
+  """jit(fn(keys [B], rng, variables) -> {"success" bool [B], "length" int [B], "video" uint8 [V, T+1, H, W, 3]?}).
 
-  length = control steps until the first success (max_steps when never)."""
+  apply_fn(variables, image, pose, gripper=, rng=) -> absolute chunk [B, horizon, 8]; `variables` is a
+  traced argument, so policies that differ only in weights/statistics share the compiled program.
+  video_envs: frames of the first V envs are recorded (None: all, 0: none)."""
   max_steps = int(max_steps or env.max_episode_steps)
   if execute_steps <= 0:
     raise ValueError(f"execute_steps={execute_steps} must be positive")
   n_plans = math.ceil(max_steps / execute_steps)
 
-  def run(keys, rng):
+  def run(keys, rng, variables):
     s = jax.vmap(env.reset)(keys)
+    B = keys.shape[0]
+    V = B if video_envs is None else min(int(video_envs), B)
 
     def plan(carry, i):
       s, first = carry
-      chunk = policy_fn(s.obs["image"], s.obs["pose"], gripper=s.obs["gripper"], rng=jax.random.fold_in(rng, i))
+      chunk = apply_fn(variables, s.obs["image"], s.obs["pose"], gripper=s.obs["gripper"],
+                       rng=jax.random.fold_in(rng, i))
       chunk = jnp.asarray(chunk, jnp.float32)
       if chunk.ndim != 3 or chunk.shape[-1] != 8 or chunk.shape[1] < execute_steps:
         raise ValueError(f"policy_fn must return [B, horizon >= {execute_steps}, 8], got {chunk.shape}")
@@ -62,30 +67,64 @@ def make_rollout(env, policy_fn, *, execute_steps: int, max_steps: int | None = 
         frozen = s.info["success"] | (t >= max_steps)
         s = jax.tree.map(lambda a, b: jnp.where(frozen.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), s, new)
         first = jnp.where((first < 0) & s.info["success"] & ~frozen, t + 1, first)
-        return (s, first), (s.obs["image"] if record_video else None)
+        return (s, first), (s.obs["image"][:V] if V else None)
 
       (s, first), frames = jax.lax.scan(act, (s, first), jnp.arange(execute_steps))
       return (s, first), frames
 
-    B = keys.shape[0]
-    img0 = s.obs["image"]
+    img0 = s.obs["image"][:V]
     first0 = jnp.where(s.info["success"], 0, -1).astype(jnp.int32)
     (s, first), frames = jax.lax.scan(plan, (s, first0), jnp.arange(n_plans))
     out = {"success": first >= 0, "length": jnp.where(first >= 0, first, max_steps)}
-    if record_video:
-      v = frames.reshape((n_plans * execute_steps, B) + frames.shape[3:])[:max_steps]
+    if V:
+      v = frames.reshape((n_plans * execute_steps, V) + frames.shape[3:])[:max_steps]
       out["video"] = jnp.concatenate([img0[None], v], 0).swapaxes(0, 1)
     return out
 
   return jax.jit(run)
 
 
+def make_rollout(env, policy_fn, *, execute_steps: int, max_steps: int | None = None, record_video=False):
+  """jit(fn(keys [B], rng) -> {"success" bool [B], "length" int [B], "video" uint8 [B, T, H, W, 3]?}).
+
+  length = control steps until the first success (max_steps when never)."""
+  prog = _program(env, lambda _, *a, **k: policy_fn(*a, **k), execute_steps=execute_steps, max_steps=max_steps,
+                  video_envs=None if record_video else 0)
+  return lambda keys, rng: prog(keys, rng, None)
+
+
+_PROGRAMS: dict = {}  # (env, policy signature, execute_steps, max_steps, video_envs) -> jitted program
+
+
+def _policy_program(env, policy_fn, execute_steps, max_steps, video_envs):
+  """(program, variables): one compiled rollout per env and policy structure. A policy with
+  `signature`, `variables` and `apply` (policy_training.Policy) reuses the program of an earlier call
+  with the same env object and signature (e.g. the next method of the evaluate stage); any other
+  callable gets its own program with no variables."""
+  if all(hasattr(policy_fn, a) for a in ("signature", "variables", "apply")):
+    key = (env, policy_fn.signature, execute_steps, max_steps, video_envs)
+    if key not in _PROGRAMS:
+      if len(_PROGRAMS) >= 8:
+        _PROGRAMS.clear()
+      _PROGRAMS[key] = _program(env, policy_fn.apply, execute_steps=execute_steps, max_steps=max_steps,
+                                video_envs=video_envs)
+    return _PROGRAMS[key], policy_fn.variables
+  prog = _program(env, lambda _, *a, **k: policy_fn(*a, **k), execute_steps=execute_steps, max_steps=max_steps,
+                  video_envs=video_envs)
+  return prog, None
+
+
 def evaluate(policy_fn, task, num_episodes: int = 32, seed: int = 0, *, batch_size: int = 32,
-             execute_steps: int = 8, num_videos: int = 0, max_steps: int | None = None, **env_kwargs) -> dict:
+             execute_steps: int = 8, num_videos: int = 0, max_steps: int | None = None, progress=None,
+             **env_kwargs) -> dict:
   """Success of `policy_fn` over `num_episodes` fixed episodes.
 
-  task: an `Env`, a task name (+ env_kwargs) or the `sim` config section. Returns {"success" bool
-  [N], "length" int [N], "success_rate" float, "videos" uint8 [V, T+1, H, W, 3] (if num_videos)}.
+  task: an `Env`, a task name (+ env_kwargs) or the `sim` config section (pass the same `Env` to
+  several calls to reuse the compiled rollout). Returns {"success" bool [N], "length" int [N],
+  "success_rate" float, "videos" uint8 [V, T+1, H, W, 3] (if num_videos)}.
+  One jitted program per call (per env and policy signature across calls) runs every batch, the
+  video episodes included: it records the frames of the first min(num_videos, batch_size) envs of
+  each batch. progress: optional `progress(iterable, total=, desc=)` (tqdm-like) over the batches.
   On the CPU backend batch_size is capped at `expert.CPU_MAX_BATCH` (larger batches deadlocked
   XLA:CPU here); results do not depend on the batching.
   """
@@ -99,24 +138,24 @@ def evaluate(policy_fn, task, num_episodes: int = 32, seed: int = 0, *, batch_si
     from wmdagger_jax.sim import expert
     batch_size = expert.safe_batch(min(batch_size, num_episodes))  # CPU: <= 8 (XLA:CPU deadlock)
   parallel.check_divisible(batch_size, mesh, "eval batch_size")
-  fn = make_rollout(env, policy_fn, execute_steps=execute_steps, max_steps=max_steps, record_video=False)
-  vfn = make_rollout(env, policy_fn, execute_steps=execute_steps, max_steps=max_steps,
-                     record_video=True) if num_videos else None
+  video_envs = min(int(num_videos), batch_size)
+  fn, variables = _policy_program(env, policy_fn, int(execute_steps), max_steps, video_envs)
   keys = np.asarray(episode_keys(seed, num_episodes))  # raw uint32 [N, 2] keys
   rng = jax.random.PRNGKey(seed + 1)
   succ, length, videos = [], [], []
-  for start in range(0, num_episodes, batch_size):
+  starts = range(0, num_episodes, batch_size)
+  it = progress(starts, total=len(starts), desc="batches") if progress is not None else starts
+  for start in it:
     n = min(batch_size, num_episodes - start)
     k = keys[start:start + n]
     if n < batch_size:
       k = np.concatenate([k, np.repeat(k[-1:], batch_size - n, 0)])
-    use_video = vfn is not None and start < num_videos
     kk = jax.device_put(jnp.asarray(k), parallel.data_sharding(mesh)) if mesh.size > 1 else jnp.asarray(k)
-    out = (vfn if use_video else fn)(kk, jax.random.fold_in(rng, start))
+    out = fn(kk, jax.random.fold_in(rng, start), variables)
     succ.append(np.asarray(out["success"])[:n])
     length.append(np.asarray(out["length"])[:n])
-    if use_video:
-      videos.append(np.asarray(out["video"])[:min(n, num_videos - start)])
+    if video_envs and start < num_videos:
+      videos.append(np.asarray(out["video"])[:min(n, num_videos - start, video_envs)])
   res = {"success": np.concatenate(succ), "length": np.concatenate(length)}
   res["success_rate"] = float(res["success"].mean())
   if videos:

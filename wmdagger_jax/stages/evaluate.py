@@ -29,15 +29,27 @@ from wmdagger_jax import report as wm_report
 
 def sim_harness(config) -> Callable:
   """`harness(policy, *, num_episodes, seed, batch_size, num_videos) -> {"success" bool [N], "length"
-  int [N], "videos" uint8 [V, T, H, W, 3] (optional)}` over the sim's evaluation harness."""
+  int [N], "videos" uint8 [V, T, H, W, 3] (optional)}` over the sim's evaluation harness.
+
+  One env for every call, so the methods' policies (same architecture, other weights) share one
+  compiled closed-loop rollout (`sim.evaluate` caches it per env and policy signature): one MJX
+  compile for the whole stage instead of two per method. Set `harness.progress` to a tqdm-like
+  `progress(iterable, total=, desc=)` for a bar over each method's batches."""
+  from wmdagger_jax.sim import env as sim_env
   from wmdagger_jax.sim import evaluate as sim_evaluate  # the sim issue's closed-loop harness
+  env = sim_env.make_env(config.sim, render=True)
 
   def harness(policy, *, num_episodes, seed, batch_size, num_videos):
-    out = sim_evaluate.evaluate(policy, config.sim, num_episodes=num_episodes, seed=seed, batch_size=batch_size,
-                                execute_steps=policy.execute_steps, num_videos=num_videos)
+    prog = None
+    if harness.progress is not None:
+      name = getattr(policy, "meta", {}).get("method", "")
+      prog = lambda it, **kw: harness.progress(it, **{**kw, "desc": f"{name} {kw.get('desc', '')}".strip()})
+    out = sim_evaluate.evaluate(policy, env, num_episodes=num_episodes, seed=seed, batch_size=batch_size,
+                                execute_steps=policy.execute_steps, num_videos=num_videos, progress=prog)
     return {"success": np.asarray(out["success"], bool), "length": np.asarray(out["length"], np.int64),
             "videos": out.get("videos")}
 
+  harness.progress = None
   return harness
 
 
@@ -80,6 +92,9 @@ def evaluate_methods(config, policy_dir, out_dir, harness: Callable, *, methods=
 
 @pipeline.stage("evaluate", sections=("seed", "sim", "data", "policy", "eval"), deps=("policy",))
 def run(ctx) -> dict:
-  res = evaluate_methods(ctx.config, ctx.input_dir("policy"), ctx.out_dir, sim_harness(ctx.config),
+  harness = sim_harness(ctx.config)
+  if hasattr(harness, "progress"):  # the sim's harness: a bar over each method's episode batches
+    harness.progress = ctx.progress
+  res = evaluate_methods(ctx.config, ctx.input_dir("policy"), ctx.out_dir, harness,
                          log=lambda m, v: ctx.log.write(f"evaluate.{m}", 0, v), progress=ctx.progress)
   return {m: stats.success_summary(r["success"]) for m, r in res["methods"].items()}
