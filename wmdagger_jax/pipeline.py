@@ -271,9 +271,9 @@ def _run_stage(spec: StageSpec, config, workdir: pathlib.Path, fp: str, logger, 
   echo(f"[{spec.name}] {'resuming' if resumed else 'running'} -> {final}")
   logger.event(spec.name, "start", fingerprint=fp, resumed=resumed)
   ctx = StageContext(spec.name, config, workdir, partial, logger, is_main)
-  t0 = time.time()
+  t0, c0 = time.time(), time.process_time()
   summary = spec.fn(ctx) or {}
-  seconds = time.time() - t0
+  seconds, cpu_seconds = time.time() - t0, time.process_time() - c0
   if is_main:
     write_json_atomic(partial / MARKER, {
         "stage": spec.name, "fingerprint": fp, "config": _section_values(config, spec),
@@ -289,4 +289,7 @@ def _run_stage(spec: StageSpec, config, workdir: pathlib.Path, fp: str, logger, 
     if old is not None:
       shutil.rmtree(old)
   logger.event(spec.name, "done", seconds=round(seconds, 2), summary=summary)
-  echo(f"[{spec.name}] done in {seconds:.1f}s: {json.dumps(summary, default=_json_default)[:300]}")
+  # CPU seconds of this process (all its threads): on a shared machine the wall time says more about
+  # the other jobs than about the stage
+  echo(f"[{spec.name}] done in {seconds:.1f}s (cpu {cpu_seconds:.1f}s): "
+       f"{json.dumps(summary, default=_json_default)[:300]}")

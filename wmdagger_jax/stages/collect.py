@@ -33,13 +33,28 @@ def expert_noise(config) -> dict:
   return {"waypoint": float(config.sim.demo_noise), "timing": float(config.sim.timing_noise)}
 
 
-def collect_demos(env, config, rng, *, log=None) -> tuple[list[dict], dict]:
-  """Successful expert episodes (exactly data.num_demos) and stats {attempted, succeeded}."""
+def _with_bar(fn, bar):
+  """`fn` (a rollout_fn) that advances `bar` by one batch once the batch's results are on the host."""
+  if bar is None:
+    return fn
+
+  def call(keys, arg):
+    out = jax.block_until_ready(fn(keys, arg))
+    bar.update(1)
+    return out
+  return call
+
+
+def collect_demos(env, config, rng, *, log=None, progress=None) -> tuple[list[dict], dict]:
+  """Successful expert episodes (exactly data.num_demos) and stats {attempted, succeeded}.
+  progress: optional tqdm-like `progress(total=, desc=)`; its bar counts kept demos (the first batch
+  includes the rollout's compilation, tens of seconds on CPU)."""
   from wmdagger_jax.sim import expert
   want, B = config.data.num_demos, expert.safe_batch(min(config.sim.num_envs, 256))
   fn = expert.rollout_fn(env, lambda _: expert.expert_controller(env, expert_noise(config)),
                          env.max_episode_steps)
   kept, attempted, succeeded, b = [], 0, 0, 0
+  bar = progress(total=want, desc="expert demos") if progress is not None else None
   while len(kept) < want:
     if attempted >= MAX_ATTEMPT_FACTOR * want:
       raise RuntimeError(f"the {env.task.name} expert succeeded in only {succeeded}/{attempted} episodes; "
@@ -49,21 +64,31 @@ def collect_demos(env, config, rng, *, log=None) -> tuple[list[dict], dict]:
     eps = expert.to_episodes(env, traj, source="expert", meta={"batch": b})
     attempted += B
     succeeded += len(eps)
+    if bar is not None:
+      bar.update(min(len(eps), want - len(kept)))
     kept += eps
     if log:
       log(b, {"expert_success_rate": succeeded / attempted})
     b += 1
+  if bar is not None:
+    bar.close()
   return kept[:want], {"attempted": attempted, "succeeded": succeeded}
 
 
-def collect_play(env, config, rng) -> list[dict]:
+def collect_play(env, config, rng, *, progress=None) -> list[dict]:
   from wmdagger_jax.sim import expert, play
   d = config.data
   n = math.ceil(d.play_steps / d.play_episode_steps)
   if n == 0:
     return []
   fn = expert.rollout_fn(env, lambda _: play.play_controller(env), d.play_episode_steps)
-  traj = expert.run_batches(fn, rng, n, expert.safe_batch(min(n, config.sim.num_envs, 256)))
+  B = expert.safe_batch(min(n, config.sim.num_envs, 256))
+  bar = progress(total=math.ceil(n / B), desc="play batches") if progress is not None else None
+  try:
+    traj = expert.run_batches(_with_bar(fn, bar), rng, n, B)
+  finally:
+    if bar is not None:
+      bar.close()
   return expert.to_episodes(env, traj, source="play", only_success=False)
 
 
@@ -83,9 +108,9 @@ def run(ctx) -> dict:
   env = sim_env.make_env(c.sim, render=True)
   rng = jax.random.fold_in(jax.random.PRNGKey(c.seed), 7)
   demos, stats = collect_demos(env, c, jax.random.fold_in(rng, 0),
-                               log=lambda step, m: ctx.log.write("collect", step, m))
+                               log=lambda step, m: ctx.log.write("collect", step, m), progress=ctx.progress)
   t_demo = time.time() - t0
-  play = collect_play(env, c, jax.random.fold_in(rng, 1))
+  play = collect_play(env, c, jax.random.fold_in(rng, 1), progress=ctx.progress)
   t_play = time.time() - t0 - t_demo
   if ctx.is_main:
     _write(out / "demos", demos)
