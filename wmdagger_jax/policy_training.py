@@ -47,11 +47,16 @@ def model_spec(policy_cfg, image_size, rotation_repr: str) -> dict:
               use_proprio=bool(policy_cfg.use_proprio))
 
 
-def build_model(spec: dict, seed: int = 0) -> policy_model.PolicyNet:
+def build_model(spec: dict, seed: int = 0, *, abstract: bool = False) -> policy_model.PolicyNet:
+  """PolicyNet of `spec`, initialised from `seed` in one jitted program (stages.tokenizer.init_module:
+  one compile instead of one per parameter shape), or with abstract=True only its structure
+  (ShapeDtypeStruct leaves, nothing computed) as the target of a restore."""
+  from wmdagger_jax.stages.tokenizer import init_module
   kw = dict(spec)
   kw["image_size"] = tuple(kw["image_size"])
   kw["encoder_channels"] = tuple(kw["encoder_channels"])
-  return policy_model.PolicyNet(**kw, rngs=nnx.Rngs(seed))
+  ctor = lambda: policy_model.PolicyNet(**kw, rngs=nnx.Rngs(seed))
+  return nnx.eval_shape(ctor) if abstract else init_module(ctor)
 
 
 def make_samples(episodes: Sequence[dict], horizon: int, action_mode: str, rotation_repr: str) -> dict:
@@ -239,7 +244,7 @@ def load_policy(directory) -> Policy:
   if not meta_path.exists() or not (directory / "params").exists():
     raise FileNotFoundError(f"{directory} holds no trained policy (expected {META_FILE} and params/)")
   meta = json.loads(meta_path.read_text())
-  model = build_model(meta["model"])
+  model = build_model(meta["model"], abstract=True)
   graphdef, abstract = nnx.split(model)
   target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), abstract)
   params = ocp.StandardCheckpointer().restore(directory / "params", target)

@@ -75,6 +75,20 @@ def load_params(path, params_like):
     return ck.restore(path, ckpt_lib.abstract_like(params_like))
 
 
+def init_module(ctor):
+  """`ctor()` (an nnx.Module built with its rngs) initialised in ONE jitted program.
+
+  Built eagerly, every parameter shape's initializer (truncated normal: erfinv) is a separate XLA
+  compile: 11 of them for the tiny VAE, 11-14 CPU-s (65 s wall on the loaded 2-core machine) before
+  the first train step. One program compiled at XLA's optimisation level 0 on CPU (its run time is
+  negligible) costs ~3 CPU-s and gives the same values (same keys, same ops)."""
+  graphdef, _ = nnx.split(nnx.eval_shape(ctor))
+  options = {"xla_backend_optimization_level": 0} if jax.default_backend() == "cpu" else None
+  on = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])  # where eager init puts it (multi-host too)
+  state = jax.jit(lambda: nnx.split(ctor())[1], out_shardings=on, compiler_options=options)()
+  return nnx.merge(graphdef, state)
+
+
 def load_tokenizer(stage_dir):
   """(VAE module with the trained EMA weights, LatentStats) from a completed tokenizer stage dir."""
   stage_dir = pathlib.Path(stage_dir)
@@ -83,7 +97,7 @@ def load_tokenizer(stage_dir):
     raise FileNotFoundError(f"{meta_path} does not exist: run the tokenizer stage first")
   meta = json.loads(meta_path.read_text())
   spec = TokenizerSpec(**meta["spec"])
-  model = VAE(spec, rngs=nnx.Rngs(0))
+  model = nnx.eval_shape(lambda: VAE(spec, rngs=nnx.Rngs(0)))  # structure only: no initializer runs
   params = load_params(stage_dir / "params", nnx.state(model, nnx.Param))
   nnx.update(model, params)
   return model, LatentStats.from_dict(meta["latent_stats"])
@@ -123,7 +137,7 @@ def train_tokenizer(config, frames: np.ndarray, out_dir, *, log=None, progress=N
   mesh = mesh or parallel.make_mesh()
   parallel.check_divisible(cfg.batch_size, mesh, "tokenizer.batch_size")
   spec = TokenizerSpec.from_config(cfg)
-  model = VAE(spec, rngs=nnx.Rngs(config.seed))
+  model = init_module(lambda: VAE(spec, rngs=nnx.Rngs(config.seed)))
   graphdef, params = nnx.split(model, nnx.Param)
   optimizer, schedule = make_optimizer(cfg.learning_rate, cfg.steps, cfg.warmup_steps, cfg.weight_decay, 1.0)
   state = jax.device_put(create_train_state(params, optimizer), parallel.replicated(mesh))
