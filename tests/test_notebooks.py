@@ -121,7 +121,7 @@ R_ee = Rotation.from_quat(np.asarray(anchor[3:7], np.float64), scalar_first=True
 R_ref = R_ee @ np.asarray(hand_eye, np.float64)[:3, :3]
 np.testing.assert_allclose(maps["right 5 cm"][-1, ..., :3], np.broadcast_to(R_ref[:, 0] * 0.05, (camera.height, camera.width, 3)), atol=1e-5)
 assert np.abs(maps["right 5 cm"][..., 3:6]).max() == 0 and np.abs(maps["roll 30 deg"][-1, ..., 3:6]).max() > 0.1
-np.testing.assert_allclose(maps["close gripper"][-1, ..., 6], 0.0)
+np.testing.assert_allclose(maps["toggle gripper"][-1, ..., 6], 1.0 - anchor[7])
 # six motions: the simulator's tool moved along the camera axes (within 1 cm, workspace limits applied)
 assert true_frames.shape == pred_frames.shape == (6, L) + demos[0]["image"].shape[1:]
 assert pred_frames.dtype == true_frames.dtype == np.uint8
