@@ -92,9 +92,9 @@ def sweep_table(axis: str, sweep: dict) -> list[str]:
 def plot_sweep(axis: str, sweep: dict, path) -> pathlib.Path:
   """Success vs the sweep's x with Wilson 95% intervals as error bars, one line per method."""
   import matplotlib
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
-  fig, ax = plt.subplots(figsize=(5, 3.5), dpi=120)
+  from matplotlib.figure import Figure  # no pyplot: the caller's (a notebook's) backend is left alone
+  fig = Figure(figsize=(5, 3.5), dpi=120)
+  ax = fig.subplots()
   for m, pts in sweep.items():
     pts = sorted(pts, key=lambda p: p["x"])
     x = np.array([p["x"] for p in pts], float)
@@ -115,7 +115,6 @@ def plot_sweep(axis: str, sweep: dict, path) -> pathlib.Path:
   path = pathlib.Path(path)
   path.parent.mkdir(parents=True, exist_ok=True)
   fig.savefig(path)
-  plt.close(fig)
   return path
 
 

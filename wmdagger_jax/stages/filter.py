@@ -90,11 +90,10 @@ def evaluate_candidates(config, names, terminal, real, true_terminal, wm_bundle)
 
 
 def _figures(fig_dir, fid, cand):
-  import matplotlib
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
+  from matplotlib.figure import Figure  # no pyplot: the caller's (a notebook's) backend is left alone
   fig_dir.mkdir(parents=True, exist_ok=True)
-  fig, ax = plt.subplots(1, 2, figsize=(8, 3))
+  fig = Figure(figsize=(8, 3))
+  ax = fig.subplots(1, 2)
   j = np.arange(1, len(fid["psnr_per_frame"]) + 1)
   ax[0].plot(j, fid["psnr_per_frame"], "o-")
   ax[0].set(xlabel="frame index j", ylabel="PSNR (dB)", title="world model vs simulator")
@@ -102,18 +101,16 @@ def _figures(fig_dir, fid, cand):
   ax[1].set(xlabel="frame index j", ylabel="SSIM")
   fig.tight_layout()
   fig.savefig(fig_dir / "fidelity.png", dpi=100)
-  plt.close(fig)
   sims = cand["_sims"]
   if sims:
-    fig, axes = plt.subplots(1, len(sims), figsize=(3.2 * len(sims), 3), squeeze=False)
+    fig = Figure(figsize=(3.2 * len(sims), 3))
+    axes = fig.subplots(1, len(sims), squeeze=False)
     for a, (name, s) in zip(axes[0], sims.items()):
       a.scatter(cand["_term_psnr"], s, s=6)
       a.axvline(cand["divergence_psnr"], color="r", lw=0.8)
       a.set(xlabel="terminal PSNR vs truth (dB)", ylabel="cos sim to I_m", title=name)
     fig.tight_layout()
     fig.savefig(fig_dir / "similarity_vs_psnr.png", dpi=100)
-    plt.close(fig)
-
 
 def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
   from wmdagger_jax.data import rlds
