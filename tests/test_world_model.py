@@ -177,10 +177,12 @@ def test_bench_sizes_mirror_config():
 def test_learns_the_condition(tmp_path):
   """Train tokenizer + world model on synthetic eye-in-hand videos (about 30 min on 2 loaded CPU cores).
 
-  Measured (2026-12-13, this CPU budget, see the report): the held-out flow loss with the true actions
-  is 16-21% lower than with shuffled or zero actions at lambda = 0.6 and 0.9, and sampled frames with
-  true actions beat shuffled ones by ~0.5 dB PSNR, but NOT yet the zero-motion / copy-last reference:
-  at this budget the pixel-level gap over "no motion" is not shown. This test asserts what was measured."""
+  Measured on 2 loaded CPU cores with each frame conditioned on its own pose (2026-12-13,
+  bench/results/plane_condition_pose_cpu_2026-12-13.json): held-out flow loss with the true poses
+  0.472 / 0.450 at lambda = 0.6 / 0.9 against 0.662 / 0.640 shuffled and 0.780 / 0.587 zero motion;
+  sampled frames 16.35 dB true, 15.65 shuffled, 16.32 zero (copy-last 16.13). At this budget the
+  pixel-level gap over "no motion" is within noise (it is clear on the GPU, RESULTS.md), so the test
+  asserts the flow-loss gap and true > shuffled."""
   import wm_condition_experiment as exp
   r = exp.run(tmp_path, injection="concat", tok_steps=500, wm_steps=1500, train_episodes=24, log=lambda *_: None)
   for lam in (0.6, 0.9):  # the velocity uses the actions: >= 10% lower held-out flow loss
