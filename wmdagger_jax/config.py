@@ -162,20 +162,37 @@ def base_config() -> ml_collections.ConfigDict:
 
 
 def apply_tiny(c: ml_collections.ConfigDict) -> None:
-  """Shrinks every section so the whole pipeline runs on two CPU cores in minutes."""
+  """Shrinks every section so the whole pipeline runs on two CPU cores in about ten minutes.
+
+  Measured end to end 2026-12-13 (`time python -m wmdagger_jax.train --config configs/push.py:tiny`,
+  2 cores shared with 3 other jobs, load 5-11): 39.5 min wall, 1,163 CPU-s (user+sys). CPU-s per
+  stage: collect 123 (two MJX compiles ~40 each), tokenizer 185, world_model 481 (~2 a step),
+  synthesize 86, filter 7, policy 210 (2 x 600 steps, ~0.17 a step), evaluate 62 (one MJX compile
+  for both methods), report 0.3. An idle 2-core machine needs between CPU-s / 2 (~10 min) and CPU-s.
+  Trade-offs: the policy keeps 600 steps (BC must learn: loss 0.14, 13/32 closed-loop successes
+  there; ~0.8 and 0 % at 150 steps); the world model gets 200 steps and is under-trained (held-out
+  PSNR 16.7 dB, below copying the last frame, 21.1 dB, and blind to its actions): it shows the
+  pipeline runs, not the paper's result. Fewer world-model steps is the next cut if time must go."""
   c.variant = "tiny"
   c.sim.update(image_size=(64, 64), num_envs=32, max_episode_steps=80)
   c.data.update(num_demos=5, play_steps=1200, play_episode_steps=100, future_frames=4)
-  c.tokenizer.update(downsample=4, latent_channels=4, base_channels=16, steps=300, batch_size=32,
+  # batch 16 (32 before) at the same 300 steps: half the compute; 300 x 16 frames are ~3 passes over
+  # the ~1,500 frames of demos + play
+  c.tokenizer.update(downsample=4, latent_channels=4, base_channels=16, steps=300, batch_size=16,
                      warmup_steps=20, ema_decay=0.99, checkpoint_every=100)
-  c.world_model.update(hidden_size=128, depth=4, num_heads=4, steps=600, batch_size=16, warmup_steps=50,
-                       checkpoint_every=200, sample_every=300, ema_decay=0.99, dtype="float32")
-  c.synthesis.update(num_samples=128, deviation_steps=4, batch_size=32, shard_size=64)
+  # 200 steps (600 before: ~10 min alone on 2 cores, the whole budget); sample_every = steps: no
+  # mid-training sample images (each a generation pass), only the final ones. Size and batch stay
+  # (bench.SIZES["tiny"] mirrors them)
+  c.world_model.update(hidden_size=128, depth=4, num_heads=4, steps=200, batch_size=16, warmup_steps=20,
+                       checkpoint_every=100, sample_every=200, ema_decay=0.99, dtype="float32")
+  # 64 clips (128 before): 2 world-model batches; the filter keeps about half of them
+  c.synthesis.update(num_samples=64, deviation_steps=4, batch_size=32, shard_size=64)
   c.filter.update(batch_size=64, candidates="pixels,tokenizer")
   c.policy.update(encoder_channels=(16, 32, 64, 64), hidden_size=256, steps=600, batch_size=64,
-                  warmup_steps=50, ema_decay=0.99, checkpoint_every=200,
+                  warmup_steps=50, ema_decay=0.99, checkpoint_every=300,
                   dagger_rounds=1, dagger_episodes=8)
-  # on CPU the sim caps envs per jitted call (sim.expert.safe_batch: XLA:CPU deadlocks)
+  # on CPU the sim caps envs per jitted call at 8 (sim.expert.safe_batch: XLA:CPU deadlocks); the
+  # evaluation compiles one closed-loop rollout for both methods and their videos
   c.eval.update(methods="bc,wm_dagger", num_episodes=32, batch_size=16, num_videos=2)
   c.run.log_every = 20
 
