@@ -71,8 +71,10 @@ def ground_truth_replay(config, demos):
   if not (config.synthesis.ground_truth and rollout.has_sim_state(demos)):
     return None
   from wmdagger_jax.sim.env import make_env
+  from wmdagger_jax.sim.expert import safe_batch
   env = make_env(config.sim, render=True)
-  return rollout.make_replay(env, config.synthesis.batch_size)
+  # Capped on CPU like every other MJX batch (XLA:CPU deadlocks on large vmapped MJX scans).
+  return rollout.make_replay(env, safe_batch(config.synthesis.batch_size))
 
 
 def synthesize(config, demos, out_dir, *, world_model, replay=None, progress=None, log=None) -> dict:
