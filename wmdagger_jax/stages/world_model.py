@@ -28,8 +28,8 @@ from wmdagger_jax.models.dit import DiTSpec, VideoDiT
 from wmdagger_jax.models.tokenizer import TokenizerSpec
 from wmdagger_jax.models.world_model import (WorldModel, WorldModelSpec, condition_scale, flow_training_loss,
                                              frame_actions, window_psnr_ssim)
-from wmdagger_jax.stages.tokenizer import (encode_frames, load_collect_episodes, load_params, load_tokenizer,
-                                           save_params, write_png)
+from wmdagger_jax.stages.tokenizer import (encode_frames, init_module, load_collect_episodes, load_params,
+                                           load_tokenizer, save_params, write_png)
 from wmdagger_jax.training import checkpoint as ckpt_lib
 from wmdagger_jax.training.loop import train_loop
 from wmdagger_jax.training.state import create_train_state, make_optimizer
@@ -151,7 +151,7 @@ def train_world_model(config, episodes, tokenizer_dir, out_dir, *, log=None, pro
     held_rows = train_rows
   cond_scale = condition_scale(spec, win.actions[train_rows[:: max(1, len(train_rows) // 512)]], camera, hand_eye)
   wm = WorldModel(spec, stats, cond_scale)
-  dit = VideoDiT(spec.dit, rngs=nnx.Rngs(config.seed))
+  dit = init_module(lambda: VideoDiT(spec.dit, rngs=nnx.Rngs(config.seed)))  # one compile, same values
   graphdef, params = nnx.split(dit, nnx.Param)
   optimizer, schedule = make_optimizer(cfg.learning_rate, cfg.steps, cfg.warmup_steps, cfg.weight_decay, cfg.grad_clip)
   rep = parallel.replicated(mesh)
@@ -223,7 +223,7 @@ def load_world_model(stage_dir, tokenizer_dir):
   from wmdagger_jax.models.tokenizer import LatentStats
   wm = WorldModel(spec, LatentStats.from_dict(meta["latent_stats"]), np.asarray(meta["cond_scale"], np.float32))
   vae, _ = load_tokenizer(tokenizer_dir)
-  dit_like = nnx.state(VideoDiT(spec.dit, rngs=nnx.Rngs(0)), nnx.Param)
+  dit_like = nnx.state(nnx.eval_shape(lambda: VideoDiT(spec.dit, rngs=nnx.Rngs(0))), nnx.Param)  # structure only
   params = {"tokenizer": nnx.state(vae, nnx.Param), "dit": load_params(stage_dir / "params", dit_like)}
   return wm, params, geometry.camera_from_dict(meta["camera"]), np.asarray(meta["hand_eye"], np.float32)
 
