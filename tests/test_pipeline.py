@@ -85,6 +85,13 @@ def test_changed_config_is_refused_naming_the_key_then_overwritten(tmp_path):
   cfg2.tokenizer.steps = 700
   with pytest.raises(pipeline.StageError, match=r"tokenizer\.steps|steps: 300 -> 700"):
     run(cfg2, tmp_path, calls)
+  cfg3 = load_config()
+  cfg3.unlock()
+  cfg3.data.num_demos = 7
+  with pytest.raises(pipeline.StageError, match=r"data\.num_demos: 5 -> 7") as err:
+    run(cfg3, tmp_path, calls)
+  # only the changed key: the tuple sim.image_size, read back from JSON as a list, is no change
+  assert "image_size" not in str(err.value) and str(err.value).count(" -> ") == 1, str(err.value)
   assert (tmp_path / "tokenizer" / "tok.txt").read_text().endswith("steps=300")  # untouched
   cfg2.run.overwrite = True
   calls.log.clear()

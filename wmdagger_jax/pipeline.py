@@ -158,6 +158,8 @@ def fingerprints(config, specs: dict[str, StageSpec]) -> dict[str, str]:
 
 
 def _diff(old: dict, new: dict) -> list[str]:
+  """Changed keys between the saved config (read back from JSON: tuples are lists) and the live one."""
+  new = json.loads(json.dumps(new, default=_json_default))  # the same JSON form as the saved side
   a, b = wm_config.flatten(old), wm_config.flatten(new)
   return [f"{k}: {a.get(k, '<absent>')!r} -> {b.get(k, '<absent>')!r}"
           for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
