@@ -121,7 +121,13 @@ def base_config() -> ml_collections.ConfigDict:
       quantile=0.5,
       value=0.0,
       batch_size=256,
-      divergence_psnr=22.0,      # ground truth: a clip truly diverges if PSNR(terminal, true terminal) < this, dB
+      # Ground truth: a clip truly diverges if PSNR(terminal, true terminal) < a threshold: with
+      # divergence="auto" (the tokenizer's own PSNR on the true terminal frames) - divergence_margin_db
+      # (6 dB: an error RMS over twice the tokenizer's; meaningful at any world-model fidelity), with
+      # "absolute" divergence_psnr dB.
+      divergence="auto",
+      divergence_margin_db=6.0,
+      divergence_psnr=22.0,
       candidates="pixels,tokenizer,dinov2,dinov2_random",  # encoders measured against sim ground truth
   ))
   c.policy = ml_collections.ConfigDict(dict(
@@ -360,7 +366,9 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "filter.threshold": _one_of("mean", "quantile", "fixed", "none"),
     "filter.quantile": _in_range(0.0, 1.0),
     "filter.batch_size": _positive_int,
+    "filter.divergence": _one_of("auto", "absolute"),
     "filter.divergence_psnr": _positive,
+    "filter.divergence_margin_db": _positive,
     "filter.candidates": _csv_of(("pixels", "tokenizer", "dinov2", "dinov2_random")),
     "policy.horizon": _positive_int,
     "policy.execute_steps": _positive_int,

@@ -130,7 +130,7 @@ def _config(tmp_threshold="mean"):
   c.synthesis.update(num_samples=24, deviation_steps=3, batch_size=4, shard_size=10, continuation_steps=15,
                      workspace="none")  # the plane scene is not a sim task
   c.filter.update(encoder="pixels", threshold=tmp_threshold, batch_size=8, candidates="pixels",
-                  divergence_psnr=15.0)
+                  divergence="absolute", divergence_psnr=15.0)
   return c
 
 
@@ -210,3 +210,25 @@ def test_batched_rollout_with_the_real_world_model():
   assert out.shape == (3, 2 * k, 16, 16, 3) and out.dtype == np.uint8
   assert wm._rollout._cache_size() == 1
   del nnx
+
+
+def test_auto_divergence_threshold_is_the_tokenizer_ceiling_minus_the_margin():
+  """filter.divergence="auto": a stand-in tokenizer whose reconstruction is off by 8 grey levels
+  everywhere has PSNR 20 log10(255 / 8) = 30.07 dB, so the threshold is 30.07 - 6 dB."""
+  import jax.numpy as jnp
+
+  from wmdagger_jax.stages import filter as filter_stage
+
+  class Off8:
+    def encode(self, params, x):
+      return jnp.asarray(x, jnp.float32)
+
+    def decode(self, params, z):
+      return jnp.clip(z + 8.0, 0, 255).astype(jnp.uint8)
+
+  f = ml_collections.ConfigDict({"divergence": "auto", "divergence_margin_db": 6.0, "divergence_psnr": 22.0})
+  frames = np.random.default_rng(0).integers(0, 240, (5, 8, 8, 3)).astype(np.uint8)
+  thr, ceiling = filter_stage.divergence_threshold(f, frames, lambda: (Off8(), {"tokenizer": None}), batch=2)
+  assert ceiling == pytest.approx(20 * np.log10(255 / 8), abs=1e-6) and thr == pytest.approx(ceiling - 6.0)
+  f.divergence = "absolute"
+  assert filter_stage.divergence_threshold(f, frames, None) == (22.0, None)

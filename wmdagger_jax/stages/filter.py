@@ -12,9 +12,14 @@ Outputs (out_dir):
                   correlation with the terminal PSNR.
   figures/        fidelity.png, similarity_vs_psnr.png
 
-Divergence (ground truth): a clip truly diverges when PSNR(Î_2k, true frame after a'_2k) is below
-`filter.divergence_psnr` dB: its terminal frame, which the filter judges, is wrong against the
-simulator's own rendering of the same actions from the same state.
+Divergence (ground truth): a clip truly diverges when PSNR(Î_2k, true frame after a'_2k) is below a
+threshold: its terminal frame, which the filter judges, is wrong against the simulator's own
+rendering of the same actions from the same state. The threshold is, with `filter.divergence` =
+"absolute", `filter.divergence_psnr` dB, or with "auto" (the default) the tokenizer's mean PSNR on
+those true terminal frames minus
+`filter.divergence_margin_db` (6 dB: an error RMS twice the tokenizer's own), so that "diverges"
+means "far worse than the latent space allows" at any world-model fidelity (an absolute 22 dB marks
+every clip of an early world model as divergent, leaving precision/recall/AUROC undefined).
 """
 
 from __future__ import annotations
@@ -65,13 +70,27 @@ def fidelity(frames, true_frames) -> dict:
           "terminal_psnr_mean": float(ps[:, -1].mean())}
 
 
+def divergence_threshold(f, true_terminal, wm_bundle, batch: int = 256) -> tuple[float, float | None]:
+  """(threshold dB, the tokenizer's mean PSNR on true_terminal [N, H, W, 3] or None) per the module
+  docstring's definition."""
+  if f.divergence == "absolute":
+    return float(f.divergence_psnr), None
+  wm, params = wm_bundle()
+  recon = jax.jit(lambda x: wm.decode(params["tokenizer"], wm.encode(params["tokenizer"], x)))
+  rec = np.concatenate([np.asarray(recon(true_terminal[i:i + batch])) for i in range(0, len(true_terminal), batch)])
+  ceiling = float(rollout.psnr(rec, true_terminal).mean())
+  return ceiling - float(f.divergence_margin_db), ceiling
+
+
 def evaluate_candidates(config, names, terminal, real, true_terminal, wm_bundle) -> dict:
   f = config.filter
   mode = f.threshold if f.threshold != "none" else "mean"  # "none" rejects nothing: judge at the mean
   term_psnr = rollout.psnr(terminal, true_terminal)
-  bad = term_psnr < f.divergence_psnr
+  threshold, ceiling = divergence_threshold(f, true_terminal, wm_bundle)
+  bad = term_psnr < threshold
   from scipy import stats
-  out = {"divergence_psnr": f.divergence_psnr, "num_truly_divergent": int(bad.sum()), "num_clips": int(len(bad)),
+  out = {"divergence_psnr": threshold, "tokenizer_psnr_true_terminal": ceiling,
+         "num_truly_divergent": int(bad.sum()), "num_clips": int(len(bad)),
          "threshold_mode_for_evaluation": mode, "candidates": {}, "_sims": {}}
   for name in names:
     if name == "dinov2" and not f.dinov2_weights:
@@ -146,7 +165,7 @@ def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
     names = [x.strip() for x in f.candidates.split(",") if x.strip()]
     cand = evaluate_candidates(config, names, terminal, real, shards["true_frames"][:, -1], wm_bundle)
     _figures(out_dir / "figures", fid, cand)
-    pr_used = filtering.precision_recall(~keep, cand["_term_psnr"] < f.divergence_psnr)
+    pr_used = filtering.precision_recall(~keep, cand["_term_psnr"] < cand["divergence_psnr"])
     report["ground_truth"] = {"fidelity": fid, "filter_used": pr_used,
                               **{k: v for k, v in cand.items() if not k.startswith("_")}}
     summary.update(terminal_psnr=round(fid["terminal_psnr_mean"], 3), precision=pr_used["precision"],
@@ -154,7 +173,7 @@ def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
     summary["ground_truth"] = {  # flattened into report.md's stage table
         "psnr_frame_1": fid["psnr_per_frame"][0], "psnr_frame_2k": fid["psnr_per_frame"][-1],
         "ssim_frame_1": fid["ssim_per_frame"][0], "ssim_frame_2k": fid["ssim_per_frame"][-1],
-        "truly_divergent": cand["num_truly_divergent"], "divergence_psnr": f.divergence_psnr,
+        "truly_divergent": cand["num_truly_divergent"], "divergence_psnr": round(cand["divergence_psnr"], 3),
         **{name: {k: c[k] for k in ("precision", "recall", "auroc_good", "spearman_sim_psnr") if k in c}
            for name, c in cand["candidates"].items() if "skipped" not in c}}
   pipeline.write_json_atomic(out_dir / "filter.json", report)
