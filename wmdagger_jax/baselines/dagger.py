@@ -87,10 +87,11 @@ def collect_round(env, policy, config, round_index: int) -> list[dict]:
   bs = sim_expert.safe_batch(min(e.batch_size, n))  # CPU: <= 8 envs per call (XLA:CPU deadlock)
   fn = make_labelled_rollout(env, policy, execute_steps=policy.execute_steps, max_steps=env.max_episode_steps)
   base = jax.random.fold_in(jax.random.PRNGKey(config.seed), 7_000 + round_index)  # never eval.seed's keys
+  reset_base, policy_base = jax.random.fold_in(base, 0), jax.random.fold_in(base, 1)  # fold_in data is uint32
   out = []
   for start in range(0, n, bs):
-    keys = jax.random.split(jax.random.fold_in(base, start), bs)
-    traj = jax.tree.map(np.asarray, fn(keys, jax.random.fold_in(base, -1 - start)))
+    keys = jax.random.split(jax.random.fold_in(reset_base, start), bs)
+    traj = jax.tree.map(np.asarray, fn(keys, jax.random.fold_in(policy_base, start)))
     out += relabelled_episodes(env, jax.tree.map(lambda x: x[:min(bs, n - start)], traj), round_index)
   return out
 
