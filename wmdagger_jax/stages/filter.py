@@ -16,8 +16,8 @@ Divergence (ground truth): a clip truly diverges when PSNR(Î_2k, true frame aft
 threshold: its terminal frame, which the filter judges, is wrong against the simulator's own
 rendering of the same actions from the same state. The threshold is, with `filter.divergence` =
 "absolute", `filter.divergence_psnr` dB, or with "auto" (the default) the tokenizer's mean PSNR on
-those true terminal frames minus
-`filter.divergence_margin_db` (6 dB: an error RMS twice the tokenizer's own), so that "diverges"
+those true terminal frames minus `filter.divergence_margin_db` (6 dB: an error RMS twice the
+tokenizer's own), so that "diverges"
 means "far worse than the latent space allows" at any world-model fidelity (an absolute 22 dB marks
 every clip of an early world model as divergent, leaving precision/recall/AUROC undefined).
 """
@@ -75,10 +75,9 @@ def divergence_threshold(f, true_terminal, wm_bundle, batch: int = 256) -> tuple
   docstring's definition."""
   if f.divergence == "absolute":
     return float(f.divergence_psnr), None
+  from wmdagger_jax.stages.world_model import reconstruct
   wm, params = wm_bundle()
-  recon = jax.jit(lambda x: wm.decode(params["tokenizer"], wm.encode(params["tokenizer"], x)))
-  rec = np.concatenate([np.asarray(recon(true_terminal[i:i + batch])) for i in range(0, len(true_terminal), batch)])
-  ceiling = float(rollout.psnr(rec, true_terminal).mean())
+  ceiling = float(rollout.psnr(reconstruct(wm, params, true_terminal, batch), true_terminal).mean())
   return ceiling - float(f.divergence_margin_db), ceiling
 
 
@@ -130,6 +129,7 @@ def _figures(fig_dir, fid, cand):
       a.set(xlabel="terminal PSNR vs truth (dB)", ylabel="cos sim to I_m", title=name)
     fig.tight_layout()
     fig.savefig(fig_dir / "similarity_vs_psnr.png", dpi=100)
+
 
 def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
   from wmdagger_jax.data import rlds

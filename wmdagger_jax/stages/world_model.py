@@ -111,10 +111,15 @@ def evaluate_condition(wm: WorldModel, params, win: LatentWindows, rows: np.ndar
     out[f"psnr_{name}"], out[f"ssim_{name}"] = window_psnr_ssim(np.concatenate(preds), truth)
   copy = np.repeat(ctx[:, -1:], truth.shape[1], axis=1)
   out["psnr_copy_last"], out["ssim_copy_last"] = window_psnr_ssim(copy, truth)
-  recon = jax.jit(lambda x: wm.decode(params["tokenizer"], wm.encode(params["tokenizer"], x)))
-  rec = np.concatenate([np.asarray(recon(truth[i:i + batch])) for i in range(0, len(rows), batch)])
-  out["psnr_recon"], out["ssim_recon"] = window_psnr_ssim(rec, truth)
+  out["psnr_recon"], out["ssim_recon"] = window_psnr_ssim(reconstruct(wm, params, truth, batch), truth)
   return out
+
+
+def reconstruct(wm: WorldModel, params, frames, batch: int) -> np.ndarray:
+  """The tokenizer's reconstruction decode(encode(x)) of uint8 frames [N, ...] (same shape), `batch`
+  leading rows per call: the ceiling any world-model prediction in this latent space can reach."""
+  fn = jax.jit(lambda x: wm.decode(params["tokenizer"], wm.encode(params["tokenizer"], x)))
+  return np.concatenate([np.asarray(fn(frames[i:i + batch])) for i in range(0, len(frames), batch)])
 
 
 def save_samples(path, wm, params, win, rows, camera, hand_eye, rng, num_steps, sampler):
