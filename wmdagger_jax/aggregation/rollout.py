@@ -35,17 +35,16 @@ from wmdagger_jax import parallel
 def rollout_actions(episodes: Sequence[dict], plan: dict, rows, context: int,
                     condition_source: str = "pose") -> np.ndarray:
   """[n, p + 2k, 8] per-frame world-model vectors for plan rows (see the module docstring)."""
-  if condition_source not in ("pose", "action"):
-    raise ValueError(f"condition_source={condition_source!r}; expected 'pose' or 'action'")
+  from wmdagger_jax.models.world_model import CONDITION_SOURCES, frame_actions
+  if condition_source not in CONDITION_SOURCES:
+    raise ValueError(f"condition_source={condition_source!r}; expected one of {CONDITION_SOURCES}")
   out = []
   for r in np.asarray(rows):
     ep, m = episodes[plan["episode"][r]], int(plan["pivot"][r])
     syn = plan["actions"][r]
-    if condition_source == "pose":
+    if condition_source == "pose":  # the context frames' own vectors, then Î_1..Î_2k at a'_1..a'_2k
       sl = slice(m - context + 1, m + 1)
-      ctx = np.concatenate([np.asarray(ep["pose"][sl], np.float32), np.asarray(ep["gripper"][sl], np.float32)[:, None]],
-                           axis=1)
-      out.append(np.concatenate([ctx, syn], axis=0))
+      out.append(np.concatenate([frame_actions(ep["pose"][sl], ep["gripper"][sl], None, "pose"), syn], axis=0))
     else:
       a = np.asarray(ep["action"], np.float32)
       out.append(np.concatenate([a[m - context + 1:m], syn, a[m:m + 1]], axis=0))
