@@ -127,3 +127,17 @@ def test_render_matches_mujoco_renderer(env):
   both = hit & agree
   np.testing.assert_allclose(np.median(np.abs(depth[both] - depth_ref[both])), 0.0, atol=1e-3)
   assert (np.abs(depth[both] - depth_ref[both]) < 5e-3).mean() > 0.98
+
+
+def test_synthesis_workspace_is_the_envs_box(env):
+  """synthesis.workspace = "sim" gives the box the env clips commands to, without building an env:
+  push's default box, and fold's with the floor at its min_z (2 mm)."""
+  from wmdagger_jax import config as wm_config
+  from wmdagger_jax.stages import synthesize
+  cfg = wm_config.base_config()
+  sim_demos = [{"sim_state": {"t": np.zeros(1)}}]
+  np.testing.assert_array_equal(np.asarray(synthesize.plan_workspace(cfg, sim_demos)), env.workspace)
+  cfg.sim.task = "fold"
+  lo, hi = synthesize.plan_workspace(cfg, sim_demos)
+  assert lo == pytest.approx((-0.4, -0.4, 0.002)) and hi == pytest.approx((0.4, 0.4, 0.45))
+  assert synthesize.plan_workspace(cfg, [{"image": None}]) is None  # not sim data: no box

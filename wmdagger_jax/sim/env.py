@@ -70,12 +70,15 @@ def clip_norm(v, max_norm):
 # --------------------------------------------------------------------------------------------------
 
 
+WORKSPACE = ((-0.4, -0.4, 0.008), (0.4, 0.4, 0.45))  # default TCP box (lo, hi), metres, world frame
+
+
 class Env:
   """One task's MJX environment. `task` is a `wmdagger_jax.sim.tasks.Task`."""
 
   def __init__(self, task, *, image_size=(64, 64), fovy_deg=75.0, control_dt=0.05, substeps=10,
                max_episode_steps=120, render=True, max_speed=0.5, max_ang_speed=3.0,
-               workspace=((-0.4, -0.4, 0.008), (0.4, 0.4, 0.45))):
+               workspace=WORKSPACE):
     if substeps <= 0 or control_dt <= 0:
       raise ValueError(f"substeps={substeps} and control_dt={control_dt} must be positive")
     self.task = task
@@ -85,8 +88,7 @@ class Env:
     self.max_episode_steps = int(max_episode_steps)
     self.do_render = bool(render)
     self.max_speed, self.max_ang_speed = float(max_speed), float(max_ang_speed)
-    self.workspace = np.asarray(workspace, np.float32)
-    self.workspace[0, 2] = getattr(task, "min_z", self.workspace[0, 2])  # task's lowest TCP height
+    self.workspace = workspace_box(task, workspace)
 
     mj = mujoco.MjModel.from_xml_string(task.xml())
     mj.opt.timestep = self.control_dt / self.substeps
@@ -251,13 +253,26 @@ class Env:
     return frames
 
 
-def make_env(config_sim, task_name: str | None = None, **overrides) -> Env:
-  """Env from the `sim` config section (image_size, fovy_deg, control_dt, substeps, max_episode_steps)."""
+def workspace_box(task, workspace=WORKSPACE) -> np.ndarray:
+  """f32 [2, 3] (lo, hi) the box commanded TCP positions are clipped to (metres, world): `workspace`
+  with its floor raised or lowered to the task's lowest TCP height (`task.min_z`) where it has one."""
+  box = np.array(workspace, np.float32)
+  box[0, 2] = getattr(task, "min_z", box[0, 2])
+  return box
+
+
+def make_task(config_sim, task_name: str | None = None):
+  """The `Task` of the `sim` config section (config_sim.task unless task_name; pick_place's objects)."""
   from wmdagger_jax.sim import tasks
   name = task_name or config_sim.task
+  task_kw = {"objects": config_sim.objects} if name == "pick_place" and "objects" in config_sim else {}
+  return tasks.get_task(name, **task_kw)
+
+
+def make_env(config_sim, task_name: str | None = None, **overrides) -> Env:
+  """Env from the `sim` config section (image_size, fovy_deg, control_dt, substeps, max_episode_steps)."""
   kw: dict[str, Any] = dict(image_size=tuple(config_sim.image_size), fovy_deg=config_sim.fovy_deg,
                             control_dt=config_sim.control_dt, substeps=config_sim.substeps,
                             max_episode_steps=config_sim.max_episode_steps)
   kw.update(overrides)
-  task_kw = {"objects": config_sim.objects} if name == "pick_place" and "objects" in config_sim else {}
-  return Env(tasks.get_task(name, **task_kw), **kw)
+  return Env(make_task(config_sim, task_name), **kw)

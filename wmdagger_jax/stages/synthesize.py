@@ -41,8 +41,8 @@ def plan_workspace(config, demos):
     return ws
   if not rollout.has_sim_state(demos):
     return None
-  from wmdagger_jax.sim.env import make_env
-  box = make_env(config.sim, render=False).workspace
+  from wmdagger_jax.sim.env import make_task, workspace_box
+  box = workspace_box(make_task(config.sim))  # the env's own box, without building its MJX model
   return (tuple(map(float, box[0])), tuple(map(float, box[1])))
 
 
