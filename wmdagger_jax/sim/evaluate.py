@@ -37,7 +37,8 @@ def episode_keys(seed: int, num_episodes: int):
 
 
 def _program(env, apply_fn, *, execute_steps: int, max_steps: int | None, video_envs: int | None):
-  """jit(fn(keys [B], rng, variables) -> {"success" bool [B], "length" int [B], "video" uint8 [V, T+1, H, W, 3]?}).
+  """jit(fn(keys [B], rng, variables) -> {"success" bool [B], "length" int [B], "video" uint8 [V, T+1, H, W, 3]?}),
+  length = control steps until the first success (max_steps when never).
 
   apply_fn(variables, image, pose, gripper=, rng=) -> absolute chunk [B, horizon, 8]; `variables` is a
   traced argument, so policies that differ only in weights/statistics share the compiled program.
@@ -82,15 +83,6 @@ def _program(env, apply_fn, *, execute_steps: int, max_steps: int | None, video_
     return out
 
   return jax.jit(run)
-
-
-def make_rollout(env, policy_fn, *, execute_steps: int, max_steps: int | None = None, record_video=False):
-  """jit(fn(keys [B], rng) -> {"success" bool [B], "length" int [B], "video" uint8 [B, T, H, W, 3]?}).
-
-  length = control steps until the first success (max_steps when never)."""
-  prog = _program(env, lambda _, *a, **k: policy_fn(*a, **k), execute_steps=execute_steps, max_steps=max_steps,
-                  video_envs=None if record_video else 0)
-  return lambda keys, rng: prog(keys, rng, None)
 
 
 _PROGRAMS: dict = {}  # (env, policy signature, execute_steps, max_steps, video_envs) -> jitted program
