@@ -71,7 +71,7 @@ def test_policy_evaluate_report_stages(tmp_path, monkeypatch):
   cfg.synthesis.update(continuation_steps=3, shard_size=64)
   cfg.eval.update(methods="bc,wm_dagger,oracle_wm", num_episodes=24, num_videos=1)
   cfg.run.update(stages="collect,synthesize,filter,policy,evaluate,report", progress=False)
-  monkeypatch.setattr(eval_stage, "sim_harness", lambda config: open_loop_harness(made["run"][0]))
+  monkeypatch.setattr(eval_stage, "sim_harness", lambda config, progress=None: open_loop_harness(made["run"][0]))
   res = pipeline.run(cfg, tmp_path, specs=specs, echo=lambda m: None)
   assert [res[s] for s in ("policy", "evaluate", "report")] == ["done"] * 3
   rep = json.loads((tmp_path / "report.json").read_text())

@@ -27,13 +27,13 @@ from wmdagger_jax import policy_training
 from wmdagger_jax import report as wm_report
 
 
-def sim_harness(config) -> Callable:
+def sim_harness(config, progress=None) -> Callable:
   """`harness(policy, *, num_episodes, seed, batch_size, num_videos) -> {"success" bool [N], "length"
   int [N], "videos" uint8 [V, T, H, W, 3] (optional)}` over the sim's evaluation harness.
 
   One env for every call, so the methods' policies (same architecture, other weights) share one
   compiled closed-loop rollout (`sim.evaluate` caches it per env and policy signature): one MJX
-  compile for the whole stage instead of two per method. Set `harness.progress` to a tqdm-like
+  compile for the whole stage instead of two per method. progress: an optional tqdm-like
   `progress(iterable, total=, desc=)` for a bar over each method's batches."""
   from wmdagger_jax.sim import env as sim_env
   from wmdagger_jax.sim import evaluate as sim_evaluate  # the sim issue's closed-loop harness
@@ -41,15 +41,14 @@ def sim_harness(config) -> Callable:
 
   def harness(policy, *, num_episodes, seed, batch_size, num_videos):
     prog = None
-    if harness.progress is not None:
+    if progress is not None:
       name = getattr(policy, "meta", {}).get("method", "")
-      prog = lambda it, **kw: harness.progress(it, **{**kw, "desc": f"{name} {kw.get('desc', '')}".strip()})
+      prog = lambda it, **kw: progress(it, **{**kw, "desc": f"{name} {kw.get('desc', '')}".strip()})
     out = sim_evaluate.evaluate(policy, env, num_episodes=num_episodes, seed=seed, batch_size=batch_size,
                                 execute_steps=policy.execute_steps, num_videos=num_videos, progress=prog)
     return {"success": np.asarray(out["success"], bool), "length": np.asarray(out["length"], np.int64),
             "videos": out.get("videos")}
 
-  harness.progress = None
   return harness
 
 
@@ -92,9 +91,7 @@ def evaluate_methods(config, policy_dir, out_dir, harness: Callable, *, methods=
 
 @pipeline.stage("evaluate", sections=("seed", "sim", "data", "policy", "eval"), deps=("policy",))
 def run(ctx) -> dict:
-  harness = sim_harness(ctx.config)
-  if hasattr(harness, "progress"):  # the sim's harness: a bar over each method's episode batches
-    harness.progress = ctx.progress
+  harness = sim_harness(ctx.config, progress=ctx.progress)  # a bar over each method's episode batches
   res = evaluate_methods(ctx.config, ctx.input_dir("policy"), ctx.out_dir, harness,
                          log=lambda m, v: ctx.log.write(f"evaluate.{m}", 0, v), progress=ctx.progress)
   return {m: stats.success_summary(r["success"]) for m, r in res["methods"].items()}
