@@ -112,6 +112,28 @@ def test_policy_evaluate_report_stages(tmp_path, monkeypatch):
   assert [p["x"] for p in pts] == [30] and pts[0]["n_episodes"] == 24
   assert "success_vs_steps.png" in (tmp_path / "report.md").read_text()
 
+  # eval.methods changed (overwrite): bc is linked from the last run, not trained or evaluated again;
+  # only the new method is; the dropped ones are gone
+  from wmdagger_jax import policy_training
+  trained, evaluated = [], []
+  real_train, harness = policy_training.train_policy, open_loop_harness(made["run"][0])
+  monkeypatch.setattr(policy_training, "train_policy",
+                      lambda eps, out_dir, *a, **kw: trained.append(out_dir.name) or real_train(eps, out_dir, *a, **kw))
+  monkeypatch.setattr(eval_stage, "sim_harness", lambda config, progress=None: (
+      lambda policy, **kw: evaluated.append(policy.meta["method"]) or harness(policy, **kw)))
+  bc_params = sorted(p.stat().st_ino for p in (tmp_path / "policy" / "bc" / "params").rglob("*") if p.is_file())
+  cfg2 = cfg.copy_and_resolve_references()
+  cfg2.eval.methods, cfg2.run.overwrite = "bc,wm_dagger_no_filter", True
+  res = pipeline.run(cfg2, tmp_path, specs=specs, echo=lambda m: None)
+  assert res["policy"] == res["evaluate"] == "done"
+  assert trained == evaluated == ["wm_dagger_no_filter"]
+  assert sorted(p.stat().st_ino for p in (tmp_path / "policy" / "bc" / "params").rglob("*") if p.is_file()) == bc_params
+  methods = json.loads((tmp_path / "policy" / "methods.json").read_text())
+  assert set(methods) == {"bc", "wm_dagger_no_filter"} and methods["bc"]["reused"] and "reused" not in methods["wm_dagger_no_filter"]
+  assert json.loads((tmp_path / "evaluate" / "results.json").read_text())["methods"]["bc"] == results["methods"]["bc"]
+  assert (tmp_path / "evaluate" / "videos" / "bc_0.mp4").exists()
+  assert not (tmp_path / "policy" / "wm_dagger").exists() and not (tmp_path / "evaluate" / "videos" / "wm_dagger_0.mp4").exists()
+
 
 @pytest.mark.slow
 def test_full_tiny_pipeline(tmp_path):

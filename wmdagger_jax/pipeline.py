@@ -157,6 +157,53 @@ def fingerprints(config, specs: dict[str, StageSpec]) -> dict[str, str]:
   return fps
 
 
+def method_fingerprint(config, stage_name: str, method: str, specs: dict[str, StageSpec] | None = None) -> str:
+  """The fingerprint `stage_name` would have in a run of `config` with eval.methods = `method` alone.
+
+  The per-method stages (policy, evaluate) store it with each method's outputs, so a run whose
+  eval.methods gains or loses a method (re-run with run.overwrite=True) reuses every method whose
+  inputs did not change instead of training and evaluating it again."""
+  cfg = config.copy_and_resolve_references()
+  cfg.unlock()
+  cfg.eval.methods = method
+  return fingerprints(cfg, registered_stages() if specs is None else specs)[stage_name]
+
+
+def reuse_from_previous(ctx: "StageContext", relpaths: Iterable[str]) -> None:
+  """Copies (hard links where the filesystem allows) `relpaths` of this stage's last complete outputs
+  (workdir/<stage>/, replaced only once this run completes) into out_dir; a missing path is skipped."""
+  for rel in relpaths:
+    src, dst = ctx.workdir / ctx.name / rel, ctx.out_dir / rel
+    if dst.exists() or not src.exists():
+      continue
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(f".{dst.name}.reuse{os.getpid()}")
+    if tmp.exists():
+      shutil.rmtree(tmp) if tmp.is_dir() else tmp.unlink()
+    if src.is_dir():
+      shutil.copytree(src, tmp, copy_function=_link_or_copy, symlinks=True)
+    else:
+      _link_or_copy(src, tmp)
+    os.replace(tmp, dst)
+
+
+def link_file_atomic(src: pathlib.Path, dst: pathlib.Path) -> None:
+  """dst becomes a hard link to (or a copy of) the file src, never a partial file."""
+  dst.parent.mkdir(parents=True, exist_ok=True)
+  tmp = dst.with_name(f".{dst.name}.tmp{os.getpid()}")
+  if tmp.exists():
+    tmp.unlink()
+  _link_or_copy(src, tmp)
+  os.replace(tmp, dst)
+
+
+def _link_or_copy(src, dst) -> None:
+  try:
+    os.link(src, dst)
+  except OSError:
+    shutil.copy2(src, dst)
+
+
 def _diff(old: dict, new: dict) -> list[str]:
   """Changed keys between the saved config (read back from JSON: tuples are lists) and the live one."""
   new = json.loads(json.dumps(new, default=_json_default))  # the same JSON form as the saved side

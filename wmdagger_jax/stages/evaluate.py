@@ -8,7 +8,9 @@ alone, so every method meets the same episodes. Success rates get Wilson 95% int
 
 Outputs (out_dir):
   results.json            {"num_episodes", "seed", "methods": {m: {"success": [bool], "length": [int]}}}
-  methods/<m>.json        the same per method as soon as it is done (resume after an interrupt)
+  methods/<m>.json        the same per method as soon as it is done (resume after an interrupt), with
+                          its reuse_key: re-run with another eval.methods (run.overwrite=True), a
+                          method evaluated before with the same policy and episodes is copied, not re-run
   videos/<m>_<i>.mp4|gif  the first `eval.num_videos` episodes of each method
 """
 
@@ -53,8 +55,11 @@ def sim_harness(config, progress=None) -> Callable:
 
 
 def evaluate_methods(config, policy_dir, out_dir, harness: Callable, *, methods=None, log=None,
-                     progress=None) -> dict:
-  """Runs `harness` for every method; returns results.json's content (also written)."""
+                     progress=None, reuse_dir=None, reuse_key: Callable[[str], str] | None = None) -> dict:
+  """Runs `harness` for every method; returns results.json's content (also written).
+
+  reuse_dir / reuse_key: a method whose reuse_dir/methods/<m>.json carries reuse_key(m) (same policy
+  inputs, same evaluation config) is copied from there with its videos instead of evaluated again."""
   e = config.eval
   policy_dir, out_dir = pathlib.Path(policy_dir), pathlib.Path(out_dir)
   methods = wm_config.methods(config) if methods is None else methods
@@ -62,8 +67,17 @@ def evaluate_methods(config, policy_dir, out_dir, harness: Callable, *, methods=
   it = progress(methods, total=len(methods), desc="methods") if progress is not None else methods
   for m in it:
     done = out_dir / "methods" / f"{m}.json"
+    key = reuse_key(m) if reuse_key is not None else None
+    prev = reuse_dir / "methods" / f"{m}.json" if reuse_dir is not None else None
+    if not done.exists() and key is not None and prev is not None and prev.exists() \
+        and json.loads(prev.read_text()).get("reuse_key") == key:  # same policy, same episodes: reuse
+      for clip in sorted((reuse_dir / "videos").glob(f"{m}_*")):
+        name, _, index = clip.stem.rpartition("_")
+        if name == m and index.isdigit():
+          pipeline.link_file_atomic(clip, out_dir / "videos" / clip.name)
+      pipeline.write_json_atomic(done, json.loads(prev.read_text()))
     if done.exists():
-      results[m] = json.loads(done.read_text())
+      results[m] = {k: v for k, v in json.loads(done.read_text()).items() if k != "reuse_key"}
       continue
     if not (policy_dir / m / policy_training.META_FILE).exists():
       raise FileNotFoundError(f"no trained policy for method {m!r} in {policy_dir / m}: the policy stage "
@@ -80,7 +94,7 @@ def evaluate_methods(config, policy_dir, out_dir, harness: Callable, *, methods=
     for i, clip in enumerate([] if videos is None else videos):
       wm_report.write_video(np.asarray(clip, np.uint8), out_dir / "videos" / f"{m}_{i}", scale=2)
     results[m] = {"success": success.tolist(), "length": length.tolist()}
-    pipeline.write_json_atomic(done, results[m])
+    pipeline.write_json_atomic(done, {**results[m], **({"reuse_key": key} if key is not None else {})})
     if log is not None:
       s = stats.success_summary(success)
       log(m, {"success_rate": s["success_rate"], "ci_low": s["ci95"][0], "ci_high": s["ci95"][1]})
@@ -93,5 +107,7 @@ def evaluate_methods(config, policy_dir, out_dir, harness: Callable, *, methods=
 def run(ctx) -> dict:
   harness = sim_harness(ctx.config, progress=ctx.progress)  # a bar over each method's episode batches
   res = evaluate_methods(ctx.config, ctx.input_dir("policy"), ctx.out_dir, harness,
-                         log=lambda m, v: ctx.log.write(f"evaluate.{m}", 0, v), progress=ctx.progress)
+                         log=lambda m, v: ctx.log.write(f"evaluate.{m}", 0, v), progress=ctx.progress,
+                         reuse_dir=ctx.workdir / ctx.name,  # the last complete evaluation, if any
+                         reuse_key=lambda m: pipeline.method_fingerprint(ctx.config, ctx.name, m))
   return {m: stats.success_summary(r["success"]) for m, r in res["methods"].items()}

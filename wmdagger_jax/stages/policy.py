@@ -15,7 +15,9 @@ Training sets (the paper's "Policy Training": D_aug = D ∪ D_virtual):
 Every policy has the same architecture, optimiser, steps and initial weights (seed), so methods differ
 only in their data. Outputs: out_dir/<method>/ (policy_training layout: policy.json, params/, ckpt/),
 out_dir/methods.json. A method whose directory already holds policy.json is complete (resume);
-otherwise its training resumes from its checkpoint.
+otherwise its training resumes from its checkpoint. Re-run with another eval.methods (and
+run.overwrite=True), the stage links every method the last complete run trained with the same inputs
+(policy.json's `reuse_key`: pipeline.method_fingerprint) and trains only the others.
 """
 
 from __future__ import annotations
@@ -129,21 +131,34 @@ def training_set(ctx, method: str, demos: list[dict]) -> tuple[list[dict], dict]
   raise ValueError(f"eval.methods: unknown method {method!r}; expected one of {wm_config.METHODS}")
 
 
+def _reusable(ctx, method: str, key: str) -> bool:
+  """Links `method`'s policy (and its variant run) from this stage's previous complete outputs if it
+  was trained with the same inputs (`reuse_key`); True if it did."""
+  meta = ctx.workdir / ctx.name / method / policy_training.META_FILE
+  if not meta.exists() or json.loads(meta.read_text()).get("reuse_key") != key:
+    return False
+  pipeline.reuse_from_previous(ctx, [f"variants/{method}", method])  # the policy.json last
+  return True
+
+
 def train_methods(ctx, methods) -> dict:
   demos = load_demos(ctx.input_dir("collect"))
   out = {}
   for method in methods:
     mdir = ctx.out_dir / method
-    if (mdir / policy_training.META_FILE).exists():  # completed before an interrupt
+    key = pipeline.method_fingerprint(ctx.config, ctx.name, method)
+    reused = not (mdir / policy_training.META_FILE).exists() and _reusable(ctx, method, key)
+    if (mdir / policy_training.META_FILE).exists():  # completed before an interrupt, or reused
       meta = json.loads((mdir / policy_training.META_FILE).read_text())
-      out[method] = {**meta.get("data", {}), **meta["summary"]}
+      out[method] = {**meta.get("data", {}), **meta["summary"], **({"reused": True} if reused else {})}
       continue
     t0 = time.time()
     episodes, facts = training_set(ctx, method, demos)
     log = lambda step, values, m=method: ctx.log.write(f"policy.{m}", step, values)
     prog = lambda **kw: ctx.progress(**{**kw, "desc": f"{method} {kw.get('desc', '')}".strip()})
     summary = policy_training.train_policy(episodes, mdir, ctx.config, seed=ctx.config.seed, log=log,
-                                           progress=prog, extra_meta={"method": method, "data": facts})
+                                           progress=prog, extra_meta={"method": method, "data": facts,
+                                                       "reuse_key": key})
     out[method] = {**facts, **summary, "seconds": round(time.time() - t0, 1)}
   return out
 
