@@ -7,6 +7,9 @@ set -u
 W=$1; LIMIT=$2; shift 2
 OUT=${OUT:-/tmp/gpu_push_out}
 mkdir -p "$OUT"
+# a resumed run (same machine) reuses the compiled programs of the earlier one
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
+export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=${JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS:-1}
 python - <<'PY' | tee "$OUT/device.txt"
 import jax; d = jax.devices()[0]
 print("device:", d.platform, d.device_kind, "x", jax.device_count(), "jax", jax.__version__)

@@ -25,7 +25,14 @@ METHODS = (
 
 
 def base_config() -> ml_collections.ConfigDict:
-  """Every key the pipeline knows, with the gpu-sized defaults. Variants shrink it."""
+  """Every key the pipeline knows, with the gpu-sized defaults. Variants shrink it.
+
+  The gpu sizes are set so that the main comparison (eval.methods=bc,wm_dagger on push) runs end to
+  end in under ten minutes on one H100 (issue 7). Stage times measured on an H100 on 2026-12-13 at
+  64 px (RESULTS.md): collect 81 s, tokenizer 43 s (1000 steps), world model 24.5 steps/s at
+  384 x 8 with patch 1 (640 tokens a clip), synthesis 57 s and filter 49 s for 1500 clips. At 128 px
+  and 512 x 12 the stages before the policy alone took longer than ten minutes at these step counts;
+  larger budgets (image_size=(128, 128), world_model.steps=20000, ...) are one override away."""
   c = ml_collections.ConfigDict()
   c.name = "push"  # names the default workdir: runs/<name>[_<variant>]
   c.variant = "gpu"
@@ -33,7 +40,7 @@ def base_config() -> ml_collections.ConfigDict:
 
   c.sim = ml_collections.ConfigDict(dict(
       task="push",
-      image_size=(128, 128),     # (H, W) of the eye-in-hand camera, pixels
+      image_size=(64, 64),       # (H, W) of the eye-in-hand camera, pixels (gpu: 64, see the budget note below)
       fovy_deg=75.0,             # vertical field of view of the pinhole camera, degrees
       control_dt=0.05,           # seconds per control step (the policy/action rate)
       substeps=10,               # physics substeps per control step (lax.scan)
@@ -59,7 +66,7 @@ def base_config() -> ml_collections.ConfigDict:
       base_channels=64,
       kl_weight=1e-6,
       edge_weight=0.1,           # image-gradient L1 term (perceptual-free sharpness)
-      steps=6000,
+      steps=1000,
       batch_size=64,
       learning_rate=2e-4,
       warmup_steps=200,
@@ -70,10 +77,10 @@ def base_config() -> ml_collections.ConfigDict:
   ))
   c.world_model = ml_collections.ConfigDict(dict(
       use_play_data=True,        # False = the "w/o play data" ablation
-      patch_size=2,              # latent patch side
-      hidden_size=512,
-      depth=12,
-      num_heads=8,
+      patch_size=1,              # latent patch side
+      hidden_size=384,
+      depth=8,
+      num_heads=6,
       mlp_ratio=4.0,
       condition="action2image",  # "action2image" ([dO, dD, g]) or "plucker" ([o x d, d, g])
       condition_frame="world",   # vectors of the ray map in "world" (the paper) or "anchor" camera frame
@@ -83,7 +90,7 @@ def base_config() -> ml_collections.ConfigDict:
       condition_source="pose",
       cond_injection="concat",   # "concat" (channels, GE-Sim), "add" (after patch embedding) or "both"
       attention="full",          # "full" spatio-temporal attention or "factorized" (spatial, then temporal)
-      steps=20000,
+      steps=2500,
       batch_size=64,
       learning_rate=3e-4,
       warmup_steps=500,
@@ -138,7 +145,7 @@ def base_config() -> ml_collections.ConfigDict:
       use_proprio=False,
       encoder_channels=(32, 64, 128, 256),
       hidden_size=512,
-      steps=10000,
+      steps=3000,
       batch_size=128,
       learning_rate=3e-4,
       warmup_steps=300,
@@ -189,7 +196,7 @@ def apply_tiny(c: ml_collections.ConfigDict) -> None:
   # 200 steps (600 before: ~10 min alone on 2 cores, the whole budget); sample_every = steps: no
   # mid-training sample images (each a generation pass), only the final ones. Size and batch stay
   # (bench.SIZES["tiny"] mirrors them)
-  c.world_model.update(hidden_size=128, depth=4, num_heads=4, steps=200, batch_size=16, warmup_steps=20,
+  c.world_model.update(patch_size=2, hidden_size=128, depth=4, num_heads=4, steps=200, batch_size=16, warmup_steps=20,
                        checkpoint_every=100, sample_every=200, ema_decay=0.99, dtype="float32")
   # 64 clips (128 before): 2 world-model batches; the filter keeps about half of them
   c.synthesis.update(num_samples=64, deviation_steps=4, batch_size=32, shard_size=64)
