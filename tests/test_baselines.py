@@ -31,7 +31,7 @@ def test_dagger_labels_match_a_sequential_reference():
   traj = jax.tree.map(np.asarray, dagger.make_labelled_rollout(env, policy, execute_steps=1, max_steps=6)(
       keys, jax.random.PRNGKey(0)))
   assert traj["label"].shape == (2, 6, 8) and traj["image"].shape == (2, 6, 32, 32, 3)
-  step, act = jax.jit(env.step), jax.jit(lambda s, e: env.task.expert_act(env, s, e))
+  step, act = jax.jit(env.step), jax.jit(lambda s, e: dagger.expert_label_fn(env.task)(env, s, e))
   for b in range(2):
     s = jax.jit(env.reset)(keys[b])
     es = env.task.expert_init(env, keys[b], s, {"waypoint": 0.0, "timing": 0.0})
@@ -47,6 +47,69 @@ def test_dagger_labels_match_a_sequential_reference():
   for ep in eps:
     validate_episode(ep)
   assert sum(len(e["action"]) for e in eps) == 12  # no success in 6 steps: every label kept
+
+
+@pytest.mark.slow
+def test_dagger_labeller_follows_the_state():
+  """Beside a noisy expert (the demos' noise) that pushes the bag in, a noise-free labeller labels
+  every visited state. With the expert's own history-tracked phase the labeller never leaves its
+  approach phase (it waits to pass within 6 mm of its own pre-push point, which the noisy arm
+  misses): measured 2026-12-13 on 8 episodes, phase agreement 28 % and a median cosine of -0.35
+  between the label's and the actor's motion; the 5-shot DAgger baseline then fell from 53 % to 0 %
+  over three rounds on the GPU (RESULTS.md). With `expert_phase` (the phase read from the state):
+  82 % agreement, median cosine 0.999, and the labeller alone, in closed loop, succeeds 8 / 8."""
+  from wmdagger_jax.baselines import dagger
+  from wmdagger_jax.sim import env as sim_env
+  from wmdagger_jax.sim import tasks
+  T, B = 80, 8
+  env = sim_env.Env(tasks.get_task("push"), render=False, max_episode_steps=T)
+  task, label = env.task, dagger.expert_label_fn(env.task)
+  noisy, clean = {"waypoint": 0.01, "timing": 0.15}, {"waypoint": 0.0, "timing": 0.0}
+
+  def beside(key):  # the actor: the demos' expert; two labellers: history-tracked and state-read phase
+    k1, k2 = jax.random.split(key)
+    s = env.reset(k1)
+    ea, el = task.expert_init(env, k2, s, noisy), task.expert_init(env, k2, s, clean)
+
+    def body(c, _):
+      s, ea, eh, ei = c
+      a, ea2 = task.expert_act(env, s, ea)
+      lh, eh2 = task.expert_act(env, s, eh)
+      li, ei2 = label(env, s, ei)
+      rec = dict(actor_phase=ea["phase"], hist_phase=eh["phase"], state_phase=task.expert_phase(env, s, ei),
+                 a=a, lh=lh, li=li, pose=s.obs["pose"])
+      s = env.step(s, a)
+      return (s, ea2, eh2, ei2), dict(rec, success=s.info["success"])
+    return jax.lax.scan(body, (s, ea, el, el), None, length=T)[1]
+
+  def alone(key):  # the labeller in closed loop
+    k1, k2 = jax.random.split(key)
+    s = env.reset(k1)
+
+    def body(c, _):
+      s, e = c
+      a, e = label(env, s, e)
+      s = env.step(s, a)
+      return (s, e), s.info["success"]
+    return jax.lax.scan(body, (s, task.expert_init(env, k2, s, clean)), None, length=T)[1]
+
+  r = jax.tree.map(np.asarray, jax.jit(jax.vmap(beside))(jax.random.split(jax.random.PRNGKey(5), B)))
+  assert r["success"][:, -1].mean() >= 7 / 8
+  active = r["actor_phase"] <= 2  # approaching, descending, pushing
+  motion = lambda x: x[..., :3] - r["pose"][..., :3]  # noqa: E731
+
+  def median_cos(x, y):
+    m = active & (np.linalg.norm(y, axis=-1) > 1e-3)
+    c = np.sum(x * y, -1) / np.maximum(np.linalg.norm(x, axis=-1) * np.linalg.norm(y, axis=-1), 1e-9)
+    return float(np.median(c[m]))
+
+  hist_agree = (r["hist_phase"] == r["actor_phase"])[active].mean()
+  state_agree = (r["state_phase"] == r["actor_phase"])[active].mean()
+  assert hist_agree < 0.5 and state_agree > 0.7, (hist_agree, state_agree)
+  assert median_cos(motion(r["lh"]), motion(r["a"])) < 0.3
+  assert median_cos(motion(r["li"]), motion(r["a"])) > 0.95
+  solo = np.asarray(jax.jit(jax.vmap(alone))(jax.random.split(jax.random.PRNGKey(6), B)))
+  assert solo[:, -1].mean() >= 7 / 8
 
 
 def test_dmd_pairs_use_each_frames_own_pose():

@@ -3,8 +3,9 @@ WM-DAgger approximates without a human in the loop.
 
 Round r = 1..R (R = policy.dagger_rounds): the policy of round r-1 (round 0: behaviour cloning on D)
 acts in `policy.dagger_episodes` fresh episodes (initial states from seeds disjoint from eval.seed's);
-at every visited state the task's privileged expert, run alongside with its own phase state, labels
-the action it would command there (`task.expert_act`, noise-free). The visited observations with the
+at every visited state the task's privileged expert labels the action it would command there
+(`task.expert_act`, noise-free; its phase read from the state where the task offers
+`task.expert_phase`, see `expert_label_fn`). The visited observations with the
 expert's labels are aggregated, D_agg = D ∪ relabelled rollouts, and a fresh policy is trained on
 D_agg. Every label is counted: the report states how many expert labels DAgger used.
 
@@ -23,6 +24,25 @@ import numpy as np
 TAIL = 3
 
 
+def expert_label_fn(task):
+  """`label(env, state, es) -> (action [8], es)`: the expert's action at a state the *policy* reached.
+
+  A task whose expert is a phase machine advanced by its own progress (push: approach, descend,
+  push) offers `expert_phase(env, state, es)`, the phase that fits the state alone; the labeller
+  sets it before every label, so the label is what the expert would do from here rather than from
+  where its own plan stalled. Measured on push (tests/test_baselines.py::test_dagger_labeller_follows
+  _the_state, slow): with the history-tracked phase, a labeller beside a noisy expert stayed in its
+  approach phase while the arm was pushing; with the inferred phase it agrees with the actor's.
+  Tasks without `expert_phase` (pick_place, insert, fold) keep the history-tracked phase."""
+  phase_of = getattr(task, "expert_phase", None)
+  if phase_of is None:
+    return task.expert_act
+
+  def label(env, state, es):
+    return task.expert_act(env, state, dict(es, phase=phase_of(env, state, es)))
+  return label
+
+
 def make_labelled_rollout(env, policy, *, execute_steps: int, max_steps: int):
   """jit(fn(keys [B], rng) -> {"image" [B, T, H, W, 3], "pose" [B, T, 7], "gripper" [B, T], "label"
   [B, T, 8] (the expert's action at each visited state), "success" bool [B, T] (after step t)}).
@@ -30,6 +50,7 @@ def make_labelled_rollout(env, policy, *, execute_steps: int, max_steps: int):
   The policy's chunk is re-planned every `execute_steps` steps, as in evaluation."""
   n_plans = -(-max_steps // execute_steps)
   no_noise = {"waypoint": 0.0, "timing": 0.0}
+  label_fn = expert_label_fn(env.task)
 
   def run(keys, rng):
     s = jax.vmap(env.reset)(keys)
@@ -41,7 +62,7 @@ def make_labelled_rollout(env, policy, *, execute_steps: int, max_steps: int):
 
       def act(carry, j):
         s, es = carry
-        label, es = jax.vmap(lambda st, e: env.task.expert_act(env, st, e))(s, es)
+        label, es = jax.vmap(lambda st, e: label_fn(env, st, e))(s, es)
         rec = {"image": s.obs["image"], "pose": s.obs["pose"], "gripper": s.obs["gripper"], "label": label}
         s = jax.vmap(env.step)(s, chunk[:, j])
         rec["success"] = s.info["success"]

@@ -132,20 +132,41 @@ class PushTask:
         "stop_tol": STOP_TOL * jax.random.uniform(k[3], (), minval=0.6, maxval=1.0),
     }
 
-  def expert_act(self, env, state, es):
+  def _expert_geometry(self, env, state, es):
+    """What every expert decision reads: the commanded TCP and the push line through the bag."""
     d = state.data
     cmd = env.commanded_pose(d)  # increments from the last command: no drift from the weld's lag
-    tcp, q_cur = cmd[:3], cmd[3:]
     c = self.object_xy(env, d)
-    goal = state.info["task"]["goal"]
-    to_goal = goal - c
+    to_goal = state.info["task"]["goal"] - c
     gdist = jnp.linalg.norm(to_goal)
     u = to_goal / jnp.maximum(gdist, 1e-6)
     lat = jnp.array([-u[1], u[0]])
     behind = c - u * (0.045 + RADIUS + 0.012) + lat * es["aim_noise"]
+    pre = jnp.concatenate([behind - 0.01 * u, jnp.array([0.05])]) + es["pre_noise"] * jnp.array([1, 1, 0.3])
+    rel = cmd[:2] - c
+    # slipped around the bag (no longer behind it, or off its side)
+    lost = (jnp.dot(rel, u) > -0.035) | (jnp.abs(jnp.dot(rel, lat)) > 0.035)
+    return dict(tcp=cmd[:3], q_cur=cmd[3:], c=c, gdist=gdist, u=u, lat=lat, pre=pre, lost=lost)
+
+  def expert_phase(self, env, state, es):
+    """The phase the expert's state machine should be in at this state, read from the state alone.
+
+    DAgger's labeller (baselines/dagger.py) uses it: under the policy's actions the history-tracked
+    phase of `expert_act` would never advance past the approach unless the policy happens to pass
+    within 6 mm of the expert's own pre-push waypoint, and every later state would be labelled "go
+    back up to the approach point". Here: done (3) once the bag is within stop_tol of the goal;
+    pushing (2) when the TCP is at pushing height behind the bag; descending (1) above the
+    pre-push point; else approaching (0)."""
+    g = self._expert_geometry(env, state, es)
+    low = g["tcp"][2] < PUSH_Z + 0.012
+    above_pre = jnp.linalg.norm(g["tcp"][:2] - g["pre"][:2]) < 0.012
+    return jnp.select([g["gdist"] < es["stop_tol"], low & ~g["lost"], above_pre], [3, 2, 1], 0).astype(jnp.int32)
+
+  def expert_act(self, env, state, es):
+    g = self._expert_geometry(env, state, es)
+    tcp, q_cur, c, gdist, u, lat, pre = (g[k] for k in ("tcp", "q_cur", "c", "gdist", "u", "lat", "pre"))
     yaw = jnp.arctan2(u[1], u[0])
     phase = es["phase"]
-    pre = jnp.concatenate([behind - 0.01 * u, jnp.array([0.05])]) + es["pre_noise"] * jnp.array([1, 1, 0.3])
     low = jnp.concatenate([pre[:2], jnp.array([PUSH_Z])])
     push = jnp.concatenate([c + jnp.minimum(0.03, gdist) * u + lat * es["aim_noise"], jnp.array([PUSH_Z])])
     up = jnp.concatenate([tcp[:2], jnp.array([0.1])])
@@ -161,10 +182,8 @@ class PushTask:
     aligned = jnp.linalg.norm(rv) < 0.05
     nxt = jnp.where((phase <= 1) & reached & aligned, phase + 1, phase)
     nxt = jnp.where((phase == 2) & (gdist < es["stop_tol"]), 3, nxt)
-    # slipped around the bag (no longer behind it, or off its side): lift and approach again
-    rel = tcp[:2] - c
-    lost = (jnp.dot(rel, u) > -0.035) | (jnp.abs(jnp.dot(rel, lat)) > 0.035)
-    nxt = jnp.where((phase == 2) & (nxt == 2) & lost, 0, nxt)
+    # slipped around the bag: lift and approach again
+    nxt = jnp.where((phase == 2) & (nxt == 2) & g["lost"], 0, nxt)
     action = jnp.concatenate([pos, quat, jnp.zeros(1)])
     return action, dict(es, phase=nxt)
 
