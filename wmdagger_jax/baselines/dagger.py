@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 TAIL = 3
+ROUNDS_DIR = "dagger_rounds"  # policy/<ROUNDS_DIR>/round_<r>/: the intermediate policies
 
 
 def expert_label_fn(task):
@@ -123,7 +124,7 @@ def training_set(ctx, demos: list[dict]) -> tuple[list[dict], dict]:
   from wmdagger_jax.sim.env import make_env
   config = ctx.config
   rounds = config.policy.dagger_rounds
-  root = pathlib.Path(ctx.out_dir) / "dagger_rounds"
+  root = pathlib.Path(ctx.out_dir) / ROUNDS_DIR
   env = make_env(config.sim, render=True)
   data, labels, per_round = list(demos), 0, []
   for r in range(rounds):

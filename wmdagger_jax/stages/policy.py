@@ -137,8 +137,21 @@ def _reusable(ctx, method: str, key: str) -> bool:
   meta = ctx.workdir / ctx.name / method / policy_training.META_FILE
   if not meta.exists() or json.loads(meta.read_text()).get("reuse_key") != key:
     return False
-  pipeline.reuse_from_previous(ctx, [f"variants/{method}", method])  # the policy.json last
+  pipeline.reuse_from_previous(ctx, [*_aux_dirs(method), method])  # the policy.json last
   return True
+
+
+def _aux_dirs(method: str) -> list[str]:
+  """What a method leaves in out_dir besides out_dir/<method>/ (linked with it when reused)."""
+  if method in VARIANT_OVERRIDES:
+    return [f"variants/{method}"]
+  if method == "dmd":
+    from wmdagger_jax.baselines import dmd
+    return [dmd.GENERATOR_DIR]
+  if method == "dagger_oracle":
+    from wmdagger_jax.baselines import dagger
+    return [dagger.ROUNDS_DIR]
+  return []
 
 
 def train_methods(ctx, methods) -> dict:
