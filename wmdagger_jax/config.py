@@ -177,8 +177,9 @@ def base_config() -> ml_collections.ConfigDict:
 def apply_tiny(c: ml_collections.ConfigDict) -> None:
   """Shrinks every section so the whole pipeline runs on two CPU cores in about ten minutes.
 
-  Measured end to end 2026-12-13 (`time python -m wmdagger_jax.train --config configs/push.py:tiny`,
-  2 cores shared with 3 other jobs, load 5-11): 39.5 min wall, 1,163 CPU-s (user+sys). CPU-s per
+  Measured end to end 2026-12-13 (`time python -m wmdagger_jax.train --config configs/push.py:tiny`):
+  12 min 15 s wall and 1,156 CPU-s on an idle 2-core machine; 39.5 min wall, 1,163 CPU-s (user+sys)
+  with the 2 cores shared with 3 other jobs (load 5-11). CPU-s per
   stage: collect 123 (two MJX compiles ~40 each), tokenizer 185, world_model 481 (~2 a step),
   synthesize 86, filter 7, policy 210 (2 x 600 steps, ~0.17 a step), evaluate 62 (one MJX compile
   for both methods), report 0.3. An idle 2-core machine needs between CPU-s / 2 (~10 min) and CPU-s.
