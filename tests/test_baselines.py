@@ -112,6 +112,18 @@ def test_dagger_labeller_follows_the_state():
   assert solo[:, -1].mean() >= 7 / 8
 
 
+def test_dagger_tasks_are_those_with_a_state_phase():
+  from wmdagger_jax.sim import tasks
+  have = tuple(t for t in wm_config.TASKS if hasattr(tasks.get_task(t), "expert_phase"))
+  assert have == wm_config.DAGGER_TASKS
+  c = wm_config.base_config()
+  c.sim.task, c.eval.methods = "insert", "bc,dagger_oracle"
+  with pytest.raises(wm_config.ConfigError, match="dagger_oracle needs a task"):
+    wm_config.validate_config(c)
+  c.eval.methods = "bc,wm_dagger"
+  wm_config.validate_config(c)
+
+
 def test_dmd_pairs_use_each_frames_own_pose():
   from synthetic_plane import make_episodes
   from wmdagger_jax.baselines import dmd

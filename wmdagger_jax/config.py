@@ -18,6 +18,9 @@ import ml_collections
 
 STAGES = ("collect", "tokenizer", "world_model", "synthesize", "filter", "policy", "evaluate", "report")
 TASKS = ("push", "pick_place", "insert", "fold")
+# tasks whose scripted expert reads its phase from the state (task.expert_phase), so that DAgger's
+# labeller can label the states a policy visits; tests/test_baselines.py checks the list
+DAGGER_TASKS = ("push",)
 METHODS = (
     "bc", "wm_dagger", "wm_dagger_no_filter", "wm_dagger_no_dir", "wm_dagger_no_play",
     "dmd", "dagger_oracle", "oracle_wm",
@@ -422,6 +425,9 @@ _RELATIONS: tuple[tuple[str, Callable[[Any], bool]], ...] = (
      lambda c: c.filter.encoder != "dinov2" or bool(c.filter.dinov2_weights)),
     ("data.play_episode_steps must be > data.context_frames + data.future_frames",
      lambda c: c.data.play_episode_steps > c.data.context_frames + c.data.future_frames),
+    (f"eval.methods: dagger_oracle needs a task whose expert can label any state (one of "
+     f"{', '.join(DAGGER_TASKS)}; the others' phase machines stall under a policy, baselines/dagger.py)",
+     lambda c: "dagger_oracle" not in methods(c) or c.sim.task in DAGGER_TASKS),
 )
 
 
