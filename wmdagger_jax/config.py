@@ -31,11 +31,12 @@ def base_config() -> ml_collections.ConfigDict:
   """Every key the pipeline knows, with the gpu-sized defaults. Variants shrink it.
 
   The gpu sizes are set so that the main comparison (eval.methods=bc,wm_dagger on push) runs end to
-  end in under ten minutes on one H100 (issue 7). Stage times measured on an H100 on 2026-12-13 at
-  64 px (RESULTS.md): collect 81 s, tokenizer 43 s (1000 steps), world model 24.5 steps/s at
-  384 x 8 with patch 1 (640 tokens a clip), synthesis 57 s and filter 49 s for 1500 clips. At 128 px
-  and 512 x 12 the stages before the policy alone took longer than ten minutes at these step counts;
-  larger budgets (image_size=(128, 128), world_model.steps=20000, ...) are one override away."""
+  end in under ten minutes on one GPU (issue 7): measured 458 s on an H200 on 2026-12-13 (RESULTS.md,
+  BENCHMARKS.md). The stage times that set them, measured on an H100 the same day at 64 px: collect
+  81 s, tokenizer 43 s (1000 steps), world model 24.5 steps/s at 384 x 8 with patch 1 (640 tokens a
+  clip), synthesis 57 s and filter 49 s for 1500 clips. At 128 px and 512 x 12 the stages before the
+  policy alone took longer than ten minutes; larger budgets (image_size=(128, 128),
+  world_model.steps=20000, ...) are one override away."""
   c = ml_collections.ConfigDict()
   c.name = "push"  # names the default workdir: runs/<name>[_<variant>]
   c.variant = "gpu"
@@ -43,7 +44,7 @@ def base_config() -> ml_collections.ConfigDict:
 
   c.sim = ml_collections.ConfigDict(dict(
       task="push",
-      image_size=(64, 64),       # (H, W) of the eye-in-hand camera, pixels (gpu: 64, see the budget note below)
+      image_size=(64, 64),       # (H, W) of the eye-in-hand camera, pixels (the budget: base_config's docstring)
       fovy_deg=75.0,             # vertical field of view of the pinhole camera, degrees
       control_dt=0.05,           # seconds per control step (the policy/action rate)
       substeps=10,               # physics substeps per control step (lax.scan)
