@@ -169,15 +169,18 @@ def method_fingerprint(config, stage_name: str, method: str, specs: dict[str, St
   return fingerprints(cfg, registered_stages() if specs is None else specs)[stage_name]
 
 
-def reuse_from_previous(ctx: "StageContext", relpaths: Iterable[str]) -> None:
-  """Copies (hard links where the filesystem allows) `relpaths` of this stage's last complete outputs
-  (workdir/<stage>/, replaced only once this run completes) into out_dir; a missing path is skipped."""
+def link_outputs(src_root: pathlib.Path, dst_root: pathlib.Path, relpaths: Iterable[str]) -> None:
+  """Each of `relpaths` (a file or a directory) of src_root appears under dst_root as hard links
+  (copies where the filesystem refuses), whole or not at all (built beside it, then renamed); a path
+  missing in src_root, or already in dst_root, is skipped. The per-method stages use it to take a
+  method's outputs from their last complete run (workdir/<stage>/, replaced only once this run
+  completes) into out_dir; outputs are only ever replaced by rename, never edited, so a link is safe."""
   for rel in relpaths:
-    src, dst = ctx.workdir / ctx.name / rel, ctx.out_dir / rel
+    src, dst = pathlib.Path(src_root) / rel, pathlib.Path(dst_root) / rel
     if dst.exists() or not src.exists():
       continue
     dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(f".{dst.name}.reuse{os.getpid()}")
+    tmp = dst.with_name(f".{dst.name}.link{os.getpid()}")
     if tmp.exists():
       shutil.rmtree(tmp) if tmp.is_dir() else tmp.unlink()
     if src.is_dir():
@@ -185,16 +188,6 @@ def reuse_from_previous(ctx: "StageContext", relpaths: Iterable[str]) -> None:
     else:
       _link_or_copy(src, tmp)
     os.replace(tmp, dst)
-
-
-def link_file_atomic(src: pathlib.Path, dst: pathlib.Path) -> None:
-  """dst becomes a hard link to (or a copy of) the file src, never a partial file."""
-  dst.parent.mkdir(parents=True, exist_ok=True)
-  tmp = dst.with_name(f".{dst.name}.tmp{os.getpid()}")
-  if tmp.exists():
-    tmp.unlink()
-  _link_or_copy(src, tmp)
-  os.replace(tmp, dst)
 
 
 def _link_or_copy(src, dst) -> None:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import pathlib
+import re
 from typing import Callable
 
 import numpy as np
@@ -71,11 +72,8 @@ def evaluate_methods(config, policy_dir, out_dir, harness: Callable, *, methods=
     prev = reuse_dir / "methods" / f"{m}.json" if reuse_dir is not None else None
     if not done.exists() and key is not None and prev is not None and prev.exists() \
         and json.loads(prev.read_text()).get("reuse_key") == key:  # same policy, same episodes: reuse
-      for clip in sorted((reuse_dir / "videos").glob(f"{m}_*")):
-        name, _, index = clip.stem.rpartition("_")
-        if name == m and index.isdigit():
-          pipeline.link_file_atomic(clip, out_dir / "videos" / clip.name)
-      pipeline.write_json_atomic(done, json.loads(prev.read_text()))
+      clips = [c.name for c in (reuse_dir / "videos").glob(f"{m}_*") if re.fullmatch(rf"{re.escape(m)}_\d+", c.stem)]
+      pipeline.link_outputs(reuse_dir, out_dir, [*(f"videos/{c}" for c in clips), f"methods/{m}.json"])
     if done.exists():
       results[m] = {k: v for k, v in json.loads(done.read_text()).items() if k != "reuse_key"}
       continue

@@ -132,12 +132,12 @@ def training_set(ctx, method: str, demos: list[dict]) -> tuple[list[dict], dict]
 
 
 def _reusable(ctx, method: str, key: str) -> bool:
-  """Links `method`'s policy (and its variant run) from this stage's previous complete outputs if it
+  """Links `method`'s policy (and its `_aux_dirs`) from this stage's previous complete outputs if it
   was trained with the same inputs (`reuse_key`); True if it did."""
   meta = ctx.workdir / ctx.name / method / policy_training.META_FILE
   if not meta.exists() or json.loads(meta.read_text()).get("reuse_key") != key:
     return False
-  pipeline.reuse_from_previous(ctx, [*_aux_dirs(method), method])  # the policy.json last
+  pipeline.link_outputs(ctx.workdir / ctx.name, ctx.out_dir, [*_aux_dirs(method), method])  # policy.json last
   return True
 
 
