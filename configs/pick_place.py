@@ -16,9 +16,7 @@ def get_config(arg=None):
   c = wm_config.base_config()
   c.name = "pick_place"
   c.sim.task = "pick_place"
-  # every method but dagger_oracle: its labeller needs an expert that reads its phase from the
-  # state, which only push has (config.DAGGER_TASKS)
-  c.eval.methods = ",".join(m for m in wm_config.METHODS if m != "dagger_oracle")
+  c.eval.methods = wm_config.default_methods(c.sim.task)  # no dagger_oracle here: config.DAGGER_TASKS
   c.sim.max_episode_steps = 150
   c = wm_config.get_variant(c, arg)
   if c.variant == "tiny":

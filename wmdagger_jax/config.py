@@ -27,6 +27,12 @@ METHODS = (
 )
 
 
+def default_methods(task: str) -> str:
+  """eval.methods a task's config starts from: every method, less dagger_oracle where the task's expert
+  cannot label the states a policy visits (not in DAGGER_TASKS; baselines/dagger.py)."""
+  return ",".join(m for m in METHODS if m != "dagger_oracle" or task in DAGGER_TASKS)
+
+
 def base_config() -> ml_collections.ConfigDict:
   """Every key the pipeline knows, with the gpu-sized defaults. Variants shrink it.
 
@@ -163,7 +169,7 @@ def base_config() -> ml_collections.ConfigDict:
       dagger_episodes=64,        # dagger_oracle: policy rollouts per round
   ))
   c.eval = ml_collections.ConfigDict(dict(
-      methods="bc,wm_dagger,wm_dagger_no_filter,wm_dagger_no_dir,wm_dagger_no_play,dmd,dagger_oracle,oracle_wm",
+      methods=default_methods("push"),  # the base task's; each task's config sets its own
       num_episodes=256,
       batch_size=256,            # episodes stepped together (CPU: keep <= 256, notes/mjx.md)
       seed=12345,                # initial states shared by every method
