@@ -15,7 +15,7 @@ def get_config(arg=None):
   c = wm_config.base_config()
   c.name = "fold"
   c.sim.task = "fold"
-  c.eval.methods = wm_config.default_methods(c.sim.task)  # no dagger_oracle here: config.DAGGER_TASKS
+  c.eval.methods = wm_config.default_methods(c.sim.task)  # no dagger_oracle (the cloth expert has no expert_phase): config.DAGGER_TASKS
   c.sim.max_episode_steps = 150
   c = wm_config.get_variant(c, arg)
   if c.variant == "tiny":

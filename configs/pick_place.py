@@ -16,7 +16,7 @@ def get_config(arg=None):
   c = wm_config.base_config()
   c.name = "pick_place"
   c.sim.task = "pick_place"
-  c.eval.methods = wm_config.default_methods(c.sim.task)  # no dagger_oracle here: config.DAGGER_TASKS
+  c.eval.methods = wm_config.default_methods(c.sim.task)  # every method: config.DAGGER_TASKS
   c.sim.max_episode_steps = 150
   c = wm_config.get_variant(c, arg)
   if c.variant == "tiny":

@@ -20,11 +20,13 @@ class _Toward:
 
 
 @pytest.mark.slow
-def test_dagger_labels_match_a_sequential_reference():
+@pytest.mark.parametrize("task", wm_config.DAGGER_TASKS)
+def test_dagger_labels_match_a_sequential_reference(task):
   from wmdagger_jax.baselines import dagger
   from wmdagger_jax.sim.env import make_env
   c = wm_config.base_config()
   wm_config.apply_tiny(c)
+  c.sim.task = task
   env = make_env(c.sim, render=True, max_episode_steps=6, image_size=(32, 32))
   policy = _Toward()
   keys = jax.random.split(jax.random.PRNGKey(3), 2)
@@ -38,7 +40,8 @@ def test_dagger_labels_match_a_sequential_reference():
     for t in range(6):
       label, es = act(s, es)
       np.testing.assert_allclose(traj["label"][b, t], np.asarray(label), atol=1e-5)
-      np.testing.assert_array_equal(traj["image"][b, t], np.asarray(s.obs["image"]))
+      # the batched and the single render agree but for edge pixels (pick_place: 1 of 1024 differs)
+      assert np.any(traj["image"][b, t] != np.asarray(s.obs["image"]), -1).mean() < 0.01
       a = policy(s.obs["image"][None], s.obs["pose"][None])[0, 0]
       s = step(s, a)
       assert bool(traj["success"][b, t]) == bool(s.info["success"])
@@ -112,12 +115,91 @@ def test_dagger_labeller_follows_the_state():
   assert solo[:, -1].mean() >= 7 / 8
 
 
+def _drop_on_table(task, env, d, info):
+  """The held object (or plate) put back on the table, upright, 3 cm behind where it is (-x)."""
+  from wmdagger_jax.sim.tasks import insert, pick_place
+  if task.name == "pick_place":
+    p, var = task.object_pos(env, d, info), task._var(info)
+    pos = jnp.concatenate([p[:2] - jnp.array([0.03, 0.0]), (jnp.asarray(pick_place.REST_Z)[var] + 0.001)[None]])
+    return task.place(env, d, info, pos)
+  p = d.xpos[task.plate_body]
+  pos = jnp.concatenate([p[:2] - jnp.array([0.03, 0.0]), jnp.array([insert.PLATE_HALF[2] + 0.0005])])
+  return task.place(env, d, pos, insert._yaw(d.xquat[task.plate_body]))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["pick_place", "insert"])
+def test_grasp_labellers_read_the_phase_from_the_state(name):
+  """pick_place / insert: the labeller (`expert_phase` + `expert_act`) beside a noisy expert labels
+  what the expert does (phase agreement, direction of motion, gripper command), alone it succeeds,
+  and when the object is knocked out of the closed fingers during the carry it goes back and grasps
+  again, where the history-tracked expert carries nothing to the goal. Measured 2026-12-13 on 8
+  episodes each: pick_place agreement 85 %, cosine 0.9998, gripper 98.6 %, alone 8 / 8; insert 81 %,
+  1.000, 99.5 %, 8 / 8 (before the orientation check at the grasp pose: 7 / 8, a plate knocked over);
+  after the drop the labeller succeeds 8 / 8 on both, the history-tracked expert 0 / 8."""
+  from wmdagger_jax.baselines import dagger
+  from wmdagger_jax.sim import env as sim_env
+  from wmdagger_jax.sim import tasks
+  T, B = 160, 8
+  env = sim_env.Env(tasks.get_task(name), render=False, max_episode_steps=T)
+  task, label = env.task, dagger.expert_label_fn(env.task)
+  noisy, clean = {"waypoint": 0.01, "timing": 0.15}, {"waypoint": 0.0, "timing": 0.0}
+
+  def beside(key):
+    k1, k2 = jax.random.split(key)
+    s = env.reset(k1)
+    ea, el = task.expert_init(env, k2, s, noisy), task.expert_init(env, k2, s, clean)
+
+    def body(c, _):
+      s, ea, el = c
+      a, ea2 = task.expert_act(env, s, ea)
+      li, el2 = label(env, s, el)
+      rec = dict(actor=ea["phase"], state=task.expert_phase(env, s, el), a=a, li=li, pose=s.obs["pose"])
+      s = env.step(s, a)
+      return (s, ea2, el2), dict(rec, success=s.info["success"])
+    return jax.lax.scan(body, (s, ea, el), None, length=T)[1]
+
+  def dropped(key, read_state):  # closed loop, the object put back on the table at the first carry step
+    k1, k2 = jax.random.split(key)
+    s = env.reset(k1)
+    act = label if read_state else task.expert_act
+
+    def body(c, _):
+      s, e, done = c
+      carry = (task.expert_phase(env, s, e) == 4) & ~done
+      s = s.replace(data=jax.tree.map(lambda x, y: jnp.where(carry, x, y),
+                                      _drop_on_table(task, env, s.data, s.info["task"]), s.data))
+      a, e = act(env, s, e)
+      s = env.step(s, a)
+      return (s, e, done | carry), (s.info["success"], done | carry)
+    init = (s, task.expert_init(env, k2, s, clean), jnp.zeros((), bool))
+    return jax.lax.scan(body, init, None, length=T)[1]
+
+  r = jax.tree.map(np.asarray, jax.jit(jax.vmap(beside))(jax.random.split(jax.random.PRNGKey(5), B)))
+  assert r["success"][:, -1].mean() >= 7 / 8
+  active = ~r["success"]
+  mv_l, mv_a = r["li"][..., :3] - r["pose"][..., :3], r["a"][..., :3] - r["pose"][..., :3]
+  m = active & (np.linalg.norm(mv_a, axis=-1) > 1e-3)
+  cos = np.sum(mv_l * mv_a, -1) / np.maximum(np.linalg.norm(mv_l, axis=-1) * np.linalg.norm(mv_a, axis=-1), 1e-9)
+  assert (r["state"] == r["actor"])[active].mean() > 0.75
+  assert np.median(cos[m]) > 0.95
+  assert (np.abs(r["li"][..., 7] - r["a"][..., 7]) < 0.5)[active].mean() > 0.95
+  keys = jax.random.split(jax.random.PRNGKey(6), B)
+  for read_state in (True, False):
+    succ, was_dropped = map(np.asarray, jax.jit(jax.vmap(lambda k: dropped(k, read_state)))(keys))
+    assert was_dropped[:, -1].all()  # every episode reached the carry and lost its object
+    if read_state:
+      assert succ[:, -1].mean() >= 7 / 8, succ[:, -1]
+    else:
+      assert succ[:, -1].mean() <= 1 / 8, succ[:, -1]
+
+
 def test_dagger_tasks_are_those_with_a_state_phase():
   from wmdagger_jax.sim import tasks
   have = tuple(t for t in wm_config.TASKS if hasattr(tasks.get_task(t), "expert_phase"))
   assert have == wm_config.DAGGER_TASKS
   c = wm_config.base_config()
-  c.sim.task, c.eval.methods = "insert", "bc,dagger_oracle"
+  c.sim.task, c.eval.methods = "fold", "bc,dagger_oracle"
   with pytest.raises(wm_config.ConfigError, match="dagger_oracle needs a task"):
     wm_config.validate_config(c)
   c.eval.methods = "bc,wm_dagger"

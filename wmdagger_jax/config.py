@@ -20,7 +20,7 @@ STAGES = ("collect", "tokenizer", "world_model", "synthesize", "filter", "policy
 TASKS = ("push", "pick_place", "insert", "fold")
 # tasks whose scripted expert reads its phase from the state (task.expert_phase), so that DAgger's
 # labeller can label the states a policy visits; tests/test_baselines.py checks the list
-DAGGER_TASKS = ("push",)
+DAGGER_TASKS = ("push", "pick_place", "insert")
 METHODS = (
     "bc", "wm_dagger", "wm_dagger_no_filter", "wm_dagger_no_dir", "wm_dagger_no_play",
     "dmd", "dagger_oracle", "oracle_wm",
@@ -433,7 +433,7 @@ _RELATIONS: tuple[tuple[str, Callable[[Any], bool]], ...] = (
     ("data.play_episode_steps must be > data.context_frames + data.future_frames",
      lambda c: c.data.play_episode_steps > c.data.context_frames + c.data.future_frames),
     (f"eval.methods: dagger_oracle needs a task whose expert can label any state (one of "
-     f"{', '.join(DAGGER_TASKS)}; the others' phase machines stall under a policy, baselines/dagger.py)",
+     f"{', '.join(DAGGER_TASKS)}; the others' phase machines cannot follow a policy, baselines/dagger.py)",
      lambda c: "dagger_oracle" not in methods(c) or c.sim.task in DAGGER_TASKS),
 )
 

@@ -29,12 +29,15 @@ def expert_label_fn(task):
   """`label(env, state, es) -> (action [8], es)`: the expert's action at a state the *policy* reached.
 
   A task whose expert is a phase machine advanced by its own progress (push: approach, descend,
-  push) offers `expert_phase(env, state, es)`, the phase that fits the state alone; the labeller
-  sets it before every label, so the label is what the expert would do from here rather than from
-  where its own plan stalled. Measured on push (tests/test_baselines.py::test_dagger_labeller_follows
-  _the_state, slow): with the history-tracked phase, a labeller beside a noisy expert stayed in its
-  approach phase while the arm was pushing; with the inferred phase it agrees with the actor's.
-  Tasks without `expert_phase` (pick_place, insert, fold) keep the history-tracked phase."""
+  push; pick_place / insert: approach, descend, close, lift, carry, ..., open) offers
+  `expert_phase(env, state, es)`, the phase that fits the state alone; the labeller sets it before
+  every label, so the label is what the expert would do from here rather than from where its own
+  plan stalled or moved on. Measured (tests/test_baselines.py, slow): on push, with the
+  history-tracked phase a labeller beside a noisy expert stayed in its approach phase while the arm
+  was pushing; with the inferred phase it agrees with the actor's. On pick_place and insert the
+  inferred phase also goes back to the approach when the object leaves the fingers, where the
+  history-tracked expert carries nothing to the goal. A task without `expert_phase` (fold: its arc
+  is a history of its own) keeps the history-tracked phase; config.DAGGER_TASKS refuses it."""
   phase_of = getattr(task, "expert_phase", None)
   if phase_of is None:
     return task.expert_act

@@ -104,8 +104,9 @@ class Env:
       raise ValueError("the scene needs a free body 'hand' and a mocap body 'hand_target'")
     self.hand_qadr = int(mj.jnt_qposadr[mj.body_jntadr[self.hand_body]])
     self.hand_dofadr = int(mj.jnt_dofadr[mj.body_jntadr[self.hand_body]])
-    self.finger_qadr = np.array([mj.jnt_qposadr[mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_JOINT, n)]
-                                 for n in ("finger_l", "finger_r")])
+    fingers = [mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_JOINT, n) for n in ("finger_l", "finger_r")]
+    self.finger_qadr = np.array([mj.jnt_qposadr[j] for j in fingers])
+    self.finger_dofadr = np.array([mj.jnt_dofadr[j] for j in fingers])
     self.cam_id = cam
     self.K = sim_render.intrinsics(fovy_deg, self.height, self.width)
     # hand_eye: TCP-from-camera, OpenCV camera axes (R_cv = R_mj @ diag(1, -1, -1)).
@@ -201,6 +202,18 @@ class Env:
 
   def gripper(self, d: mjx.Data):
     return jnp.clip(jnp.mean(d.qpos[self.finger_qadr]) / FINGER_RANGE, 0.0, 1.0)
+
+  def gripper_commanded_closed(self, d: mjx.Data):
+    return d.ctrl[0] < 0.5 * FINGER_RANGE
+
+  def gripper_closing(self, d: mjx.Data):
+    """bool: the fingers are commanded closed but still moving (> 5 mm/s): a grasp not yet settled."""
+    return self.gripper_commanded_closed(d) & (jnp.max(jnp.abs(d.qvel[self.finger_dofadr])) > 0.005)
+
+  def gripper_blocked(self, d: mjx.Data):
+    """bool: commanded closed and stopped open by something between the fingers (> 0.8 mm each;
+    closed on nothing they reach 0; on the insert task's 12 mm plate, the thinnest object, 2 mm)."""
+    return self.gripper_commanded_closed(d) & (self.gripper(d) > 0.02)
 
   def render(self, d: mjx.Data, *, rgb=True, depth=False, segmentation=False) -> dict:
     """Eye-in-hand view of data d (kinematics done): see `sim.render.render` for the outputs."""

@@ -110,14 +110,14 @@ class InsertTask:
             "speed": 1.0 + noise["timing"] * jax.random.uniform(k[1], (), minval=-1.0, maxval=1.0),
             "wait": jnp.round(6 + 3 * noise["timing"] * jax.random.uniform(k[2], (), minval=-1, maxval=1)).astype(jnp.int32)}
 
-  def expert_act(self, env, state, es):
+  def _expert_geometry(self, env, state, es):
+    """What every expert decision reads: the commanded TCP, the plate, the slot and the waypoints."""
     d, info = state.data, state.info["task"]
     cmd = env.commanded_pose(d)
     tcp, q_cur = cmd[:3], cmd[3:]
     p = d.xpos[self.plate_body]
     pyaw = _yaw(d.xquat[self.plate_body])
     hyaw = _yaw(sim_env.quat_mul(q_cur, jnp.array([0.0, 1.0, 0.0, 0.0])))  # undo the "down" flip
-    phase, timer = es["phase"], es["timer"]
     wn = es["way_noise"] * jnp.array([0.5, 0.5, 0.3])
     # grasp: fingers (hand x) across the plate's thickness (plate y)
     gyaw = _wrap(pyaw + np.pi / 2)
@@ -135,6 +135,45 @@ class InsertTask:
     hover = jnp.concatenate([sxy - off, (tcp[2] - (p[2] - PLATE_HALF[2]) + BASE_TOP + 0.03)[None]])
     insert = jnp.concatenate([sxy - off, (tcp[2] - (p[2] - PLATE_HALF[2]) + BASE_TOP - 0.004)[None]])
     up = jnp.concatenate([tcp[:2], jnp.array([0.12])])
+    return dict(tcp=tcp, q_cur=q_cur, p=p, hyaw=hyaw, gyaw=gyaw, tyaw=tyaw, above=above, down=down,
+                lift=lift, over=over, hover=hover, insert=insert, up=up)
+
+  def expert_phase(self, env, state, es):
+    """The phase the expert's state machine should be in at this state, read from the state alone
+    (DAgger's labeller, baselines/dagger.py: under a policy the history-tracked phase cannot go back
+    when a grasp fails or the plate is dropped).
+
+    Plate in the slot: up (8) once the gripper is commanded open, else open (7); the plate between
+    the closed fingers: keep closing (2) while the fingers still move at the grasp height, insert (6)
+    over the gap below the hover height, hover (5) over the gap turned to the slot's yaw, lift (3)
+    below the carry height away from the slot, else carry and turn (4); fingers open at the grasp
+    pose: close (2); open above the plate and below the approach height: descend (1); anything else
+    (a missed or dropped grasp included): approach with the gripper open (0)."""
+    geo = self._expert_geometry(env, state, es)
+    d, info = state.data, state.info["task"]
+    tcp, p = geo["tcp"], geo["p"]
+    closed = env.gripper_commanded_closed(d)
+    xy = jnp.linalg.norm(tcp[:2] - p[:2])
+    grasped = env.gripper_blocked(d) & (xy < 0.015) & (jnp.abs(tcp[2] - geo["down"][2]) < 0.015)
+    on_table = p[2] < PLATE_HALF[2] + 0.005
+    turn = sim_env.quat_to_rotvec(sim_env.quat_mul(sim_env.quat_conj(geo["q_cur"]), sim_env.yaw_down_quat(geo["gyaw"])))
+    at_grasp = (xy < 0.008) & (jnp.abs(tcp[2] - geo["down"][2]) < 0.006) & on_table & (jnp.linalg.norm(turn) < 0.05)
+    gap_xy = jnp.linalg.norm(tcp[:2] - geo["over"][:2])
+    turned = jnp.abs(_wrap(geo["tyaw"] - geo["hyaw"])) < 0.05
+    inside = self.success(env, d, info)
+    return jnp.select(
+        [inside & ~closed, inside, at_grasp & env.gripper_closing(d),
+         grasped & (gap_xy < 0.01) & (tcp[2] < geo["hover"][2] + 0.004), grasped & (gap_xy < 0.004) & turned,
+         grasped & (tcp[2] < CARRY_Z - 0.008) & (gap_xy > 0.01), grasped, ~closed & at_grasp,
+         ~closed & (xy < 0.012) & (tcp[2] < 0.095)],
+        [8, 7, 2, 6, 5, 3, 4, 2, 1], 0).astype(jnp.int32)
+
+  def expert_act(self, env, state, es):
+    d, info = state.data, state.info["task"]
+    geo = self._expert_geometry(env, state, es)
+    tcp, q_cur, hyaw, gyaw, tyaw = (geo[k] for k in ("tcp", "q_cur", "hyaw", "gyaw", "tyaw"))
+    above, down, lift, over, hover, insert, up = (geo[k] for k in ("above", "down", "lift", "over", "hover", "insert", "up"))
+    phase, timer = es["phase"], es["timer"]
     # phases: 0 above, 1 down, 2 close, 3 lift, 4 carry+turn, 5 hover, 6 insert, 7 open, 8 up
     way = jnp.select([phase == i for i in range(9)],
                      [above, down, tcp, lift, over, hover, insert, tcp, up], tcp)

@@ -116,7 +116,8 @@ class PickPlaceTask:
             "speed": 1.0 + noise["timing"] * jax.random.uniform(k[2], (), minval=-1.0, maxval=1.0),
             "wait": jnp.round(6 + 3 * noise["timing"] * jax.random.uniform(k[3], (), minval=-1, maxval=1)).astype(jnp.int32)}
 
-  def expert_act(self, env, state, es):
+  def _expert_geometry(self, env, state, es):
+    """What every expert decision reads: the commanded TCP, the object and the phases' waypoints."""
     d, info = state.data, state.info["task"]
     cmd = env.commanded_pose(d)
     tcp, q_cur = cmd[:3], cmd[3:]
@@ -126,13 +127,46 @@ class PickPlaceTask:
     oyaw = 2.0 * jnp.arctan2(oq[3], oq[0])  # objects stay upright before the grasp
     gyaw = oyaw + jnp.asarray(GRASP_YAW)[var]
     gyaw = jnp.mod(gyaw + np.pi / 2, np.pi) - np.pi / 2  # symmetric grasp: the nearest of yaw, yaw + pi
-    phase, timer = es["phase"], es["timer"]
     wn = es["way_noise"] * jnp.array([0.5, 0.5, 0.3])
     above = jnp.concatenate([p[:2], jnp.array([0.07])]) + wn
     grasp_z = jnp.maximum(jnp.asarray(REST_Z)[var] - 0.008, 0.01)
     down = jnp.concatenate([p[:2] + wn[:2] * 0.2, grasp_z[None]])
     lift = jnp.concatenate([tcp[:2], jnp.array([LIFT_Z])])
     over = jnp.concatenate([info["bin"] + es["drop_noise"] * 0.5, jnp.array([CARRY_Z])])
+    return dict(tcp=tcp, q_cur=q_cur, p=p, gyaw=gyaw, above=above, down=down, lift=lift, over=over)
+
+  def expert_phase(self, env, state, es):
+    """The phase the expert's state machine should be in at this state, read from the state alone
+    (DAgger's labeller, baselines/dagger.py: under a policy the history-tracked phase stalls).
+
+    Object in the bin: hold (6) once the gripper is commanded open, else open (5); the object between
+    the closed fingers: open (5) at the drop point, keep closing (2) while the fingers still move at
+    the grasp height, lift (3) while below the carry height away from the bin, else carry (4); fingers
+    open at the grasp pose: close (2); open above the object and below the approach height: descend
+    (1); anything else (a missed or dropped grasp included): approach with the gripper open (0)."""
+    geo = self._expert_geometry(env, state, es)
+    d, info = state.data, state.info["task"]
+    tcp, p = geo["tcp"], geo["p"]
+    closed = env.gripper_commanded_closed(d)
+    xy = jnp.linalg.norm(tcp[:2] - p[:2])
+    grasped = env.gripper_blocked(d) & (xy < 0.015) & (jnp.abs(p[2] - tcp[2]) < 0.03)
+    on_table = p[2] < jnp.asarray(REST_Z)[self._var(info)] + 0.005
+    turn = sim_env.quat_to_rotvec(sim_env.quat_mul(sim_env.quat_conj(geo["q_cur"]), sim_env.yaw_down_quat(geo["gyaw"])))
+    at_grasp = (xy < 0.008) & (jnp.abs(tcp[2] - geo["down"][2]) < 0.006) & on_table & (jnp.linalg.norm(turn) < 0.05)
+    at_over = jnp.linalg.norm(tcp - geo["over"]) < 0.006
+    far = jnp.linalg.norm(tcp[:2] - geo["over"][:2]) > 0.01
+    inside = self.success(env, d, info)
+    released = ~closed & (jnp.linalg.norm(tcp - geo["over"]) < 0.02)  # opened over the bin: falling in
+    return jnp.select(
+        [(inside | released) & ~closed, inside | (grasped & at_over), at_grasp & env.gripper_closing(d),
+         grasped & (tcp[2] < LIFT_Z - 0.008) & far, grasped, ~closed & at_grasp,
+         ~closed & (xy < 0.012) & (tcp[2] < 0.075)],
+        [6, 5, 2, 3, 4, 2, 1], 0).astype(jnp.int32)
+
+  def expert_act(self, env, state, es):
+    geo = self._expert_geometry(env, state, es)
+    tcp, q_cur, gyaw, above, down, lift, over = (geo[k] for k in ("tcp", "q_cur", "gyaw", "above", "down", "lift", "over"))
+    phase, timer = es["phase"], es["timer"]
     # phases: 0 above, 1 down, 2 close, 3 lift, 4 carry, 5 open, 6 hold
     way = jnp.select([phase == 0, phase == 1, phase == 2, phase == 3, phase == 4],
                      [above, down, tcp, lift, over], tcp)
