@@ -172,7 +172,8 @@ class InsertTask:
     d, info = state.data, state.info["task"]
     geo = self._expert_geometry(env, state, es)
     tcp, q_cur, hyaw, gyaw, tyaw = (geo[k] for k in ("tcp", "q_cur", "hyaw", "gyaw", "tyaw"))
-    above, down, lift, over, hover, insert, up = (geo[k] for k in ("above", "down", "lift", "over", "hover", "insert", "up"))
+    above, down, lift, over = geo["above"], geo["down"], geo["lift"], geo["over"]
+    hover, insert, up = geo["hover"], geo["insert"], geo["up"]
     phase, timer = es["phase"], es["timer"]
     # phases: 0 above, 1 down, 2 close, 3 lift, 4 carry+turn, 5 hover, 6 insert, 7 open, 8 up
     way = jnp.select([phase == i for i in range(9)],

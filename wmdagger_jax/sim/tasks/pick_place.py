@@ -165,7 +165,8 @@ class PickPlaceTask:
 
   def expert_act(self, env, state, es):
     geo = self._expert_geometry(env, state, es)
-    tcp, q_cur, gyaw, above, down, lift, over = (geo[k] for k in ("tcp", "q_cur", "gyaw", "above", "down", "lift", "over"))
+    tcp, q_cur, gyaw = geo["tcp"], geo["q_cur"], geo["gyaw"]
+    above, down, lift, over = geo["above"], geo["down"], geo["lift"], geo["over"]
     phase, timer = es["phase"], es["timer"]
     # phases: 0 above, 1 down, 2 close, 3 lift, 4 carry, 5 open, 6 hold
     way = jnp.select([phase == 0, phase == 1, phase == 2, phase == 3, phase == 4],
