@@ -101,3 +101,45 @@ def test_policies_of_one_architecture_share_one_compiled_rollout():
   still = np.abs(a["videos"][0, -1].astype(int) - a["videos"][0, 0].astype(int)).mean()
   moved = np.abs(b["videos"][0, -1].astype(int) - b["videos"][0, 0].astype(int)).mean()
   assert still < 8 and moved > still + 4, (still, moved)
+
+
+def test_collect_play_replaces_diverged_episodes(monkeypatch):
+  """A play episode whose simulation went non-finite is dropped and replaced from fresh keys; the
+  count is returned; too many stop the stage with a message naming the task."""
+  import types
+
+  import jax
+
+  from wmdagger_jax import config as wm_config
+  from wmdagger_jax import geometry
+  from wmdagger_jax.sim import expert
+  from wmdagger_jax.stages import collect
+  T, calls = 5, []
+
+  def fake_rollout_fn(env, controller, num_steps, nan_in=(1,)):
+    def fn(keys, arg):
+      B = len(keys)
+      calls.append(np.asarray(jax.random.key_data(keys)) if jnp.issubdtype(keys.dtype, jax.dtypes.prng_key)
+                   else np.asarray(keys))
+      pose = np.tile(np.array([0, 0, 0.1, 1, 0, 0, 0], np.float32), (B, num_steps, 1))
+      for b in nan_in if len(calls) == 1 else ():
+        pose[b, 2, :3] = np.nan  # the first batch's episode b diverges at step 2
+      return {"pose": pose, "gripper": np.ones((B, num_steps), np.float32),
+              "action": np.concatenate([pose, np.ones((B, num_steps, 1), np.float32)], -1),
+              "success": np.zeros((B, num_steps), bool), "image": np.zeros((B, num_steps, 4, 4, 3), np.uint8),
+              "sim_state": {"qpos": pose.copy()}}
+    return fn
+
+  env = types.SimpleNamespace(camera=geometry.pinhole(jnp.array([[4.0, 0, 2], [0, 4, 2], [0, 0, 1]]), 4, 4),
+                              hand_eye=np.eye(4, dtype=np.float32), task=types.SimpleNamespace(name="pick_place"))
+  c = wm_config.base_config()
+  c.data.play_steps, c.data.play_episode_steps, c.sim.num_envs = 4 * T, T, 4
+  monkeypatch.setattr(expert, "rollout_fn", fake_rollout_fn)
+  eps, diverged = collect.collect_play(env, c, jax.random.PRNGKey(0))
+  assert diverged == 1 and len(eps) == 4 and all(np.isfinite(e["pose"]).all() for e in eps)
+  assert len(calls) == 2 and not np.array_equal(calls[0], calls[1])  # the top-up used other keys
+  calls.clear()
+  monkeypatch.setattr(expert, "rollout_fn", lambda *a: fake_rollout_fn(*a, nan_in=(0, 1, 2)))
+  c.data.play_steps = 8 * T  # 3 of 8 diverged: more than 2 and 10 %
+  with pytest.raises(RuntimeError, match="pick_place play episodes so far diverged"):
+    collect.collect_play(env, c, jax.random.PRNGKey(0))

@@ -10,7 +10,11 @@ Outputs (out_dir):
 
 Expert episodes are rolled out `sim.num_envs` at a time (at most `expert.CPU_MAX_BATCH` on CPU,
 where larger batches deadlocked XLA:CPU) until enough succeeded (at most
-`MAX_ATTEMPT_FACTOR * num_demos` attempts); only successful ones are kept.
+`MAX_ATTEMPT_FACTOR * num_demos` attempts); only successful ones are kept. An episode whose
+simulation diverged (a non-finite pose, action or sim_state: MJX blew up, e.g. measured on
+pick_place:tiny's play data, a bar squeezed by half-closed fingers spun up to 1e11 rad/s within 6
+steps) is dropped and counted (`demos_diverged`, `play_diverged`); play episodes are topped up with
+fresh keys; more than `MAX_DIVERGED` and `MAX_DIVERGED_FRACTION` of them diverged stops the stage.
 """
 
 from __future__ import annotations
@@ -26,6 +30,13 @@ import numpy as np
 from wmdagger_jax import pipeline
 
 MAX_ATTEMPT_FACTOR = 10
+MAX_DIVERGED_FRACTION, MAX_DIVERGED = 0.1, 2  # play episodes may diverge: up to the larger of the two
+
+
+def finite(ep: dict) -> bool:
+  """The episode's simulation stayed finite (pose, action and every sim_state field)."""
+  arrays = [ep["pose"], ep["action"], ep["gripper"], *ep.get("sim_state", {}).values()]
+  return all(np.isfinite(np.asarray(a, np.float64)).all() for a in arrays)
 NUM_VIDEOS = 3
 
 
@@ -53,7 +64,7 @@ def collect_demos(env, config, rng, *, log=None, progress=None) -> tuple[list[di
   want, B = config.data.num_demos, expert.safe_batch(min(config.sim.num_envs, 256))
   fn = expert.rollout_fn(env, lambda _: expert.expert_controller(env, expert_noise(config)),
                          env.max_episode_steps)
-  kept, attempted, succeeded, b = [], 0, 0, 0
+  kept, attempted, succeeded, diverged, b = [], 0, 0, 0, 0
   bar = progress(total=want, desc="expert demos") if progress is not None else None
   while len(kept) < want:
     if attempted >= MAX_ATTEMPT_FACTOR * want:
@@ -62,6 +73,9 @@ def collect_demos(env, config, rng, *, log=None, progress=None) -> tuple[list[di
                          f"{env.max_episode_steps} too short, or sim.demo_noise too large?)")
     traj = expert.run_batches(fn, jax.random.fold_in(rng, b), B, B)
     eps = expert.to_episodes(env, traj, source="expert", meta={"batch": b})
+    ok = [e for e in eps if finite(e)]
+    diverged += len(eps) - len(ok)
+    eps = ok
     attempted += B
     succeeded += len(eps)
     if bar is not None:
@@ -72,24 +86,41 @@ def collect_demos(env, config, rng, *, log=None, progress=None) -> tuple[list[di
     b += 1
   if bar is not None:
     bar.close()
-  return kept[:want], {"attempted": attempted, "succeeded": succeeded}
+  return kept[:want], {"attempted": attempted, "succeeded": succeeded, "diverged": diverged}
 
 
-def collect_play(env, config, rng, *, progress=None) -> list[dict]:
+def collect_play(env, config, rng, *, progress=None) -> tuple[list[dict], int]:
+  """(play episodes, how many diverged and were replaced by episodes from fresh keys)."""
   from wmdagger_jax.sim import expert, play
   d = config.data
   n = math.ceil(d.play_steps / d.play_episode_steps)
   if n == 0:
-    return []
+    return [], 0
   fn = expert.rollout_fn(env, lambda _: play.play_controller(env), d.play_episode_steps)
   B = expert.safe_batch(min(n, config.sim.num_envs, 256))
   bar = progress(total=math.ceil(n / B), desc="play batches") if progress is not None else None
+  kept, diverged, extra = [], 0, 0
   try:
-    traj = expert.run_batches(_with_bar(fn, bar), rng, n, B)
+    todo, key = n, rng
+    while todo > 0:
+      traj = expert.run_batches(_with_bar(fn, bar), key, todo, B)
+      eps = expert.to_episodes(env, traj, source="play", only_success=False)
+      ok = [e for e in eps if finite(e)]
+      diverged += len(eps) - len(ok)
+      kept += ok
+      if diverged > max(MAX_DIVERGED_FRACTION * n, MAX_DIVERGED):
+        raise RuntimeError(f"{diverged} of the {env.task.name} play episodes so far diverged (non-finite "
+                           f"simulation state), more than {MAX_DIVERGED} and {MAX_DIVERGED_FRACTION:.0%} of "
+                           f"{n}: the scene's physics is unstable under play (sim.substeps, the scene's "
+                           f"solver options?)")
+      todo, extra = n - len(kept), extra + 1
+      key = jax.random.fold_in(rng, 1_000_000 + extra)  # top-up keys never collide with fold_in(rng, b)
+      if todo > 0 and bar is not None:
+        bar.total += math.ceil(todo / B)
   finally:
     if bar is not None:
       bar.close()
-  return expert.to_episodes(env, traj, source="play", only_success=False)
+  return kept, diverged
 
 
 def _write(path: pathlib.Path, episodes):
@@ -110,7 +141,7 @@ def run(ctx) -> dict:
   demos, stats = collect_demos(env, c, jax.random.fold_in(rng, 0),
                                log=lambda step, m: ctx.log.write("collect", step, m), progress=ctx.progress)
   t_demo = time.time() - t0
-  play = collect_play(env, c, jax.random.fold_in(rng, 1), progress=ctx.progress)
+  play, play_diverged = collect_play(env, c, jax.random.fold_in(rng, 1), progress=ctx.progress)
   t_play = time.time() - t0 - t_demo
   if ctx.is_main:
     _write(out / "demos", demos)
@@ -124,6 +155,7 @@ def run(ctx) -> dict:
              "play_steps": int(sum(len(e["action"]) for e in play)),
              "expert_attempted": stats["attempted"], "expert_succeeded": stats["succeeded"],
              "expert_success_rate": stats["succeeded"] / max(1, stats["attempted"]),
+             "demos_diverged": stats["diverged"], "play_diverged": play_diverged,
              "seconds_demos": t_demo, "seconds_play": t_play}
   ctx.write_json("collect.json", summary)
   return summary
