@@ -251,3 +251,21 @@ def test_dmd_generates_each_recovery_frame_from_the_pivot_frame():
     m, ep = plan["pivot"][r], demos[plan["episode"][r]]
     np.testing.assert_array_equal(frames[r, 3:], render(plan["actions"][r, 3:, :7], cam, he, tex))
     np.testing.assert_array_equal(frames[r, :3], np.repeat(ep["image"][m][None], 3, 0))
+
+
+def test_relabelled_episodes_leave_out_diverged_rollouts():
+  import types
+
+  from wmdagger_jax import geometry
+  from wmdagger_jax.baselines import dagger
+  B, T = 3, 6
+  env = types.SimpleNamespace(camera=geometry.pinhole(jnp.array([[4.0, 0, 2], [0, 4, 2], [0, 0, 1]]), 4, 4),
+                              hand_eye=np.eye(4, dtype=np.float32), task=types.SimpleNamespace(name="pick_place"))
+  pose = np.tile(np.array([0, 0, 0.1, 1, 0, 0, 0], np.float32), (B, T, 1))
+  label = np.concatenate([pose, np.ones((B, T, 1), np.float32)], -1)
+  pose[1, 4, :3] = np.nan  # rollout 1's simulation blew up at step 4
+  traj = {"image": np.zeros((B, T, 4, 4, 3), np.uint8), "pose": pose, "gripper": np.ones((B, T), np.float32),
+          "label": label, "success": np.zeros((B, T), bool)}
+  eps = dagger.relabelled_episodes(env, traj, 1)
+  assert len(eps) == 2 and all(np.isfinite(e["pose"]).all() for e in eps)
+  np.testing.assert_array_equal(eps[1]["pose"], pose[2])

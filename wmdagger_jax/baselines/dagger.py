@@ -83,7 +83,10 @@ def make_labelled_rollout(env, policy, *, execute_steps: int, max_steps: int):
 
 
 def relabelled_episodes(env, traj: dict, round_index: int) -> list[dict]:
-  """Episodes (DESIGN.md) of one batch of labelled rollouts (numpy)."""
+  """Episodes (DESIGN.md) of one batch of labelled rollouts (numpy); a rollout whose simulation
+  diverged (non-finite pose / gripper / label: measured on pick_place:tiny, 2026-12-13) is left
+  out, and collect_round counts it."""
+  from wmdagger_jax.data import episodes as wm_episodes
   from wmdagger_jax import geometry
   from wmdagger_jax.sim import expert as sim_expert
   cam = geometry.camera_to_dict(env.camera)
@@ -101,11 +104,12 @@ def relabelled_episodes(env, traj: dict, round_index: int) -> list[dict]:
                 "task": env.task.name, "source": "expert", "camera": cam,
                 "hand_eye": np.asarray(env.hand_eye, np.float32),
                 "meta": {"dagger_round": int(round_index), "policy_success": bool(fs[b] >= 0)}})
-  return eps
+  return [ep for ep in eps if wm_episodes.is_finite(ep)]
 
 
 def collect_round(env, policy, config, round_index: int) -> list[dict]:
-  """policy.dagger_episodes relabelled rollouts of `policy` (seeds disjoint from the evaluation's)."""
+  """policy.dagger_episodes relabelled rollouts of `policy` (seeds disjoint from the evaluation's),
+  less those whose simulation diverged."""
   from wmdagger_jax.sim import expert as sim_expert
   pc, e = config.policy, config.eval
   n = pc.dagger_episodes
@@ -142,6 +146,7 @@ def training_set(ctx, demos: list[dict]) -> tuple[list[dict], dict]:
     n_labels = int(sum(len(ep["action"]) for ep in new))
     labels += n_labels
     per_round.append({"round": r + 1, "episodes": len(new), "labels": n_labels,
+                      "diverged": config.policy.dagger_episodes - len(new),
                       "policy_success_rate": float(np.mean([ep["meta"]["policy_success"] for ep in new]))})
     data += new
   return data, {"demos": len(demos), "virtual": 0, "expert_labels": labels, "rounds": rounds,

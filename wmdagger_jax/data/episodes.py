@@ -38,6 +38,13 @@ def episode_length(ep: Episode) -> int:
   return int(np.shape(ep["image"])[0])
 
 
+def is_finite(ep: Episode) -> bool:
+  """The episode's simulation stayed finite: pose, gripper, action and every sim_state field (a
+  simulated rollout that diverged has NaN / inf there; collect and DAgger drop such episodes)."""
+  arrays = [ep["pose"], ep["gripper"], ep["action"], *ep.get("sim_state", {}).values()]
+  return all(np.isfinite(np.asarray(a, np.float64)).all() for a in arrays)
+
+
 def _where(name: str | None) -> str:
   return f"episode {name!r}" if name is not None else "episode"
 

@@ -28,15 +28,10 @@ import jax
 import numpy as np
 
 from wmdagger_jax import pipeline
+from wmdagger_jax.data import episodes as wm_episodes
 
 MAX_ATTEMPT_FACTOR = 10
 MAX_DIVERGED_FRACTION, MAX_DIVERGED = 0.1, 2  # play episodes may diverge: up to the larger of the two
-
-
-def finite(ep: dict) -> bool:
-  """The episode's simulation stayed finite (pose, action and every sim_state field)."""
-  arrays = [ep["pose"], ep["action"], ep["gripper"], *ep.get("sim_state", {}).values()]
-  return all(np.isfinite(np.asarray(a, np.float64)).all() for a in arrays)
 NUM_VIDEOS = 3
 
 
@@ -73,7 +68,7 @@ def collect_demos(env, config, rng, *, log=None, progress=None) -> tuple[list[di
                          f"{env.max_episode_steps} too short, or sim.demo_noise too large?)")
     traj = expert.run_batches(fn, jax.random.fold_in(rng, b), B, B)
     eps = expert.to_episodes(env, traj, source="expert", meta={"batch": b})
-    ok = [e for e in eps if finite(e)]
+    ok = [e for e in eps if wm_episodes.is_finite(e)]
     diverged += len(eps) - len(ok)
     eps = ok
     attempted += B
@@ -105,7 +100,7 @@ def collect_play(env, config, rng, *, progress=None) -> tuple[list[dict], int]:
     while todo > 0:
       traj = expert.run_batches(_with_bar(fn, bar), key, todo, B)
       eps = expert.to_episodes(env, traj, source="play", only_success=False)
-      ok = [e for e in eps if finite(e)]
+      ok = [e for e in eps if wm_episodes.is_finite(e)]
       diverged += len(eps) - len(ok)
       kept += ok
       if diverged > max(MAX_DIVERGED_FRACTION * n, MAX_DIVERGED):
