@@ -86,8 +86,8 @@ def relabelled_episodes(env, traj: dict, round_index: int) -> list[dict]:
   """Episodes (DESIGN.md) of one batch of labelled rollouts (numpy); a rollout whose simulation
   diverged (non-finite pose / gripper / label: measured on pick_place:tiny, 2026-12-13) is left
   out, and collect_round counts it."""
-  from wmdagger_jax.data import episodes as wm_episodes
   from wmdagger_jax import geometry
+  from wmdagger_jax.data import episodes as wm_episodes
   from wmdagger_jax.sim import expert as sim_expert
   cam = geometry.camera_to_dict(env.camera)
   fs = sim_expert.first_success(traj["success"])

@@ -156,8 +156,9 @@ class InsertTask:
     xy = jnp.linalg.norm(tcp[:2] - p[:2])
     grasped = env.gripper_blocked(d) & (xy < 0.015) & (jnp.abs(tcp[2] - geo["down"][2]) < 0.015)
     on_table = p[2] < PLATE_HALF[2] + 0.005
-    turn = sim_env.quat_to_rotvec(sim_env.quat_mul(sim_env.quat_conj(geo["q_cur"]), sim_env.yaw_down_quat(geo["gyaw"])))
-    at_grasp = (xy < 0.008) & (jnp.abs(tcp[2] - geo["down"][2]) < 0.006) & on_table & (jnp.linalg.norm(turn) < 0.05)
+    to_grasp = sim_env.quat_mul(sim_env.quat_conj(geo["q_cur"]), sim_env.yaw_down_quat(geo["gyaw"]))
+    turned_to_grasp = jnp.linalg.norm(sim_env.quat_to_rotvec(to_grasp)) < 0.05
+    at_grasp = (xy < 0.008) & (jnp.abs(tcp[2] - geo["down"][2]) < 0.006) & on_table & turned_to_grasp
     gap_xy = jnp.linalg.norm(tcp[:2] - geo["over"][:2])
     turned = jnp.abs(_wrap(geo["tyaw"] - geo["hyaw"])) < 0.05
     inside = self.success(env, d, info)

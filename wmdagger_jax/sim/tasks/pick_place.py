@@ -137,7 +137,8 @@ class PickPlaceTask:
 
   def expert_phase(self, env, state, es):
     """The phase the expert's state machine should be in at this state, read from the state alone
-    (DAgger's labeller, baselines/dagger.py: under a policy the history-tracked phase stalls).
+    (DAgger's labeller, baselines/dagger.py: under a policy the history-tracked phase cannot go back
+    when a grasp fails or the object is dropped).
 
     Object in the bin: hold (6) once the gripper is commanded open, else open (5); the object between
     the closed fingers: open (5) at the drop point, keep closing (2) while the fingers still move at
@@ -151,8 +152,9 @@ class PickPlaceTask:
     xy = jnp.linalg.norm(tcp[:2] - p[:2])
     grasped = env.gripper_blocked(d) & (xy < 0.015) & (jnp.abs(p[2] - tcp[2]) < 0.03)
     on_table = p[2] < jnp.asarray(REST_Z)[self._var(info)] + 0.005
-    turn = sim_env.quat_to_rotvec(sim_env.quat_mul(sim_env.quat_conj(geo["q_cur"]), sim_env.yaw_down_quat(geo["gyaw"])))
-    at_grasp = (xy < 0.008) & (jnp.abs(tcp[2] - geo["down"][2]) < 0.006) & on_table & (jnp.linalg.norm(turn) < 0.05)
+    to_grasp = sim_env.quat_mul(sim_env.quat_conj(geo["q_cur"]), sim_env.yaw_down_quat(geo["gyaw"]))
+    turned_to_grasp = jnp.linalg.norm(sim_env.quat_to_rotvec(to_grasp)) < 0.05
+    at_grasp = (xy < 0.008) & (jnp.abs(tcp[2] - geo["down"][2]) < 0.006) & on_table & turned_to_grasp
     at_over = jnp.linalg.norm(tcp - geo["over"]) < 0.006
     far = jnp.linalg.norm(tcp[:2] - geo["over"][:2]) > 0.01
     inside = self.success(env, d, info)
