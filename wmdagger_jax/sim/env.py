@@ -67,6 +67,20 @@ def clip_norm(v, max_norm):
   return v * jnp.minimum(1.0, max_norm / jnp.maximum(n, 1e-9))
 
 
+def grasp_flags(env, d, tcp, q_cur, obj, grasp_yaw, grasp_z, *, rest_z, held_z, held_tol):
+  """What a grasping expert's `expert_phase` reads (pick_place, insert), from the state alone:
+  {"closed": gripper commanded closed, "xy": TCP-object horizontal distance, "grasped": the object
+  between the closed fingers (within 15 mm laterally, the TCP within held_tol of height held_z),
+  "at_grasp": at the grasp pose (8 mm laterally, 6 mm of grasp_z, turned to grasp_yaw within 0.05 rad)
+  with the object still resting on the table (centre below rest_z + 5 mm)}."""
+  xy = jnp.linalg.norm(tcp[:2] - obj[:2])
+  grasped = env.gripper_blocked(d) & (xy < 0.015) & (jnp.abs(tcp[2] - held_z) < held_tol)
+  to_grasp = quat_mul(quat_conj(q_cur), yaw_down_quat(grasp_yaw))
+  turned = jnp.linalg.norm(quat_to_rotvec(to_grasp)) < 0.05
+  at_grasp = (xy < 0.008) & (jnp.abs(tcp[2] - grasp_z) < 0.006) & (obj[2] < rest_z + 0.005) & turned
+  return {"closed": env.gripper_commanded_closed(d), "xy": xy, "grasped": grasped, "at_grasp": at_grasp}
+
+
 # --------------------------------------------------------------------------------------------------
 
 

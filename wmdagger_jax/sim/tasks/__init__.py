@@ -8,6 +8,8 @@
   expert_init(env, rng, state, noise) -> estate  per-episode expert variation (pytree of arrays)
   expert_act(env, state, estate) -> (action [8], estate)   closed-loop scripted expert (privileged)
   perturb(env, rng, data, info, scale) -> data   moves the task objects by about `scale` metres
+  expert_phase(env, state, estate) -> int []     optional: the expert's phase read from the state alone,
+                                                 what DAgger's labeller needs (config.DAGGER_TASKS)
 """
 
 from __future__ import annotations

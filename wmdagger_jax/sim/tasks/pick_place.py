@@ -148,13 +148,9 @@ class PickPlaceTask:
     geo = self._expert_geometry(env, state, es)
     d, info = state.data, state.info["task"]
     tcp, p = geo["tcp"], geo["p"]
-    closed = env.gripper_commanded_closed(d)
-    xy = jnp.linalg.norm(tcp[:2] - p[:2])
-    grasped = env.gripper_blocked(d) & (xy < 0.015) & (jnp.abs(p[2] - tcp[2]) < 0.03)
-    on_table = p[2] < jnp.asarray(REST_Z)[self._var(info)] + 0.005
-    to_grasp = sim_env.quat_mul(sim_env.quat_conj(geo["q_cur"]), sim_env.yaw_down_quat(geo["gyaw"]))
-    turned_to_grasp = jnp.linalg.norm(sim_env.quat_to_rotvec(to_grasp)) < 0.05
-    at_grasp = (xy < 0.008) & (jnp.abs(tcp[2] - geo["down"][2]) < 0.006) & on_table & turned_to_grasp
+    f = sim_env.grasp_flags(env, d, tcp, geo["q_cur"], p, geo["gyaw"], geo["down"][2],
+                            rest_z=jnp.asarray(REST_Z)[self._var(info)], held_z=p[2], held_tol=0.03)
+    closed, xy, grasped, at_grasp = f["closed"], f["xy"], f["grasped"], f["at_grasp"]
     at_over = jnp.linalg.norm(tcp - geo["over"]) < 0.006
     far = jnp.linalg.norm(tcp[:2] - geo["over"][:2]) > 0.01
     inside = self.success(env, d, info)
