@@ -170,7 +170,8 @@ def action_from_camera(T_cam, hand_eye, grip):
   return np.concatenate([np.asarray(t), np.asarray(q), [grip]]).astype(np.float32)
 
 
-def reference_action2image(anchor, actions, rays_fn, h, w, hand_eye, kind="action2image", frame="world"):
+def reference_action2image(anchor, actions, rays_fn, h, w, hand_eye, kind="action2image", frame="world",
+                           shift="unit"):
   """Plain double loop over pixels, matrices built with cv2.Rodrigues-free numpy."""
   def cam_pose(a):
     w_, x, y, z = a[3:7]
@@ -196,7 +197,9 @@ def reference_action2image(anchor, actions, rays_fn, h, w, hand_eye, kind="actio
         else:
           s = d - da
           n = np.linalg.norm(s)
-          out[i, v, u] = [*do, *(s / n if n > 1e-6 else np.zeros(3)), a[7]]
+          if shift == "unit":
+            s = s / n if n > 1e-6 else np.zeros(3)
+          out[i, v, u] = [*do, *s, a[7]]
   return out
 
 
@@ -224,8 +227,10 @@ def _motions():
 
 
 @pytest.mark.parametrize("motion", ["translation", "optical_roll", "six_dof"])
-@pytest.mark.parametrize("kind,frame", [("action2image", "world"), ("action2image", "anchor"), ("plucker", "world")])
-def test_action2image_matches_pixel_loop_pinhole(motion, kind, frame):
+@pytest.mark.parametrize("kind,frame,shift", [("action2image", "world", "unit"), ("action2image", "anchor", "unit"),
+                                              ("action2image", "world", "raw"), ("action2image", "anchor", "raw"),
+                                              ("plucker", "world", "unit")])
+def test_action2image_matches_pixel_loop_pinhole(motion, kind, frame, shift):
   anchor, motions = _motions()
   actions = motions[motion]
   h, w = 6, 8
@@ -234,12 +239,20 @@ def test_action2image_matches_pixel_loop_pinhole(motion, kind, frame):
   def rays_fn(u, v):
     r = Kinv @ np.array([u + 0.5, v + 0.5, 1])
     return r / np.linalg.norm(r)
-  ref = reference_action2image(anchor, actions, rays_fn, h, w, HAND_EYE, kind, frame)
-  out = np.asarray(g.action2image(anchor, actions, cam, jnp.asarray(HAND_EYE, jnp.float32), kind=kind, frame=frame))
+  ref = reference_action2image(anchor, actions, rays_fn, h, w, HAND_EYE, kind, frame, shift)
+  out = np.asarray(g.action2image(anchor, actions, cam, jnp.asarray(HAND_EYE, jnp.float32), kind=kind, frame=frame,
+                                  shift=shift))
   assert out.shape == (3, h, w, 7)
   np.testing.assert_allclose(out, ref, atol=2e-4)
+  if kind == "action2image" and shift == "raw" and motion != "translation":
+    # |d_{t+i} - d_t| = 2 sin(angle / 2) of the ray's turn: the magnitude grows with the rotation
+    mag = np.linalg.norm(out[..., 3:6], axis=-1).mean(axis=(1, 2))
+    assert np.all(np.diff(mag) > 0), mag
   if motion == "translation" and kind == "action2image":
-    assert np.all(out[..., 3:6] == 0)  # d_{t+i} = d_t: zero directional shift
+    if shift == "unit":
+      assert np.all(out[..., 3:6] == 0)  # d_{t+i} = d_t: zero directional shift
+    else:  # the raw difference of equal rays: float32 rounding only
+      np.testing.assert_allclose(out[..., 3:6], 0, atol=1e-6)
     np.testing.assert_allclose(out[..., 6], np.broadcast_to(actions[:, None, None, 7], (3, h, w)))
   if motion == "optical_roll":
     np.testing.assert_allclose(out[..., :3] if kind == "action2image" else 0, 0, atol=1e-5)  # centre fixed

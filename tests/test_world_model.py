@@ -1,6 +1,7 @@
 """World model: tokens, ray-map conditions, FLOP count, predict/rollout consistency, metrics, and (slow)
 the key experiment: it learns the action condition."""
 
+import dataclasses
 import pathlib
 import sys
 
@@ -123,6 +124,51 @@ def test_predict_and_rollout_consistent(tiny_wm):
     wm.predict(params, ctx[:, :, :8], acts[:, :3], cam, he, key)
   with pytest.raises(ValueError, match="exactly"):
     wm.predict(params, ctx, acts[:, :4], cam, he, key)
+
+
+class _GeometricOracle(WorldModel):
+  """A stand-in world model whose 'frames' carry the camera's x position: a frame is filled with
+  100 + x (mm, world frame); encode / decode map it to and from a latent filled with the same number,
+  and the sampler predicts each target frame as the last context frame's x plus the condition's ΔO_x
+  (so a frame is right iff its ray map is anchored at the frame before it and placed at its own pose)."""
+
+  def encode(self, vae_params, frames_u8, chunk=512):
+    c, (h, w) = self.spec.tokenizer.latent_channels, self.spec.latent_hw
+    v = jnp.asarray(frames_u8, jnp.float32).mean(axis=(-3, -2, -1))
+    return jnp.broadcast_to(v[..., None, None, None], v.shape + (h, w, c))
+
+  def decode(self, vae_params, latents, chunk=512):
+    hh, ww = self.spec.image_size
+    v = jnp.round(latents[..., 0, 0, 0]).astype(jnp.uint8)
+    return jnp.broadcast_to(v[..., None, None, None], v.shape + (hh, ww, 3))
+
+  def sample_latents(self, dit_params, context_latents, cond, rng, num_steps, sampler):
+    p = self.spec.context_frames
+    dx_mm = 1000.0 * cond[:, p:, 0, 0, 0] * self.cond_scale[0]  # [B, q]
+    return jnp.broadcast_to((context_latents[:, -1, 0, 0, 0][:, None] + dx_mm)[..., None, None, None],
+                            dx_mm.shape + context_latents.shape[2:])
+
+
+def test_one_call_generation_equals_the_chained_rollout_in_shape_and_alignment():
+  """2k frames in one call (q = 2k, the paper's Î_{1:2k} = f(I_{m-p:m}, a'_{1:2k})) or chained (q < 2k,
+  each chunk anchored at the last frame of the chunk before): frame j sits at a'_j either way."""
+  from wmdagger_jax.aggregation import corrective
+  p, k, size = 2, 3, 16
+  pivot = np.array([0.04, 0.0, 0.3, 0, 1, 0, 0, 1], np.float32)  # camera looking down, x = 40 mm
+  plan = np.asarray(corrective.recovery_actions(pivot, np.array([1.0, 0, 0], np.float32), 0.005, k))  # 5 mm steps
+  ctx_vec = np.stack([pivot + np.array([-0.005, 0, 0, 0, 0, 0, 0, 0], np.float32), pivot])
+  actions = np.concatenate([ctx_vec, plan])[None]  # [1, p + 2k, 8]
+  ctx = np.stack([np.full((size, size, 3), 100 + round(1000 * a[0]), np.uint8) for a in ctx_vec])[None]
+  expected = 100 + np.round(1000 * plan[:, 0])  # 145, 150, 155, 150, 145, 140
+  outs = {}
+  for q in (2 * k, k, 2):  # one call; two chunks; three chunks
+    spec = dataclasses.replace(_spec(p=p, q=q, size=size), condition_frame="world")
+    wm = _GeometricOracle(spec, LatentStats.identity(4), np.full(7, 0.01, np.float32))
+    outs[q] = np.asarray(wm.rollout({"tokenizer": None, "dit": None}, ctx, actions, sp.make_camera(size),
+                                    np.eye(4, dtype=np.float32), jax.random.key(0), num_steps=1))
+    assert outs[q].shape == (1, 2 * k, size, size, 3)
+    np.testing.assert_array_equal(outs[q][0, :, 0, 0, 0], expected)
+  np.testing.assert_array_equal(outs[2 * k], outs[k])
 
 
 def test_chunked_map_equals_plain_call():

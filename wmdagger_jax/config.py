@@ -21,16 +21,21 @@ TASKS = ("push", "pick_place", "insert", "fold")
 # tasks whose scripted expert reads its phase from the state (task.expert_phase), so that DAgger's
 # labeller can label the states a policy visits; tests/test_baselines.py checks the list
 DAGGER_TASKS = ("push", "pick_place", "insert")
+# Diagnostics of the world model's frames (stages/policy.py), not rows of the paper's tables: the same
+# clips and labels as oracle_wm with the simulator's frames through the tokenizer round trip, or with
+# every recovery frame replaced by the real pivot frame I_m.
+DIAGNOSTIC_METHODS = ("oracle_wm_roundtrip", "copy_pivot")
 METHODS = (
     "bc", "wm_dagger", "wm_dagger_no_filter", "wm_dagger_no_dir", "wm_dagger_no_play",
     "dmd", "dagger_oracle", "oracle_wm",
-)
+) + DIAGNOSTIC_METHODS
 
 
 def default_methods(task: str) -> str:
-  """eval.methods a task's config starts from: every method, less dagger_oracle where the task's expert
-  cannot label the states a policy visits (not in DAGGER_TASKS; baselines/dagger.py)."""
-  return ",".join(m for m in METHODS if m != "dagger_oracle" or task in DAGGER_TASKS)
+  """eval.methods a task's config starts from: every method of the paper's tables (no diagnostics),
+  less dagger_oracle where the task's expert cannot label the states a policy visits (not in
+  DAGGER_TASKS; baselines/dagger.py)."""
+  return ",".join(m for m in METHODS if m not in DIAGNOSTIC_METHODS and (m != "dagger_oracle" or task in DAGGER_TASKS))
 
 
 def base_config() -> ml_collections.ConfigDict:
@@ -64,6 +69,7 @@ def base_config() -> ml_collections.ConfigDict:
       num_demos=20,              # few-shot task demos D kept (successful only)
       play_steps=6000,           # control steps of goal-agnostic play data D_P (5 min at 20 Hz)
       play_episode_steps=200,    # play data is cut into episodes of this many steps
+      play_hold_orientation=0.0,  # fraction of play segments that keep their orientation (pure translations)
       context_frames=2,          # p: clean context frames for the world model
       future_frames=8,           # q: frames the world model predicts per call
       action_mode="relative",    # policy actions: "relative" (inv(T_t) @ T_target) or "absolute"
@@ -94,6 +100,9 @@ def base_config() -> ml_collections.ConfigDict:
       mlp_ratio=4.0,
       condition="action2image",  # "action2image" ([dO, dD, g]) or "plucker" ([o x d, d, g])
       condition_frame="world",   # vectors of the ray map in "world" (the paper) or "anchor" camera frame
+      # action2image's per-pixel ray shift dD: "unit" (the paper: (d' - d) / |d' - d|, a direction only,
+      # 0 for a pure translation) or "raw" (d' - d: its length grows with the rotation)
+      ray_shift="unit",
       # The [t, q, g] that places each frame's camera: "pose" (the frame's own recorded EE pose and
       # gripper: the ray map of frame i describes image i) or "action" (action[i], the target commanded
       # after frame i = roughly the pose of frame i+1: one step ahead of its image; kept to measure it).
@@ -328,6 +337,7 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "data.num_demos": _positive_int,
     "data.play_steps": _nonneg_int,
     "data.play_episode_steps": _positive_int,
+    "data.play_hold_orientation": _in_range(0.0, 1.0),
     "data.context_frames": _positive_int,
     "data.future_frames": _positive_int,
     "data.action_mode": _one_of("relative", "absolute"),
@@ -353,6 +363,7 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "world_model.mlp_ratio": _positive,
     "world_model.condition": _one_of("action2image", "plucker"),
     "world_model.condition_frame": _one_of("world", "anchor"),
+    "world_model.ray_shift": _one_of("unit", "raw"),
     "world_model.condition_source": _one_of("pose", "action"),
     "world_model.cond_injection": _one_of("concat", "add", "both"),
     "world_model.attention": _one_of("full", "factorized"),

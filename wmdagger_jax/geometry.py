@@ -317,18 +317,25 @@ def pixel_rays(camera: Camera) -> jax.Array:
 # Action2Image
 
 
+RAY_SHIFTS = ("unit", "raw")
+
+
 def action2image(anchor_action: jax.Array, actions: jax.Array, camera: Camera, hand_eye: jax.Array, *,
-                 kind: str = "action2image", frame: str = "world", height: int | None = None,
-                 width: int | None = None, eps: float = 1e-6) -> jax.Array:
+                 kind: str = "action2image", frame: str = "world", shift: str = "unit",
+                 height: int | None = None, width: int | None = None, eps: float = 1e-6) -> jax.Array:
   """The paper's dense geometric condition C_geo of actions relative to an anchor  # [T, H, W, 7].
 
   anchor_action [8]: the action (commanded EE pose) of the reference frame t (the last context frame).
   actions [T, 8]: the actions a_{t+i}. camera: pinhole or fisheye; height/width: compute at another
   resolution (the world model asks for its latent grid). hand_eye [4, 4]: EE-from-camera.
 
-  kind="action2image": [ΔO, ΔD, g] with ΔO = o_{t+i} - o_t broadcast over pixels, ΔD the unit
-    per-pixel direction shift (d_{t+i} - d_t) / |d_{t+i} - d_t| (0 where |shift| <= eps, e.g. pure
-    translation), g the gripper opening g_{t+i} broadcast.
+  kind="action2image": [ΔO, ΔD, g] with ΔO = o_{t+i} - o_t broadcast over pixels, ΔD the
+    per-pixel direction shift d_{t+i} - d_t, g the gripper opening g_{t+i} broadcast.
+    shift="unit" (the paper) normalises ΔD to unit length, (d_{t+i} - d_t) / |d_{t+i} - d_t| (0 where
+    |shift| <= eps, e.g. pure translation): it keeps where each ray turns, not by how much, so every
+    rotation however small gives unit vectors and a pure translation exactly 0. shift="raw" keeps
+    d_{t+i} - d_t as it is (|ΔD| = 2 sin(angle / 2) of the ray's turn): continuous in the motion, 0 for
+    a pure translation and small for a small rotation. Ignored for kind="plucker".
   kind="plucker": [o × d, d, g] of each pixel's ray, with the origin o = o_{t+i} - o_t.
   frame="world" (the paper) expresses the vectors in the world frame; "anchor" in the anchor
   camera's frame (invariant to where in the world the anchor is).
@@ -337,6 +344,8 @@ def action2image(anchor_action: jax.Array, actions: jax.Array, camera: Camera, h
     raise ValueError(f"kind must be 'action2image' or 'plucker', got {kind!r}")
   if frame not in ("world", "anchor"):
     raise ValueError(f"frame must be 'world' or 'anchor', got {frame!r}")
+  if shift not in RAY_SHIFTS:
+    raise ValueError(f"shift must be one of {RAY_SHIFTS}, got {shift!r}")
   _check_shape("anchor_action", anchor_action, (8,), ndim=1)
   _check_shape("actions", actions, (8,), ndim=2)
   _check_shape("hand_eye", hand_eye, (4, 4), ndim=2)
@@ -361,7 +370,8 @@ def action2image(anchor_action: jax.Array, actions: jax.Array, camera: Camera, h
   origin = jnp.broadcast_to(d_o[:, None, None, :], (n_t, h, w, 3))
   if kind == "plucker":
     return jnp.concatenate([jnp.cross(origin, d), d, grip], axis=-1)
-  shift = d - d_a[None]
-  norm = jnp.linalg.norm(shift, axis=-1, keepdims=True)
-  d_d = jnp.where(norm > eps, shift / jnp.where(norm > eps, norm, 1.0), 0.0)
+  d_d = d - d_a[None]
+  if shift == "unit":
+    norm = jnp.linalg.norm(d_d, axis=-1, keepdims=True)
+    d_d = jnp.where(norm > eps, d_d / jnp.where(norm > eps, norm, 1.0), 0.0)
   return jnp.concatenate([origin, d_d, grip], axis=-1)

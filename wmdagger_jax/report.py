@@ -27,7 +27,9 @@ from wmdagger_jax import stats
 LABELS = {"bc": "Standard BC", "dmd": "DMD-style", "wm_dagger": "WM-DAgger (ours)",
           "wm_dagger_no_play": "w/o Play Data", "wm_dagger_no_filter": "w/o Filter",
           "wm_dagger_no_dir": "w/o Dir.", "dagger_oracle": "DAgger (oracle expert)",
-          "oracle_wm": "Oracle WM (simulator renders)"}
+          "oracle_wm": "Oracle WM (simulator renders)",
+          "oracle_wm_roundtrip": "Oracle WM through the tokenizer (diagnostic)",
+          "copy_pivot": "Recovery frames = I_m (diagnostic)"}
 MAIN_ORDER = ("bc", "dmd", "wm_dagger", "dagger_oracle", "oracle_wm")
 ABLATION_ORDER = ("wm_dagger", "wm_dagger_no_play", "wm_dagger_no_filter", "wm_dagger_no_dir")
 SWEEP_AXES = {"demos": "Expert demonstrations", "samples": "Synthesised samples"}
@@ -118,6 +120,52 @@ def plot_sweep(axis: str, sweep: dict, path) -> pathlib.Path:
   return path
 
 
+def plot_fidelity(ax, sources: dict) -> None:
+  """PSNR and SSIM per frame index j, one curve per source ({name: fidelity dict}), on two axes; the
+  recovery phase (the frames D_virtual keeps) shaded."""
+  for name, fid in sources.items():
+    j = np.arange(1, len(fid["psnr_per_frame"]) + 1)
+    nan = lambda v: np.asarray([np.nan if x is None else x for x in v], float)  # noqa: E731  (None: not made)
+    ax[0].plot(j, nan(fid["psnr_per_frame"]), "o-", ms=3, label=name)
+    ax[1].plot(j, nan(fid["ssim_per_frame"]), "o-", ms=3, label=name)
+  n = max(len(f["psnr_per_frame"]) for f in sources.values())
+  for a in ax:
+    a.axvspan(n // 2 + 0.5, n + 0.5, color="0.9", zorder=0)
+  ax[0].set(xlabel="frame index j (shaded: recovery)", ylabel="PSNR vs simulator (dB)")
+  ax[1].set(xlabel="frame index j", ylabel="SSIM vs simulator")
+  ax[0].legend(fontsize=7)
+
+
+FIDELITY_LABELS = {"world_model": "EAC-WM (ours)", "copy_pivot": "copy of I_m (no generation)",
+                   "tokenizer": "tokenizer round trip of the truth (ceiling)", "dmd": "DMD-style generator"}
+
+
+def fidelity_section(fidelity: dict, out_dir) -> list[str]:
+  """report.md lines for report.json's "fidelity" ({"sources": {name: fidelity dict}}): a table of
+  PSNR / SSIM against the simulator per source and plots/fidelity.png (a curve per source)."""
+  sources = (fidelity or {}).get("sources") or {}
+  if not sources:
+    return []
+  from matplotlib.figure import Figure
+  fig = Figure(figsize=(9, 3.2), dpi=110)
+  plot_fidelity(fig.subplots(1, 2), {FIDELITY_LABELS.get(k, k): v for k, v in sources.items()})
+  fig.tight_layout()
+  rel = pathlib.Path("plots") / "fidelity.png"
+  (out_dir / rel).parent.mkdir(parents=True, exist_ok=True)
+  fig.savefig(out_dir / rel)
+  out = ["## Synthesised frames against the simulator", "",
+         "The same corrective plans; PSNR (dB) / SSIM of each source's frames against the simulator's own "
+         "rendering of the same actions from the same state. Recovery = frames k+1..2k (the frames D_virtual "
+         "keeps).", "", "| Source | frame 1 | frame 2k | recovery mean PSNR | recovery mean SSIM |",
+         "|---|---:|---:|---:|---:|"]
+  fmt = lambda v: "" if v is None else f"{v:.2f}"  # noqa: E731
+  for name, f in sources.items():
+    ps = f["psnr_per_frame"]
+    out.append(f"| {FIDELITY_LABELS.get(name, name)} | {fmt(ps[0])} | {fmt(ps[-1])} | "
+               f"{fmt(f.get('recovery_psnr_mean'))} | {f.get('recovery_ssim_mean', float('nan')):.3f} |")
+  return out + ["", f"![fidelity]({rel.as_posix()})", ""]
+
+
 def _scalars(d: Any, prefix: str = "") -> dict:
   """Flattened scalar leaves of a nested summary (lists of numbers shown short)."""
   out = {}
@@ -160,6 +208,7 @@ def render_markdown(report: dict, out_dir) -> str:
       rel = pathlib.Path("plots") / f"success_vs_{axis}.png"
       plot_sweep(axis, sweep, out_dir / rel)
       lines += [f"![success vs {axis}]({rel.as_posix()})", ""]
+  lines += fidelity_section(report.get("fidelity"), out_dir)
   stages = report.get("stages") or {}
   if stages:
     lines += ["## Upstream stages", ""]

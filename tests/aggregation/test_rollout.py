@@ -172,6 +172,16 @@ def test_synthesize_and_filter_stages_on_plane(plane_demos, tmp_path):
   rep = json.loads((filt_dir / "filter.json").read_text())
   fid = rep["ground_truth"]["fidelity"]
   assert len(fid["psnr_per_frame"]) == 6 and fid["psnr_per_frame"][0] == pytest.approx(100.0)
+  src = fid["sources"]
+  assert set(src) == {"world_model", "copy_pivot"}  # no tokenizer without a world-model bundle
+  assert src["world_model"]["psnr_per_frame"] == fid["psnr_per_frame"]
+  # copy I_m, scored by a plain numpy PSNR per clip and frame: the plane's truth at a'_2k is I_m itself
+  true = shards["true_frames"].astype(np.float64)
+  mse = ((true - real[:, None].astype(np.float64)) ** 2).mean(axis=(2, 3, 4))
+  ref = np.where(mse > 0, 10 * np.log10(255.0 ** 2 / np.maximum(mse, 1e-12)), 100.0)
+  np.testing.assert_allclose(src["copy_pivot"]["psnr_per_frame"], ref.mean(0), atol=1e-3)
+  assert src["copy_pivot"]["psnr_per_frame"][-1] == pytest.approx(100.0)
+  assert src["copy_pivot"]["recovery_psnr_mean"] == pytest.approx(ref[:, 3:].mean())
   assert rep["ground_truth"]["candidates"]["pixels"]["auroc_good"] == pytest.approx(1.0)
   assert (filt_dir / "figures" / "fidelity.png").exists()
   virtual = rlds.read_episodes(str(filt_dir / "d_virtual"))

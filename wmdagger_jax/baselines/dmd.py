@@ -16,7 +16,9 @@ relative camera pose, then labels it with an action back toward the expert traje
   pose a'_j; the labels are the recovery actions back to the pivot and the expert's continuation
   (`aggregation.rollout.virtual_episode`). No consistency filter (DMD has none).
 
-Outputs (policy/dmd_generator/): the generator's world_model.json, params/, checkpoints/, samples/.
+Outputs (policy/dmd_generator/): the generator's world_model.json, params/, checkpoints/, samples/, and
+fidelity.json: PSNR / SSIM of its recovery frames against the simulator's for the same plans (only
+frames k+1..2k are generated: the deviation entries are null), as the filter stage scores the world model.
 """
 
 from __future__ import annotations
@@ -26,7 +28,10 @@ import pathlib
 import jax
 import numpy as np
 
+from wmdagger_jax import pipeline
+
 GENERATOR_DIR = "dmd_generator"
+FIDELITY_FILE = "fidelity.json"  # its recovery frames against the simulator (when the shards hold the truth)
 
 
 def generator_config(config):
@@ -102,6 +107,21 @@ def generate_recovery_frames(wm, params, camera, hand_eye, demos, plan, *, batch
   return frames
 
 
+def recovery_fidelity(frames, true_frames) -> dict:
+  """PSNR / SSIM per frame index of the generated recovery frames frames[:, k:] against the simulator's
+  true_frames [N, 2k, H, W, 3], in the filter stage's `fidelity` layout (the deviation entries None:
+  DMD generates no deviation frames)."""
+  from wmdagger_jax.aggregation import rollout
+  from wmdagger_jax.models.world_model import ssim
+  k = frames.shape[1] // 2
+  ps = rollout.psnr(frames[:, k:], true_frames[:, k:])  # [N, k]
+  ss = [float(ssim(jax.numpy.asarray(frames[:, j], np.float32) / 255.0,
+                   jax.numpy.asarray(true_frames[:, j], np.float32) / 255.0)) for j in range(k, 2 * k)]
+  return {"psnr_per_frame": [None] * k + ps.mean(0).round(3).tolist(),
+          "ssim_per_frame": [None] * k + np.round(ss, 4).tolist(), "terminal_psnr_mean": float(ps[:, -1].mean()),
+          "recovery_psnr_mean": float(ps.mean()), "recovery_ssim_mean": float(np.mean(ss))}
+
+
 def training_set(ctx, demos: list[dict]) -> tuple[list[dict], dict]:
   """D ∪ the DMD-style virtual episodes of every plan row."""
   from wmdagger_jax.aggregation import rollout
@@ -118,6 +138,9 @@ def training_set(ctx, demos: list[dict]) -> tuple[list[dict], dict]:
                                     batch_size=config.synthesis.batch_size,
                                     num_steps=config.world_model.sample_steps, sampler=config.world_model.sampler,
                                     seed=config.seed + 17)
+  shards = rollout.read_shards(synth / "shards", -(-len(frames) // config.synthesis.shard_size))
+  if "true_frames" in shards:
+    pipeline.write_json_atomic(gdir / FIDELITY_FILE, recovery_fidelity(frames, shards["true_frames"]))
   virtual = [rollout.virtual_episode(demos[plan["episode"][r]], plan, r, frames[r],
                                      continuation=config.synthesis.continuation_steps, similarity=0.0,
                                      encoder="none (dmd: unfiltered)") for r in range(len(frames))]

@@ -53,6 +53,7 @@ class WorldModelSpec:
   condition: str = "action2image"
   condition_frame: str = "world"
   condition_source: str = "pose"
+  ray_shift: str = "unit"
 
   @property
   def latent_hw(self) -> tuple[int, int]:
@@ -74,7 +75,7 @@ class WorldModelSpec:
                   hidden_size=wm.hidden_size, depth=wm.depth, num_heads=wm.num_heads, mlp_ratio=wm.mlp_ratio,
                   cond_injection=wm.cond_injection, attention=wm.attention, dtype=wm.dtype)
     return cls(data.context_frames, data.future_frames, image_size, tok, dit, wm.condition, wm.condition_frame,
-               wm.condition_source)
+               wm.condition_source, wm.ray_shift)
 
 
 CONDITION_SOURCES = ("pose", "action")
@@ -95,7 +96,7 @@ def conditions(spec: WorldModelSpec, actions, camera, hand_eye):
   h, w = spec.latent_hw
   p = spec.context_frames
   fn = lambda a: geometry.action2image(a[p - 1], a, camera, hand_eye, kind=spec.condition,
-                                       frame=spec.condition_frame, height=h, width=w)
+                                       frame=spec.condition_frame, shift=spec.ray_shift, height=h, width=w)
   return jax.vmap(fn)(actions)
 
 

@@ -91,7 +91,8 @@ def collect_play(env, config, rng, *, progress=None) -> tuple[list[dict], int]:
   n = math.ceil(d.play_steps / d.play_episode_steps)
   if n == 0:
     return [], 0
-  fn = expert.rollout_fn(env, lambda _: play.play_controller(env), d.play_episode_steps)
+  fn = expert.rollout_fn(env, lambda _: play.play_controller(env, p_hold_orientation=d.play_hold_orientation),
+                         d.play_episode_steps)
   B = expert.safe_batch(min(n, config.sim.num_envs, 256))
   bar = progress(total=math.ceil(n / B), desc="play batches") if progress is not None else None
   kept, diverged, extra = [], 0, 0

@@ -31,6 +31,7 @@ import jax
 import numpy as np
 
 from wmdagger_jax import pipeline
+from wmdagger_jax import report as wm_report
 from wmdagger_jax.aggregation import filtering, rollout
 
 
@@ -61,13 +62,36 @@ def auroc(score, positive) -> float | None:
 
 
 def fidelity(frames, true_frames) -> dict:
-  """Per frame index j = 1..2k: mean PSNR (dB) and SSIM of Î_j vs the simulator's frame."""
+  """Per frame index j = 1..2k: mean PSNR (dB) and SSIM of frames [N, 2k, H, W, 3] vs the simulator's
+  true_frames (same shape); plus the means over the recovery phase j = k+1..2k (the frames D_virtual
+  keeps) and over the deviation phase j = 1..k."""
   from wmdagger_jax.models.world_model import ssim
+  k = frames.shape[1] // 2
   ps = rollout.psnr(frames, true_frames)  # [N, 2k]
-  ss = [float(ssim(jax.numpy.asarray(frames[:, j], np.float32) / 255.0,
-                   jax.numpy.asarray(true_frames[:, j], np.float32) / 255.0)) for j in range(frames.shape[1])]
-  return {"psnr_per_frame": ps.mean(0).round(3).tolist(), "ssim_per_frame": np.round(ss, 4).tolist(),
-          "terminal_psnr_mean": float(ps[:, -1].mean())}
+  ss = np.asarray([float(ssim(jax.numpy.asarray(frames[:, j], np.float32) / 255.0,
+                              jax.numpy.asarray(true_frames[:, j], np.float32) / 255.0))
+                   for j in range(frames.shape[1])])
+  return {"psnr_per_frame": ps.mean(0).round(3).tolist(), "ssim_per_frame": ss.round(4).tolist(),
+          "terminal_psnr_mean": float(ps[:, -1].mean()), "recovery_psnr_mean": float(ps[:, k:].mean()),
+          "recovery_ssim_mean": float(ss[k:].mean()), "deviation_psnr_mean": float(ps[:, :k].mean())}
+
+
+def fidelity_sources(frames, true_frames, pivot_frames, wm_bundle=None, batch: int = 256) -> dict:
+  """`fidelity` of every source of frames for the same plans, against the simulator's true_frames
+  [N, 2k, H, W, 3]:
+    world_model  the synthesised frames Î_1..Î_2k;
+    copy_pivot   the real pivot frame I_m (pivot_frames [N, H, W, 3]) at every j: no generation at all;
+    tokenizer    the tokenizer's round trip decode(encode(true frame)): the ceiling of any world model
+                 in this latent space (needs wm_bundle).
+  The DMD-style generator's frames are scored the same way by the policy stage (baselines/dmd.py)."""
+  out = {"world_model": fidelity(frames, true_frames),
+         "copy_pivot": fidelity(np.broadcast_to(pivot_frames[:, None], true_frames.shape), true_frames)}
+  if wm_bundle is not None:
+    from wmdagger_jax.stages.world_model import reconstruct
+    wm, params = wm_bundle()
+    flat = true_frames.reshape((-1,) + true_frames.shape[2:])
+    out["tokenizer"] = fidelity(reconstruct(wm, params, flat, batch).reshape(true_frames.shape), true_frames)
+  return out
 
 
 def divergence_threshold(f, true_terminal, wm_bundle, batch: int = 256) -> tuple[float, float | None]:
@@ -112,11 +136,7 @@ def _figures(fig_dir, fid, cand):
   fig_dir.mkdir(parents=True, exist_ok=True)
   fig = Figure(figsize=(8, 3))
   ax = fig.subplots(1, 2)
-  j = np.arange(1, len(fid["psnr_per_frame"]) + 1)
-  ax[0].plot(j, fid["psnr_per_frame"], "o-")
-  ax[0].set(xlabel="frame index j", ylabel="PSNR (dB)", title="world model vs simulator")
-  ax[1].plot(j, fid["ssim_per_frame"], "o-")
-  ax[1].set(xlabel="frame index j", ylabel="SSIM")
+  wm_report.plot_fidelity(ax, fid.get("sources", {"world_model": fid}))
   fig.tight_layout()
   fig.savefig(fig_dir / "fidelity.png", dpi=100)
   sims = cand["_sims"]
@@ -161,7 +181,8 @@ def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
              "virtual_frames": int(sum(len(v["image"]) for v in virtual))}
   report = {"summary": summary}
   if "true_frames" in shards:
-    fid = fidelity(frames, shards["true_frames"])
+    sources = fidelity_sources(frames, shards["true_frames"], real, wm_bundle, f.batch_size)
+    fid = {**sources["world_model"], "sources": sources}
     names = [x.strip() for x in f.candidates.split(",") if x.strip()]
     cand = evaluate_candidates(config, names, terminal, real, shards["true_frames"][:, -1], wm_bundle)
     _figures(out_dir / "figures", fid, cand)
@@ -173,6 +194,7 @@ def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
     summary["ground_truth"] = {  # flattened into report.md's stage table
         "psnr_frame_1": fid["psnr_per_frame"][0], "psnr_frame_2k": fid["psnr_per_frame"][-1],
         "ssim_frame_1": fid["ssim_per_frame"][0], "ssim_frame_2k": fid["ssim_per_frame"][-1],
+        **{f"recovery_psnr_{name}": round(v["recovery_psnr_mean"], 3) for name, v in sources.items()},
         "truly_divergent": cand["num_truly_divergent"], "divergence_psnr": round(cand["divergence_psnr"], 3),
         **{name: {k: c[k] for k in ("precision", "recall", "auroc_good", "spearman_sim_psnr") if k in c}
            for name, c in cand["candidates"].items() if "skipped" not in c}}

@@ -10,6 +10,11 @@ Training sets (the paper's "Policy Training": D_aug = D ∪ D_virtual):
                         its collect/tokenizer/world_model are links to this run's stages wherever the
                         override leaves their fingerprint unchanged, so only what differs is recomputed)
   oracle_wm             D ∪ the same clips with the simulator's frames instead of the world model's
+  oracle_wm_roundtrip   (diagnostic) oracle_wm's frames through the tokenizer round trip: the blur of
+                        the latent space alone, with the true dynamics
+  copy_pivot            (diagnostic) the same clips and labels with every recovery frame replaced by the
+                        real pivot frame I_m: what the labels are worth without any displacement in the
+                        frames (a world model must beat this to carry information the policy uses)
   dmd, dagger_oracle    wmdagger_jax/baselines (their own data builders)
 
 Every policy has the same architecture, optimiser, steps and initial weights (seed), so methods differ
@@ -117,10 +122,10 @@ def training_set(ctx, method: str, demos: list[dict]) -> tuple[list[dict], dict]
     virtual = all_clips(ctx.config, demos, ctx.input_dir("synthesize"), ctx.input_dir("filter"))
   elif method in VARIANT_OVERRIDES:
     virtual = load_d_virtual(run_variant(ctx, method))
-  elif method == "oracle_wm":
+  elif method in ("oracle_wm", "oracle_wm_roundtrip", "copy_pivot"):
     from wmdagger_jax.baselines import oracle_wm
-    virtual = oracle_wm.virtual_episodes(ctx, demos)
-  if method in WM_METHODS or method == "oracle_wm":
+    virtual = oracle_wm.virtual_episodes(ctx, demos, frames=method)
+  if method in WM_METHODS or method in ("oracle_wm", "oracle_wm_roundtrip", "copy_pivot"):
     return demos + virtual, {"demos": len(demos), "virtual": len(virtual)}
   if method == "dagger_oracle":
     from wmdagger_jax.baselines import dagger

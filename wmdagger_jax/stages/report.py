@@ -67,6 +67,23 @@ def synthesis_videos(workdir, out_dir, num: int) -> list[str]:
   return out
 
 
+def load_fidelity(workdir) -> dict:
+  """{"sources": {name: fidelity}}: the filter stage's per-frame fidelity of every frame source against
+  the simulator (filter/filter.json) and the DMD-style generator's (policy/dmd_generator/fidelity.json)
+  when they exist; {} otherwise."""
+  workdir = pathlib.Path(workdir)
+  sources = {}
+  path = workdir / "filter" / "filter.json"
+  if path.exists():
+    fid = json.loads(path.read_text()).get("ground_truth", {}).get("fidelity", {})
+    sources.update(fid.get("sources") or ({"world_model": fid} if fid else {}))
+  from wmdagger_jax.baselines import dmd
+  path = workdir / "policy" / dmd.GENERATOR_DIR / dmd.FIDELITY_FILE
+  if path.exists():
+    sources["dmd"] = json.loads(path.read_text())
+  return {"sources": sources} if sources else {}
+
+
 def build_report(config, workdir, out_dir) -> dict:
   """The report.json dict of a run directory (videos/figures copied under out_dir)."""
   workdir, out_dir = pathlib.Path(workdir), pathlib.Path(out_dir)
@@ -107,7 +124,8 @@ def build_report(config, workdir, out_dir) -> dict:
       videos["figures"].append(rel.as_posix())
   return {"task": config.sim.task, "variant": config.variant, "name": config.name,
           "num_episodes": results.get("num_episodes"), "eval_seed": results.get("seed"),
-          "methods": methods, "stages": stages, "sweeps": load_sweeps(workdir), "videos": videos}
+          "methods": methods, "stages": stages, "fidelity": load_fidelity(workdir), "sweeps": load_sweeps(workdir),
+          "videos": videos}
 
 
 def copy_to_workdir(rep: dict, workdir) -> None:

@@ -115,6 +115,33 @@ def evaluate_condition(wm: WorldModel, params, win: LatentWindows, rows: np.ndar
   return out
 
 
+def flow_loss_gap(wm: WorldModel, params, win: LatentWindows, rows: np.ndarray, camera, hand_eye,
+                  lams=(0.5, 0.9), seeds: int = 2) -> dict:
+  """Held-out rectified-flow loss (velocity MSE of the normalised latents) at fixed noise levels lambda,
+  with the windows' true per-frame vectors and with zero motion (every vector = the anchor's): the most
+  direct measure of how much the DiT's velocity uses the condition (sampled frames can look alike
+  while this already differs). Returns {"flow_loss_true_lam0.5": ..., "flow_loss_zero_lam0.5": ...}."""
+  from wmdagger_jax import flow
+  p = wm.spec.context_frames
+  lat = jnp.asarray(win.latents[win.grid[rows]])
+  acts = win.actions[rows]
+  variants = {"true": acts, "zero": np.repeat(acts[:, p - 1:p], acts.shape[1], axis=1)}
+  dit = wm.dit(params["dit"])
+
+  @jax.jit
+  def loss(a, lam, key):
+    cond = wm.scaled_conditions(a, camera, hand_eye)
+    x = lat[:, p:]
+    eps = jax.random.normal(key, x.shape)
+    z = jnp.concatenate([lat[:, :p], flow.interpolate(x, eps, jnp.full((len(rows),), lam))], axis=1)
+    lam_frames = jnp.concatenate([jnp.zeros((len(rows), p)), jnp.full((len(rows), x.shape[1]), lam)], axis=1)
+    return flow.flow_loss(dit(z, cond, lam_frames)[:, p:], x, eps).mean()
+
+  return {f"flow_loss_{name}_lam{lam}": float(np.mean([loss(jnp.asarray(a), lam, jax.random.key(k))
+                                                         for k in range(seeds)]))
+          for lam in lams for name, a in variants.items()}
+
+
 def reconstruct(wm: WorldModel, params, frames, batch: int) -> np.ndarray:
   """The tokenizer's reconstruction decode(encode(x)) of uint8 frames [N, ...] (same shape), `batch`
   leading rows per call: the ceiling any world-model prediction in this latent space can reach."""
@@ -193,6 +220,7 @@ def train_world_model(config, episodes, tokenizer_dir, out_dir, *, log=None, pro
   eval_rows = held_rows[np.linspace(0, len(held_rows) - 1, min(64, len(held_rows))).astype(int)]
   gap = evaluate_condition(wm, params_all, win, eval_rows, camera, hand_eye, jax.random.key(7),
                            num_steps=cfg.sample_steps, sampler=cfg.sampler)
+  gap.update(flow_loss_gap(wm, params_all, win, eval_rows[:32], camera, hand_eye))
   summary = {"num_windows": int(len(train_rows)), "held_out_windows": int(len(held_rows)),
              **{k: round(v, 4) for k, v in gap.items()}}
   pipeline.write_json_atomic(out_dir / "world_model.json", {
@@ -214,6 +242,7 @@ def spec_from_dict(d: dict) -> WorldModelSpec:
   dd = dict(d.pop("dit"))
   dd["latent_hw"] = tuple(dd["latent_hw"])
   d.setdefault("condition_source", "action")  # world models saved before the key existed paired action[i]
+  d.setdefault("ray_shift", "unit")  # and normalised the ray shift (the paper's)
   return WorldModelSpec(tokenizer=tok, dit=DiTSpec(**dd), image_size=tuple(d.pop("image_size")), **d)
 
 
