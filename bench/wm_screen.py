@@ -23,6 +23,7 @@ import ast
 import json
 import os
 import pathlib
+import re
 import sys
 import time
 
@@ -31,9 +32,12 @@ from wmdagger_jax import pipeline, sweep
 
 
 def parse_assignments(text: str) -> dict:
+  """'a.b=1,c.d=x,y' -> {"a.b": 1, "c.d": "x,y"}: a comma starts a new assignment only before `key=`."""
   out = {}
-  for item in filter(None, (s.strip() for s in text.split(","))):
-    key, _, value = item.partition("=")
+  for item in filter(None, (s.strip() for s in re.split(r",(?=\s*[A-Za-z_][\w.]*=)", text))):
+    key, sep, value = item.partition("=")
+    if not sep:
+      raise SystemExit(f"bad assignment {item!r}: expected key=value")
     try:
       out[key] = ast.literal_eval(value)
     except (ValueError, SyntaxError):

@@ -200,3 +200,21 @@ def test_cli_rejects_bad_flags_before_any_work(tmp_path):
   r = _cli("--config", str(ROOT / "configs/push.py:huge"), "--workdir", str(tmp_path / "w"), cwd=ROOT)
   assert r.returncode != 0 and "unknown config variant 'huge'" in r.stderr
   assert not (tmp_path / "w").exists()
+
+
+def test_world_model_window_sizes_do_not_invalidate_collect_or_the_tokenizer():
+  """The real stages' fingerprints: collect and the tokenizer depend only on the keys they read, so a
+  world-model sweep over its window sizes or condition shares them; the world model does not."""
+  specs = pipeline.registered_stages()
+  cfg = load_config("tiny")
+  base = pipeline.fingerprints(cfg, specs)
+  for key, value in (("data.future_frames", 8), ("data.context_frames", 3), ("world_model.ray_shift", "raw")):
+    other = cfg.copy_and_resolve_references()
+    sec, name = key.split(".")
+    other[sec][name] = value
+    fps = pipeline.fingerprints(other, specs)
+    assert fps["collect"] == base["collect"] and fps["tokenizer"] == base["tokenizer"], key
+    assert fps["world_model"] != base["world_model"], key
+  other = cfg.copy_and_resolve_references()
+  other.data.play_hold_orientation = 0.5  # collect reads it: everything downstream changes
+  assert pipeline.fingerprints(other, specs)["tokenizer"] != base["tokenizer"]

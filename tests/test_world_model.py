@@ -171,6 +171,76 @@ def test_one_call_generation_equals_the_chained_rollout_in_shape_and_alignment()
   np.testing.assert_array_equal(outs[2 * k], outs[k])
 
 
+def test_device_gathered_batch_gives_the_host_gathered_loss(tiny_wm):
+  """The world-model stage gathers each step's windows on the device (make_loss_fn): the loss equals
+  the flow loss of the same windows gathered on the host with numpy."""
+  import ml_collections
+
+  from wmdagger_jax import parallel
+  from wmdagger_jax.models.world_model import flow_training_loss
+  from wmdagger_jax.stages.world_model import LatentWindows, device_windows, make_loss_fn
+  wm, params = tiny_wm  # p = 1, q = 2, latents 4 x 4 x 4
+  graphdef = wm._dit_def
+  r = np.random.default_rng(0)
+  grid = np.stack([np.arange(i, i + 3) for i in range(20)])  # 20 windows of 3 frames over 22 latents
+  win = LatentWindows(r.normal(size=(22, 4, 4, 4)).astype(np.float32), grid, _actions(20, 3), None, np.zeros(20))
+  cfg = ml_collections.ConfigDict(dict(timestep_sampling="logit_normal", logit_mean=0.0, logit_std=1.0,
+                                       loss_weighting="none"))
+  cam, he = sp.make_camera(16), jnp.eye(4)
+  rows = np.array([3, 17, 0, 9], np.int32)
+  batch = {"rows": jnp.asarray(rows), **device_windows(win, parallel.make_mesh())}
+  loss = jax.jit(make_loss_fn(wm, graphdef, cam, he, cfg))
+  got, _ = loss(params["dit"], batch, jax.random.key(4))
+
+  @jax.jit
+  def host(dit_params, latents, actions):
+    cond = wm.scaled_conditions(actions, cam, he)
+    return flow_training_loss(wm.dit(dit_params), latents, cond, jax.random.key(4), context_frames=1)[0]
+
+  ref = host(params["dit"], jnp.asarray(win.latents[win.grid[rows]]), jnp.asarray(win.actions[rows]))
+  np.testing.assert_allclose(float(got), float(ref), rtol=1e-6)
+  other, _ = loss(params["dit"], {**batch, "rows": jnp.asarray(rows[::-1])}, jax.random.key(4))
+  assert abs(float(other) - float(got)) > 1e-4  # the rows choose the windows
+
+
+def test_classifier_free_guidance_on_the_ray_map():
+  """null_condition: with drop = 1 the DiT ignores the ray map; guided sampling takes
+  v_null + w (v_cond - v_null) at every Euler step (a brute-force Euler loop with two DiT calls a step),
+  and w = 1 is plain conditional sampling."""
+  from wmdagger_jax import flow
+  spec = dataclasses.replace(_spec(p=1, q=2, size=16), dit=dataclasses.replace(_spec().dit, null_condition=True))
+  wm = WorldModel(spec, LatentStats.identity(4), np.full(7, 0.5, np.float32))
+  params = wm.init_params(jax.random.key(0))
+  perturb = jax.jit(lambda t: jax.tree.map(lambda x: x + 0.05 * jax.random.normal(jax.random.key(x.size), x.shape), t))
+  params["dit"] = perturb(params["dit"])
+  dit = wm.dit(params["dit"])
+  r = np.random.default_rng(0)
+  ctx = jnp.asarray(r.normal(size=(2, 1, 4, 4, 4)), jnp.float32)
+  cond = wm.scaled_conditions(jnp.asarray(_actions(2, 3)), sp.make_camera(16), jnp.eye(4))
+  other = wm.scaled_conditions(jnp.asarray(_actions(2, 3, seed=5)), sp.make_camera(16), jnp.eye(4))
+  z = jnp.asarray(r.normal(size=(2, 3, 4, 4, 4)), jnp.float32)
+  lam = jnp.asarray([[0.0, 0.7, 0.7]] * 2)
+  ones = jnp.ones((2,))
+  np.testing.assert_allclose(np.asarray(dit(z, cond, lam, ones)), np.asarray(dit(z, other, lam, ones)), atol=1e-6)
+  assert np.abs(np.asarray(dit(z, cond, lam, ones * 0)) - np.asarray(dit(z, other, lam, ones * 0))).max() > 1e-4
+  key, w, n = jax.random.key(3), 2.5, 3
+  got = np.asarray(jax.jit(lambda: wm.sample_latents(params["dit"], ctx, cond, key, n, "euler", guidance=w))())
+  zt = jax.random.normal(key, (2, 2, 4, 4, 4), jnp.float32)
+  grid = np.asarray(flow.timestep_grid(n))
+  for a, b in zip(grid[:-1], grid[1:]):  # lambda from 1 down to 0
+    lf = jnp.concatenate([jnp.zeros((2, 1)), jnp.full((2, 2), a)], axis=1)
+    x = jnp.concatenate([ctx, zt], axis=1)
+    v_c, v_n = dit(x, cond, lf, ones * 0)[:, 1:], dit(x, cond, lf, ones)[:, 1:]
+    zt = zt + (b - a) * (v_n + w * (v_c - v_n))
+  np.testing.assert_allclose(got, np.asarray(zt), atol=2e-4)
+  plain = np.asarray(wm.sample_latents(params["dit"], ctx, cond, key, n, "euler"))
+  np.testing.assert_allclose(np.asarray(wm.sample_latents(params["dit"], ctx, cond, key, n, "euler", guidance=1.0)),
+                             plain, atol=0)
+  with pytest.raises(ValueError, match="cond_dropout"):
+    tiny = WorldModel(_spec(p=1, q=2, size=16), LatentStats.identity(4), np.full(7, 0.5, np.float32))
+    tiny.sample_latents(params["dit"], ctx, cond, key, n, "euler", guidance=2.0)
+
+
 def test_chunked_map_equals_plain_call():
   from wmdagger_jax.models.world_model import _chunked
   x = jnp.arange(46.0).reshape(23, 2)

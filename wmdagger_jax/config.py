@@ -109,6 +109,7 @@ def base_config() -> ml_collections.ConfigDict:
       condition_source="pose",
       cond_injection="concat",   # "concat" (channels, GE-Sim), "add" (after patch embedding) or "both"
       attention="full",          # "full" spatio-temporal attention or "factorized" (spatial, then temporal)
+      attention_impl="auto",     # "auto" (cuDNN flash attention on a GPU in bf16, XLA otherwise) or "xla"
       steps=2500,
       batch_size=64,
       learning_rate=3e-4,
@@ -122,6 +123,10 @@ def base_config() -> ml_collections.ConfigDict:
       loss_weighting="none",     # w(lambda): "none" or "logit_normal"
       sampler="euler",           # "euler" or "heun"
       sample_steps=8,
+      # classifier-free guidance on the ray map: train with the condition dropped for this fraction of
+      # clips, sample with v = v_null + guidance (v_cond - v_null) (1 = no guidance)
+      cond_dropout=0.0,
+      guidance=1.0,
       dtype="bfloat16",          # compute dtype; parameters stay float32
       checkpoint_every=1000,
       sample_every=2000,
@@ -131,6 +136,9 @@ def base_config() -> ml_collections.ConfigDict:
       deviation_steps=8,         # k: deviation steps, then k recovery steps
       min_angle_deg=120.0,       # angle(v_d, next expert motion) >= this; 0 = "w/o Dir." ablation
       rotation_deviation_deg=0.0,  # optional rotational deviation (6-DoF tasks); 0 = translation only
+      # each clip's step = the mean expert step x a scale uniform in [deviation_scale_min, 1]: 1 (the
+      # paper) deviates every clip the full k steps; below 1, a mix of deviation sizes
+      deviation_scale_min=1.0,
       batch_size=256,            # clips per batched world-model call
       shard_size=512,            # clips per shard written (restart skips complete shards)
       continuation_steps=15,     # expert steps after m appended to each D_virtual clip (>= policy.horizon - 1)
@@ -367,6 +375,7 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "world_model.condition_source": _one_of("pose", "action"),
     "world_model.cond_injection": _one_of("concat", "add", "both"),
     "world_model.attention": _one_of("full", "factorized"),
+    "world_model.attention_impl": _one_of("auto", "xla"),
     "world_model.steps": _positive_int,
     "world_model.batch_size": _positive_int,
     "world_model.learning_rate": _positive,
@@ -379,6 +388,8 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "world_model.loss_weighting": _one_of("none", "logit_normal"),
     "world_model.sampler": _one_of("euler", "heun"),
     "world_model.sample_steps": _positive_int,
+    "world_model.cond_dropout": _in_range(0.0, 0.5),
+    "world_model.guidance": _in_range(0.0, 10.0),
     "world_model.dtype": _one_of("bfloat16", "float32"),
     "world_model.checkpoint_every": _positive_int,
     "world_model.sample_every": _positive_int,
@@ -386,6 +397,7 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "synthesis.deviation_steps": _positive_int,
     "synthesis.min_angle_deg": _in_range(0.0, 180.0),
     "synthesis.rotation_deviation_deg": _in_range(0.0, 90.0),
+    "synthesis.deviation_scale_min": _in_range(0.01, 1.0),
     "synthesis.batch_size": _positive_int,
     "synthesis.shard_size": _positive_int,
     "synthesis.continuation_steps": _nonneg_int,
@@ -431,6 +443,8 @@ _RELATIONS: tuple[tuple[str, Callable[[Any], bool]], ...] = (
     ("policy.execute_steps must be <= policy.horizon", lambda c: c.policy.execute_steps <= c.policy.horizon),
     ("world_model.hidden_size must be divisible by world_model.num_heads",
      lambda c: c.world_model.hidden_size % c.world_model.num_heads == 0),
+    ("world_model.guidance != 1 needs world_model.cond_dropout > 0 (an unconditional model to guide from)",
+     lambda c: c.world_model.guidance == 1.0 or c.world_model.cond_dropout > 0),
     ("world_model.warmup_steps must be < world_model.steps",
      lambda c: c.world_model.warmup_steps < c.world_model.steps),
     ("tokenizer.warmup_steps must be < tokenizer.steps", lambda c: c.tokenizer.warmup_steps < c.tokenizer.steps),

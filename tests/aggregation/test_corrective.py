@@ -171,6 +171,33 @@ def test_synthesize_plan_shapes_and_constraint():
   assert plan["step_length"] == pytest.approx(corrective.mean_step_length(eps))
 
 
+def test_mixed_deviation_sizes():
+  """scale_min < 1: each clip's deviation reaches k * s * u from the pivot, u uniform in [scale_min, 1]
+  (checked by distance and by a KS test), inside the workspace; scale_min = 1 is the paper's plan."""
+  from scipy import stats
+  rng = np.random.default_rng(9)
+  t = 40
+  pos = (np.cumsum(rng.normal(scale=0.01, size=(t, 3)), 0) + [0, 0, 0.1]).astype(np.float32)
+  q = np.tile([1, 0, 0, 0], (t, 1)).astype(np.float32)
+  act = np.concatenate([np.roll(pos, -1, 0), q, np.ones((t, 1))], -1).astype(np.float32)
+  eps = [{"pose": np.concatenate([pos, q], -1), "gripper": np.ones(t, np.float32), "action": act}]
+  kw = dict(min_angle_deg=120.0, context=2, horizon=3, step_length=0.01)
+  paper = corrective.synthesize_plan(jax.random.key(3), eps, 400, 4, **kw)
+  np.testing.assert_allclose(paper["deviation_scale"], 1.0)
+  mixed = corrective.synthesize_plan(jax.random.key(3), eps, 400, 4, scale_min=0.25, **kw)
+  np.testing.assert_array_equal(mixed["pivot"], paper["pivot"])  # the same pivots, other sizes
+  reach = np.linalg.norm(mixed["actions"][:, 3, :3] - mixed["pivot_action"][:, :3], axis=-1)  # a'_k
+  np.testing.assert_allclose(reach, 4 * 0.01 * mixed["deviation_scale"], rtol=1e-4)
+  assert stats.kstest((mixed["deviation_scale"] - 0.25) / 0.75, "uniform").pvalue > 0.01
+  box = (np.array([-1, -1, 0.09], np.float32), np.array([1, 1, 1], np.float32))  # floor 1 cm under the start
+  boxed = corrective.synthesize_plan(jax.random.key(3), eps, 400, 4, scale_min=0.25, workspace=box, **kw)
+  floor = np.minimum(0.09, boxed["pivot_action"][:, 2:3])  # the box widened to hold each pivot
+  assert np.all(boxed["actions"][..., 2] >= floor - 1e-6)
+  assert np.all(boxed["step_scale"] <= boxed["deviation_scale"] + 1e-6)
+  with pytest.raises(ValueError, match="deviation_scale_min"):
+    corrective.synthesize_plan(jax.random.key(3), eps, 4, 4, scale_min=0.0, **kw)
+
+
 def test_feasible_directions_match_rejection_in_the_box():
   """Near the table (the box floor 2 cm below the pivot, reach 3 cm: 42% of the cap is feasible) the
   chosen directions are the cap restricted to directions whose deviation end stays in the box,

@@ -96,7 +96,7 @@ class PlaneWorld:
     self.corrupt_every = corrupt_every
     self.calls = 0
 
-  def rollout(self, params, context, actions, camera, hand_eye, rng, num_steps, sampler):
+  def rollout(self, params, context, actions, camera, hand_eye, rng, num_steps, sampler, guidance=1.0):
     self.calls += 1
     p = self.spec.context_frames
     acts = np.asarray(actions)

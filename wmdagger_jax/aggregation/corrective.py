@@ -83,10 +83,11 @@ def sample_deviation_directions(rng: jax.Array, next_motion: jax.Array, min_angl
   return v / jnp.linalg.norm(v, axis=-1, keepdims=True)
 
 
-def feasible_directions(rng: jax.Array, next_motion: jax.Array, pivot_t: jax.Array, reach: float,
+def feasible_directions(rng: jax.Array, next_motion: jax.Array, pivot_t: jax.Array, reach,
                         min_angle_deg: float, workspace, candidates: int = 32):
   """Directions on the cap (`sample_deviation_directions`) whose deviation end pivot_t + reach v stays in
-  the box (module docstring). next_motion, pivot_t: [B, 3]; reach: k * step_length (metres);
+  the box (module docstring). next_motion, pivot_t: [B, 3]; reach: k * step_length (metres), a scalar
+  or one per clip [B];
   workspace: (lo [3], hi [3]), widened per clip to hold its pivot (an observed pose may sit a hair
   outside the commanded box). Returns (unit [B, 3], step_scale [B] in [0, 1]: 1 where a feasible
   candidate exists, else the fraction of `reach` that ends on the box along the first candidate)."""
@@ -95,16 +96,17 @@ def feasible_directions(rng: jax.Array, next_motion: jax.Array, pivot_t: jax.Arr
   lo, hi = (jnp.asarray(x, jnp.float32) for x in workspace)
   lo, hi = jnp.minimum(lo, pivot_t), jnp.maximum(hi, pivot_t)  # [B, 3]
   b = next_motion.shape[0]
+  reach = jnp.broadcast_to(jnp.asarray(reach, jnp.float32), (b,))[:, None]  # [B, 1]
   v = sample_deviation_directions(rng, jnp.repeat(next_motion, candidates, axis=0), min_angle_deg)
   v = v.reshape(b, candidates, 3)
-  end = pivot_t[:, None] + reach * v
+  end = pivot_t[:, None] + reach[:, None] * v
   ok = jnp.all((end >= lo[:, None]) & (end <= hi[:, None]), axis=-1)  # [B, C]
   first = jnp.argmax(ok, axis=1)
   any_ok = ok.any(axis=1)
   chosen = jnp.where(any_ok[:, None], v[jnp.arange(b), first], v[:, 0])
   # Largest s in [0, 1] with pivot_t + s reach v inside the box, per axis (the pivot itself is inside).
   room = jnp.where(chosen > 0, hi - pivot_t, jnp.where(chosen < 0, lo - pivot_t, jnp.inf))
-  with_room = jnp.where(chosen != 0, room / (reach * chosen), jnp.inf)
+  with_room = jnp.where(chosen != 0, room / (reach * chosen), jnp.inf)  # reach [B, 1] against chosen [B, 3]
   scale = jnp.clip(jnp.min(with_room, axis=-1), 0.0, 1.0)
   return chosen, jnp.where(any_ok, 1.0, scale)
 
@@ -203,34 +205,42 @@ def pivot_actions(episodes: Sequence[dict], episode_idx, pivot) -> np.ndarray:
 
 def synthesize_plan(rng: jax.Array, episodes: Sequence[dict], n: int, k: int, *, min_angle_deg: float,
                     context: int, horizon: int, step_length: float | None = None,
-                    rotation_deg: float = 0.0, workspace=None) -> dict[str, np.ndarray]:
+                    rotation_deg: float = 0.0, workspace=None, scale_min: float = 1.0) -> dict[str, np.ndarray]:
   """The plan of n synthesised clips over the expert `episodes`.
 
   context / horizon: see `sample_pivots` (horizon >= 1 steps must follow m). step_length: metres per
   action, default `mean_step_length(episodes)`. workspace: None or (lo [3], hi [3]) metres, the box
-  every deviation stays in (module docstring). Returns numpy arrays:
+  every deviation stays in (module docstring). scale_min: each clip's steps are step_length times a
+  scale drawn uniform in [scale_min, 1] (1, the paper: every clip deviates k full steps, k * s away;
+  below 1, a mix of deviation sizes, denser near the expert's path). Returns numpy arrays:
     episode [n] int32, pivot [n] int32, direction [n, 3] unit, next_motion [n, 3] metres,
     pivot_action [n, 8], actions [n, 2k, 8] (a'_{1:2k}), rotation_axis [n, 3],
-    step_scale [n] (1, or < 1 where the box forced a shorter deviation), step_length [] metres,
-    min_angle_deg [].
+    deviation_scale [n] (the scale drawn), step_scale [n] (deviation_scale, times < 1 where the box forced
+    a shorter deviation), step_length [] metres, min_angle_deg [].
   """
   if n < 1:
     raise ValueError(f"synthesis.num_samples must be >= 1, got {n}")
+  if not 0.0 < scale_min <= 1.0:
+    raise ValueError(f"synthesis.deviation_scale_min={scale_min} must be in (0, 1]")
   if step_length is None:
     step_length = mean_step_length(episodes)
   k_piv, k_dir, k_rot = jax.random.split(rng, 3)
+  # drawn from its own key only when used, so scale_min = 1 keeps every other draw of the plan as before
+  size = (jnp.ones((n,), jnp.float32) if scale_min >= 1.0 else
+          jax.random.uniform(jax.random.fold_in(rng, 4), (n,), minval=scale_min, maxval=1.0))
   ep, pv = sample_pivots(k_piv, [len(e["action"]) for e in episodes], n, context, horizon)
   motion = next_motions(episodes, ep, pv)
   pivots = jnp.asarray(pivot_actions(episodes, ep, pv))
   if workspace is None:
     direction = sample_deviation_directions(k_dir, jnp.asarray(motion), min_angle_deg)
-    scale = jnp.ones((n,), jnp.float32)
+    scale = size
   else:
     lo, hi = (np.asarray(x, np.float32).reshape(3) for x in workspace)
     if not (lo < hi).all():
       raise ValueError(f"workspace lo {lo.tolist()} must be below hi {hi.tolist()} on every axis")
-    direction, scale = feasible_directions(k_dir, jnp.asarray(motion), pivots[:, :3], k * step_length,
-                                           min_angle_deg, (lo, hi))
+    direction, box = feasible_directions(k_dir, jnp.asarray(motion), pivots[:, :3], k * step_length * size,
+                                         min_angle_deg, (lo, hi))
+    scale = size * box
   rot_axis = jax.random.normal(k_rot, (n, 3))
   rot_axis = rot_axis / jnp.linalg.norm(rot_axis, axis=-1, keepdims=True)
   build = jax.vmap(lambda p, d, s, ax: recovery_actions(p, d, s * step_length, k, rotation_axis=ax,
@@ -239,4 +249,5 @@ def synthesize_plan(rng: jax.Array, episodes: Sequence[dict], n: int, k: int, *,
   return dict(episode=np.asarray(ep), pivot=np.asarray(pv), direction=np.asarray(direction),
               next_motion=motion, pivot_action=np.asarray(pivots), actions=np.asarray(actions),
               rotation_axis=np.asarray(rot_axis), step_scale=np.asarray(scale, np.float32),
+              deviation_scale=np.asarray(size, np.float32),
               step_length=np.float32(step_length), min_angle_deg=np.float32(min_angle_deg))

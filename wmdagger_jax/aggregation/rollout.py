@@ -72,7 +72,7 @@ class BatchedRollout:
   (parameters, camera and hand_eye replicated)."""
 
   def __init__(self, world_model, params, camera, hand_eye, *, batch_size: int, num_steps: int, sampler: str,
-               mesh=None):
+               mesh=None, guidance: float = 1.0):
     self.mesh = mesh or parallel.make_mesh()
     parallel.check_divisible(batch_size, self.mesh, "synthesis.batch_size")
     rep = parallel.replicated(self.mesh)
@@ -80,7 +80,7 @@ class BatchedRollout:
     self.params = jax.device_put(params, rep)
     self.camera = jax.device_put(camera, rep)
     self.hand_eye = jax.device_put(jnp.asarray(hand_eye, jnp.float32), rep)
-    self.batch_size, self.num_steps, self.sampler = batch_size, num_steps, sampler
+    self.batch_size, self.num_steps, self.sampler, self.guidance = batch_size, num_steps, sampler, guidance
 
   def __call__(self, context, actions, rng) -> np.ndarray:
     n, b = len(context), self.batch_size
@@ -97,7 +97,8 @@ class BatchedRollout:
       batch = parallel.shard_batch({"context": np.asarray(ctx[sl]), "actions": np.asarray(act[sl], np.float32)},
                                    self.mesh)
       frames = self.wm.rollout(self.params, batch["context"], batch["actions"], self.camera, self.hand_eye,
-                               jax.random.fold_in(rng, i), num_steps=self.num_steps, sampler=self.sampler)
+                               jax.random.fold_in(rng, i), num_steps=self.num_steps, sampler=self.sampler,
+                               guidance=self.guidance)
       pending.append((frames, b - pad))
     out = []
     for frames, keep in pending:

@@ -4,6 +4,9 @@ Input per call (T = p + q frames, (h, w) the latent grid, C latent channels):
   z    [B, T, h, w, C]  context latents (clean) followed by noised target latents
   cond [B, T, h, w, Cc] the ray-map condition C_geo at latent resolution (Cc = 7)
   lam  [B, T]           noise level per frame (0 for context frames)
+  drop [B] or None      1 where the clip's condition is dropped (spec.null_condition: the ray map is
+                        zeroed and a learned null embedding joins the AdaLN vector), for classifier-free
+                        guidance; None = every clip conditioned
 returns the velocity [B, T, h, w, C] (float32); only target frames carry a loss.
 
 Tokens: each frame is cut into (h/P) x (w/P) patches. The condition enters per token by channel
@@ -41,7 +44,12 @@ class DiTSpec:
   cond_injection: str = "concat"
   attention: str = "full"
   dtype: str = "float32"
-  attention_impl: str | None = None  # jax.nn.dot_product_attention implementation (None: JAX decides)
+  # jax.nn.dot_product_attention implementation: "auto" (cuDNN flash attention on a GPU in bf16, else
+  # XLA; layers.attention_implementation), "xla", "cudnn", or None (JAX's default)
+  attention_impl: str | None = None
+  # a learned "no condition" embedding: the DiT can be trained with the ray map dropped for some clips
+  # (world_model.cond_dropout) and sampled with classifier-free guidance on it (world_model.guidance)
+  null_condition: bool = False
 
   def __post_init__(self):
     if self.cond_injection not in INJECTIONS:
@@ -133,18 +141,24 @@ class VideoDiT(nnx.Module):
     self.frame_pos = nnx.Param(0.02 * jax.random.normal(rngs.params(), (spec.num_frames, d), jnp.float32))
     self.t_mlp1 = nnx.Linear(256, d, dtype=dt, param_dtype=jnp.float32, rngs=rngs)
     self.t_mlp2 = nnx.Linear(d, d, dtype=dt, param_dtype=jnp.float32, rngs=rngs)
+    self.null_embed = nnx.Param(jnp.zeros((d,), jnp.float32)) if spec.null_condition else None
     self.blocks = nnx.List([DiTBlock(spec, rngs=rngs) for _ in range(spec.depth)])
     self.final_norm = nnx.LayerNorm(d, use_scale=False, use_bias=False, epsilon=1e-6, dtype=dt,
                                     param_dtype=jnp.float32, rngs=rngs)
     self.final_ada = _zeros_linear(d, 2 * d, dt, rngs)
     self.final = _zeros_linear(d, p * p * spec.latent_channels, dt, rngs)
 
-  def __call__(self, z, cond, lam):
+  def __call__(self, z, cond, lam, drop=None):
     spec = self.spec
     b, t, h, w, _ = z.shape
     if t != spec.num_frames or (h, w) != tuple(spec.latent_hw):
       raise ValueError(f"VideoDiT built for {spec.num_frames} frames of {spec.latent_hw}, got {t} frames of {(h, w)}")
+    if drop is not None and self.null_embed is None:
+      raise ValueError("this VideoDiT has no null condition (DiTSpec.null_condition=False): it cannot drop "
+                       "the ray map (world_model.cond_dropout = 0)")
     dt, p = jnp.dtype(spec.dtype), spec.patch_size
+    if drop is not None:
+      cond = cond * (1.0 - jnp.asarray(drop, cond.dtype))[:, None, None, None, None]
     z, cond = z.astype(dt), cond.astype(dt)
     if spec.cond_injection in ("concat", "both"):
       x = self.patch_embed(patchify(jnp.concatenate([z, cond], axis=-1), p))
@@ -155,6 +169,8 @@ class VideoDiT(nnx.Module):
     pos = sincos_2d(*spec.grid, spec.hidden_size)[None, None] + self.frame_pos[...][None, :, None, :]
     x = x + pos.astype(dt)  # [B, T, N, D]
     c = self.t_mlp2(jax.nn.silu(self.t_mlp1(timestep_embedding(1000.0 * lam, 256).astype(dt))))  # [B, T, D]
+    if drop is not None:
+      c = c + (jnp.asarray(drop, jnp.float32)[:, None, None] * self.null_embed[...]).astype(dt)
     for block in self.blocks:
       x = block(x, c)
     sh, sc = jnp.split(self.final_ada(jax.nn.silu(c))[:, :, None, :], 2, axis=-1)

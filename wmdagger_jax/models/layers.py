@@ -48,8 +48,39 @@ class Mlp(nnx.Module):
     return self.fc2(jax.nn.gelu(self.fc1(x), approximate=True))
 
 
+_CUDNN_OK: dict = {}  # (head_dim, dtype) -> whether cuDNN attention compiles and runs on this machine
+
+
+def _cudnn_works(head_dim: int, dtype) -> bool:
+  """Runs cuDNN attention once on a small input of this head width and dtype (cached): a cuDNN or
+  driver that cannot run it is found here, not in the middle of a training stage's compile."""
+  key = (int(head_dim), jnp.dtype(dtype).name)
+  if key not in _CUDNN_OK:
+    try:
+      x = jnp.ones((1, 128, 1, head_dim), dtype)
+      jax.block_until_ready(jax.jit(lambda a: jax.nn.dot_product_attention(a, a, a, implementation="cudnn"))(x))
+      _CUDNN_OK[key] = True
+    except Exception as e:  # noqa: BLE001  (any failure means: use XLA's attention)
+      print(f"cuDNN attention unavailable for head_dim={head_dim} {key[1]} ({type(e).__name__}: "
+            f"{str(e).splitlines()[0][:200]}); using XLA's attention")
+      _CUDNN_OK[key] = False
+  return _CUDNN_OK[key]
+
+
+def attention_implementation(implementation: str | None, dtype, head_dim: int = 64) -> str | None:
+  """The `jax.nn.dot_product_attention` implementation for a requested one: "auto" is cuDNN's fused
+  flash attention on a GPU backend for 16-bit inputs when it runs here (`_cudnn_works`; it
+  materialises no N x N score matrix) and XLA's otherwise; None / "xla" / "cudnn" are passed through
+  (None: JAX's own default, XLA today)."""
+  if implementation != "auto":
+    return implementation
+  half = jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
+  return "cudnn" if half and jax.default_backend() == "gpu" and _cudnn_works(head_dim, dtype) else "xla"
+
+
 class Attention(nnx.Module):
-  """Multi-head self-attention through `jax.nn.dot_product_attention` (flash/cuDNN where available).
+  """Multi-head self-attention through `jax.nn.dot_product_attention` (flash/cuDNN where available,
+  `attention_implementation`).
 
   x [B, N, D] -> [B, N, D]. q/k are RMS-normalised per head (QK-norm, stable in bf16).
   """
@@ -70,7 +101,8 @@ class Attention(nnx.Module):
     qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, self.head_dim)
     q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]  # [B, N, H, Dh]
     q, k = self.q_norm(q), self.k_norm(k)
-    out = jax.nn.dot_product_attention(q, k, v.astype(q.dtype), implementation=self.implementation)
+    impl = attention_implementation(self.implementation, q.dtype, self.head_dim)
+    out = jax.nn.dot_product_attention(q, k, v.astype(q.dtype), implementation=impl)
     return self.proj(out.reshape(b, n, -1))
 
 

@@ -7,6 +7,10 @@ C_geo of a window is `geometry.action2image(anchor = the [t, q, g] of the last c
 [t, q, g] of all p + q frames, camera, hand_eye)` computed directly on the latent grid (camera.resize),
 vmapped over the batch (camera and hand_eye shared), then divided by per-channel RMS `cond_scale`
 measured on the training windows (translations are centimetres; this makes every channel O(1)).
+The encoding is `spec.condition` ("action2image" [ΔO, ΔD, g] or "plucker" [o x d, d, g]), its vectors in
+the world frame (the paper) or the anchor camera's (`spec.condition_frame`), and action2image's ray
+shift ΔD unit-normalised (the paper) or raw (`spec.ray_shift`; geometry.action2image says why it matters:
+a unit ΔD tells where each ray turns but not by how much, and is exactly 0 for a pure translation).
 
 Which [t, q, g] places frame i's camera is `spec.condition_source` (`frame_actions`):
   "pose"    [pose[i], gripper[i]], the frame's own recorded end-effector pose: the ray map of frame i
@@ -73,7 +77,8 @@ class WorldModelSpec:
     dit = DiTSpec(latent_channels=tok.latent_channels, cond_channels=COND_CHANNELS, latent_hw=latent_hw,
                   num_frames=data.context_frames + data.future_frames, patch_size=wm.patch_size,
                   hidden_size=wm.hidden_size, depth=wm.depth, num_heads=wm.num_heads, mlp_ratio=wm.mlp_ratio,
-                  cond_injection=wm.cond_injection, attention=wm.attention, dtype=wm.dtype)
+                  cond_injection=wm.cond_injection, attention=wm.attention, dtype=wm.dtype,
+                  attention_impl=wm.attention_impl, null_condition=wm.cond_dropout > 0)
     return cls(data.context_frames, data.future_frames, image_size, tok, dit, wm.condition, wm.condition_frame,
                wm.condition_source, wm.ray_shift)
 
@@ -112,21 +117,25 @@ def condition_scale(spec: WorldModelSpec, actions, camera, hand_eye, batch: int 
 
 
 def flow_training_loss(dit: VideoDiT, latents, cond, rng, *, context_frames: int, timestep_sampling="logit_normal",
-                       logit_mean=0.0, logit_std=1.0, loss_weighting="none"):
+                       logit_mean=0.0, logit_std=1.0, loss_weighting="none", cond_dropout: float = 0.0):
   """Rectified-flow loss of the DiT on normalised latents [B, T, h, w, C] and scaled cond [B, T, h, w, 7].
 
   One lambda per clip for the q target frames; context frames stay clean with lambda = 0 and carry no
-  loss. Returns (scalar loss, metrics).
+  loss. cond_dropout: the probability that a clip's ray map is dropped (the DiT's null condition), so
+  that it can be sampled with classifier-free guidance. Returns (scalar loss, metrics).
   """
   p = context_frames
   b, t = latents.shape[:2]
   r_lam, r_eps = jax.random.split(rng)
+  drop = None
+  if cond_dropout > 0:  # its own key: without dropout every other draw is as before
+    drop = jax.random.bernoulli(jax.random.fold_in(rng, 3), cond_dropout, (b,)).astype(jnp.float32)
   lam = flow.sample_timesteps(r_lam, (b,), timestep_sampling, logit_mean, logit_std)  # [B]
   x_tgt = latents[:, p:]
   eps = jax.random.normal(r_eps, x_tgt.shape, x_tgt.dtype)
   z = jnp.concatenate([latents[:, :p], flow.interpolate(x_tgt, eps, lam)], axis=1)
   lam_frames = jnp.concatenate([jnp.zeros((b, p)), jnp.broadcast_to(lam[:, None], (b, t - p))], axis=1)
-  v = dit(z, cond, lam_frames)
+  v = dit(z, cond, lam_frames, drop)
   per = flow.flow_loss(v[:, p:], x_tgt, eps, flow.loss_weight(lam, loss_weighting, logit_mean, logit_std))
   loss = per.mean()
   return loss, {"loss": loss, "lambda_mean": lam.mean()}
@@ -141,8 +150,8 @@ class WorldModel:
     self.cond_scale = np.asarray(cond_scale, np.float32).reshape(COND_CHANNELS)
     self._vae_def = nnx.graphdef(nnx.eval_shape(lambda: VAE(spec.tokenizer, rngs=nnx.Rngs(0))))
     self._dit_def = nnx.graphdef(nnx.eval_shape(lambda: VideoDiT(spec.dit, rngs=nnx.Rngs(0))))
-    self._predict = jax.jit(self._predict_impl, static_argnames=("num_steps", "sampler"))
-    self._rollout = jax.jit(self._rollout_impl, static_argnames=("num_steps", "sampler", "horizon"))
+    self._predict = jax.jit(self._predict_impl, static_argnames=("num_steps", "sampler", "guidance"))
+    self._rollout = jax.jit(self._rollout_impl, static_argnames=("num_steps", "sampler", "horizon", "guidance"))
 
   # -- building blocks, usable inside other jitted code ------------------------------------------
   def init_params(self, rng) -> dict:
@@ -182,8 +191,15 @@ class WorldModel:
     """actions [B, p+q, 8] -> C_geo / cond_scale [B, p+q, h, w, 7]."""
     return conditions(self.spec, actions, camera, hand_eye) / jnp.asarray(self.cond_scale)
 
-  def sample_latents(self, dit_params, context_latents, cond, rng, num_steps: int, sampler: str):
-    """Generates q target latents [B, q, h, w, C] given clean context latents [B, p, h, w, C]."""
+  def sample_latents(self, dit_params, context_latents, cond, rng, num_steps: int, sampler: str,
+                     guidance: float = 1.0):
+    """Generates q target latents [B, q, h, w, C] given clean context latents [B, p, h, w, C].
+
+    guidance w != 1: classifier-free guidance on the ray map, v = v_null + w (v_cond - v_null), both
+    velocities from one call on the doubled batch (needs a DiT trained with cond_dropout > 0)."""
+    guided = guidance != 1.0
+    if guided and not self.spec.dit.null_condition:
+      raise ValueError(f"world_model.guidance={guidance} needs a world model trained with cond_dropout > 0")
     dit = self.dit(dit_params)
     b, p = context_latents.shape[:2]
     q = self.spec.future_frames
@@ -191,8 +207,14 @@ class WorldModel:
 
     def velocity(z, lam):
       lam_frames = jnp.concatenate([jnp.zeros((b, p)), jnp.full((b, q), lam)], axis=1)
-      v = dit(jnp.concatenate([context_latents, z], axis=1), cond, lam_frames)
-      return v[:, p:]
+      x = jnp.concatenate([context_latents, z], axis=1)
+      if not guided:
+        return dit(x, cond, lam_frames)[:, p:]
+      drop = jnp.concatenate([jnp.zeros((b,)), jnp.ones((b,))])
+      v = dit(jnp.concatenate([x, x]), jnp.concatenate([cond, cond]), jnp.concatenate([lam_frames, lam_frames]),
+              drop)[:, p:]
+      v_cond, v_null = v[:b], v[b:]
+      return v_null + guidance * (v_cond - v_null)
 
     return flow.sample(velocity, z1, num_steps, sampler)
 
@@ -207,23 +229,24 @@ class WorldModel:
                        f"{actions.shape}")
 
   def predict(self, params, context_frames, actions, camera, hand_eye, rng, num_steps: int = 8,
-              sampler: str = "euler"):
+              sampler: str = "euler", guidance: float = 1.0):
     """One world-model call: q frames uint8 [B, q, H, W, 3] from p context frames and p + q actions."""
     self._check(context_frames, actions, self.spec.context_frames + self.spec.future_frames)
     if actions.shape[1] != self.spec.context_frames + self.spec.future_frames:
       raise ValueError(f"predict takes exactly p + q = {self.spec.context_frames + self.spec.future_frames} "
                        f"actions per clip, got {actions.shape[1]}; use rollout for longer horizons")
     return self._predict(params, context_frames, jnp.asarray(actions, jnp.float32), camera,
-                         jnp.asarray(hand_eye, jnp.float32), rng, num_steps=num_steps, sampler=sampler)
+                         jnp.asarray(hand_eye, jnp.float32), rng, num_steps=num_steps, sampler=sampler,
+                         guidance=float(guidance))
 
-  def _predict_impl(self, params, context_frames, actions, camera, hand_eye, rng, num_steps, sampler):
+  def _predict_impl(self, params, context_frames, actions, camera, hand_eye, rng, num_steps, sampler, guidance):
     ctx = self.encode(params["tokenizer"], context_frames)
     cond = self.scaled_conditions(actions, camera, hand_eye)
-    lat = self.sample_latents(params["dit"], ctx, cond, rng, num_steps, sampler)
+    lat = self.sample_latents(params["dit"], ctx, cond, rng, num_steps, sampler, guidance)
     return self.decode(params["tokenizer"], lat)
 
   def rollout(self, params, context_frames, actions, camera, hand_eye, rng, num_steps: int = 8,
-              sampler: str = "euler"):
+              sampler: str = "euler", guidance: float = 1.0):
     """Autoregressive generation of L = actions.shape[1] - p frames, uint8 [B, L, H, W, 3].
 
     Chunk k generates frames p + kq .. p + kq + q - 1 of the sequence from the p frames before them
@@ -235,9 +258,10 @@ class WorldModel:
     horizon = actions.shape[1] - p
     return self._rollout(params, context_frames, jnp.asarray(actions, jnp.float32), camera,
                          jnp.asarray(hand_eye, jnp.float32), rng, num_steps=num_steps, sampler=sampler,
-                         horizon=horizon)
+                         horizon=horizon, guidance=float(guidance))
 
-  def _rollout_impl(self, params, context_frames, actions, camera, hand_eye, rng, num_steps, sampler, horizon):
+  def _rollout_impl(self, params, context_frames, actions, camera, hand_eye, rng, num_steps, sampler, horizon,
+                    guidance):
     p, q = self.spec.context_frames, self.spec.future_frames
     n_chunks = -(-horizon // q)
     pad = n_chunks * q - horizon
@@ -248,7 +272,7 @@ class WorldModel:
     def chunk(ctx, k):
       acts = jax.lax.dynamic_slice_in_dim(actions, k * q, p + q, axis=1)
       cond = self.scaled_conditions(acts, camera, hand_eye)
-      lat = self.sample_latents(params["dit"], ctx, cond, jax.random.fold_in(rng, k), num_steps, sampler)
+      lat = self.sample_latents(params["dit"], ctx, cond, jax.random.fold_in(rng, k), num_steps, sampler, guidance)
       new_ctx = jnp.concatenate([ctx, lat], axis=1)[:, -p:]
       return new_ctx, lat
 

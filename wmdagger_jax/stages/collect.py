@@ -126,7 +126,11 @@ def _write(path: pathlib.Path, episodes):
   rlds.write_episodes(str(path), episodes)
 
 
-@pipeline.stage("collect", sections=("seed", "sim", "data"))
+# the data keys collect reads (the others, e.g. the world model's window sizes, do not change its outputs)
+COLLECT_KEYS = ("data.num_demos", "data.play_steps", "data.play_episode_steps", "data.play_hold_orientation")
+
+
+@pipeline.stage("collect", sections=("seed", "sim") + COLLECT_KEYS)
 def run(ctx) -> dict:
   from wmdagger_jax.sim import env as sim_env
   c = ctx.config

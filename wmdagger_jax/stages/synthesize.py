@@ -52,7 +52,7 @@ def make_plan(config, demos) -> dict:
       jax.random.fold_in(jax.random.key(config.seed), 6), demos, s.num_samples, s.deviation_steps,
       min_angle_deg=s.min_angle_deg, context=config.data.context_frames,
       horizon=max(1, s.continuation_steps), rotation_deg=s.rotation_deviation_deg,
-      workspace=plan_workspace(config, demos))
+      workspace=plan_workspace(config, demos), scale_min=s.deviation_scale_min)
 
 
 def load_or_make_plan(out_dir, config, demos) -> dict:
@@ -91,7 +91,8 @@ def synthesize(config, demos, out_dir, *, world_model, replay=None, progress=Non
   if wm.spec.context_frames != p:
     raise ValueError(f"the world model uses {wm.spec.context_frames} context frames, data.context_frames={p}")
   roll = rollout.BatchedRollout(wm, params, camera, hand_eye, batch_size=s.batch_size,
-                                num_steps=config.world_model.sample_steps, sampler=config.world_model.sampler)
+                                num_steps=config.world_model.sample_steps, sampler=config.world_model.sampler,
+                                guidance=config.world_model.guidance)
   num_shards = math.ceil(n / s.shard_size)
   todo = [i for i in range(num_shards) if not rollout.shard_path(out_dir / "shards", i).exists()]
   rng = jax.random.fold_in(jax.random.key(config.seed), 66)
@@ -120,7 +121,8 @@ def synthesize(config, demos, out_dir, *, world_model, replay=None, progress=Non
           "deviation_steps": int(s.deviation_steps), "context_frames": int(p),
           "continuation_steps": int(s.continuation_steps), "step_length_m": float(plan["step_length"]),
           "min_angle_deg": float(s.min_angle_deg), "ground_truth": replay is not None,
-          "shortened_by_workspace": int(np.sum(plan.get("step_scale", np.ones(n)) < 1.0)),
+          "shortened_by_workspace": int(np.sum(plan.get("step_scale", np.ones(n))
+                                               < plan.get("deviation_scale", np.ones(n)) - 1e-6)),
           "world_model_seconds": round(t_wm, 2), "ground_truth_seconds": round(t_gt, 2),
           "world_model_clips_per_s": round(done / t_wm, 2) if done and t_wm else None}
   if parallel.is_main_process():

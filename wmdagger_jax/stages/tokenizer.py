@@ -180,7 +180,8 @@ def train_tokenizer(config, frames: np.ndarray, out_dir, *, log=None, progress=N
           "latent_scale": [round(float(s), 4) for s in stats.scale]}
 
 
-@pipeline.stage("tokenizer", sections=("seed", "sim", "data", "tokenizer"), deps=("collect",))
+# the frames it trains on are collect's (its fingerprint carries sim and the collect keys)
+@pipeline.stage("tokenizer", sections=("seed", "tokenizer"), deps=("collect",))
 def run(ctx) -> dict:
   episodes = load_collect_episodes(ctx.input_dir("collect"), include_play=True)
   frames = np.concatenate([np.asarray(ep["image"]) for ep in episodes])

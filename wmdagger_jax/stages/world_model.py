@@ -80,22 +80,37 @@ def local_rows(rows: np.ndarray) -> np.ndarray:
 
 
 def make_loss_fn(wm: WorldModel, graphdef, camera, hand_eye, cfg):
+  """loss(params, batch, rng) for training.steps.make_train_step. batch: {"rows" [B] int32 (window
+  indices, sharded on the data axis), "latents" [M, h, w, C], "grid" [N, T] int32, "actions" [N, T, 8]}:
+  the whole training set stays on the device (replicated, placed once) and each step gathers its
+  windows there, so the host only sends B integers a step."""
   def loss_fn(params, batch, rng):
-    cond = wm.scaled_conditions(batch["actions"], camera, hand_eye)
-    return flow_training_loss(nnx.merge(graphdef, params), batch["latents"], cond, rng,
+    rows = batch["rows"]
+    latents = batch["latents"][batch["grid"][rows]]  # [B, T, h, w, C]
+    cond = wm.scaled_conditions(batch["actions"][rows], camera, hand_eye)
+    return flow_training_loss(nnx.merge(graphdef, params), latents, cond, rng,
                               context_frames=wm.spec.context_frames, timestep_sampling=cfg.timestep_sampling,
-                              logit_mean=cfg.logit_mean, logit_std=cfg.logit_std, loss_weighting=cfg.loss_weighting)
+                              logit_mean=cfg.logit_mean, logit_std=cfg.logit_std, loss_weighting=cfg.loss_weighting,
+                              cond_dropout=cfg.cond_dropout)
   return loss_fn
 
 
+def device_windows(win: LatentWindows, mesh) -> dict:
+  """The training windows as replicated device arrays (the "latents", "grid", "actions" of a batch)."""
+  rep = parallel.replicated(mesh)
+  return jax.device_put({"latents": np.asarray(win.latents, np.float32), "grid": np.asarray(win.grid, np.int32),
+                         "actions": np.asarray(win.actions, np.float32)}, rep)
+
+
 def evaluate_condition(wm: WorldModel, params, win: LatentWindows, rows: np.ndarray, camera, hand_eye, rng, *,
-                       num_steps: int, sampler: str, batch: int = 32) -> dict:
+                       num_steps: int, sampler: str, batch: int = 32, guidance: float = 1.0) -> dict:
   """PSNR/SSIM against the ground truth of predictions for windows `rows` with
     true      their own actions,
     shuffled  the actions of the window half the list away (another motion, relative to its own anchor),
     zero      every frame's vector = the anchor's, the last context frame's (no motion),
   plus two references without the DiT: copy_last (every target frame = the last context frame) and
-  recon (the tokenizer's reconstruction of the true target frames: the ceiling)."""
+  recon (the tokenizer's reconstruction of the true target frames: the ceiling). guidance: the
+  classifier-free guidance the predictions are sampled with."""
   p = wm.spec.context_frames
   acts = win.actions[rows]
   shuffled = acts[np.roll(np.arange(len(rows)), max(1, len(rows) // 2))]
@@ -107,7 +122,8 @@ def evaluate_condition(wm: WorldModel, params, win: LatentWindows, rows: np.ndar
     preds = []
     for i in range(0, len(rows), batch):
       preds.append(np.asarray(wm.predict(params, ctx[i:i + batch], a[i:i + batch], camera, hand_eye,
-                                         jax.random.fold_in(rng, i), num_steps=num_steps, sampler=sampler)))
+                                         jax.random.fold_in(rng, i), num_steps=num_steps, sampler=sampler,
+                                         guidance=guidance)))
     out[f"psnr_{name}"], out[f"ssim_{name}"] = window_psnr_ssim(np.concatenate(preds), truth)
   copy = np.repeat(ctx[:, -1:], truth.shape[1], axis=1)
   out["psnr_copy_last"], out["ssim_copy_last"] = window_psnr_ssim(copy, truth)
@@ -149,11 +165,11 @@ def reconstruct(wm: WorldModel, params, frames, batch: int) -> np.ndarray:
   return np.concatenate([np.asarray(fn(frames[i:i + batch])) for i in range(0, len(frames), batch)])
 
 
-def save_samples(path, wm, params, win, rows, camera, hand_eye, rng, num_steps, sampler):
+def save_samples(path, wm, params, win, rows, camera, hand_eye, rng, num_steps, sampler, guidance=1.0):
   p = wm.spec.context_frames
   ctx = win.images[win.grid[rows, :p]]
   gen = np.asarray(wm.predict(params, ctx, win.actions[rows], camera, hand_eye, rng, num_steps=num_steps,
-                              sampler=sampler))
+                              sampler=sampler, guidance=guidance))
   truth = win.images[win.grid[rows, p:]]
   blank = np.zeros_like(ctx)
   top = np.concatenate([ctx, gen], axis=1)        # context | generated
@@ -192,9 +208,11 @@ def train_world_model(config, episodes, tokenizer_dir, out_dir, *, log=None, pro
                             ema_decay=cfg.ema_decay, schedule=schedule, state_sharding=rep)
   sampler = window_sampler(len(train_rows), cfg.batch_size, config.seed)
 
+  data = device_windows(win, mesh)
+
   def get_batch(step):
-    rows = local_rows(train_rows[sampler(step)])
-    return parallel.shard_batch({"latents": win.latents[win.grid[rows]], "actions": win.actions[rows]}, mesh)
+    rows = local_rows(train_rows[sampler(step)]).astype(np.int32)
+    return {"rows": parallel.shard_batch(rows, mesh), **data}
 
   vae_params = jax.device_put(nnx.state(vae, nnx.Param), rep)
   show = held_rows[np.linspace(0, len(held_rows) - 1, min(4, len(held_rows))).astype(int)]
@@ -202,7 +220,7 @@ def train_world_model(config, episodes, tokenizer_dir, out_dir, *, log=None, pro
   def sample_hook(step, st):
     if parallel.is_main_process():
       save_samples(out_dir / "samples" / f"step_{step:07d}.png", wm, {"tokenizer": vae_params, "dit": st.ema_params},
-                   win, show, camera, hand_eye, jax.random.key(step), cfg.sample_steps, cfg.sampler)
+                   win, show, camera, hand_eye, jax.random.key(step), cfg.sample_steps, cfg.sampler, cfg.guidance)
 
   meta = {"spec": _spec_dict(spec), "cond_scale": cond_scale.tolist(), "latent_stats": stats.to_dict()}
   ckpt = ckpt_lib.Checkpointer(out_dir / "checkpoints")
@@ -219,7 +237,11 @@ def train_world_model(config, episodes, tokenizer_dir, out_dir, *, log=None, pro
   sample_hook(cfg.steps, state)
   eval_rows = held_rows[np.linspace(0, len(held_rows) - 1, min(64, len(held_rows))).astype(int)]
   gap = evaluate_condition(wm, params_all, win, eval_rows, camera, hand_eye, jax.random.key(7),
-                           num_steps=cfg.sample_steps, sampler=cfg.sampler)
+                           num_steps=cfg.sample_steps, sampler=cfg.sampler, guidance=cfg.guidance)
+  if cfg.guidance != 1.0:  # the same model without guidance, for comparison
+    g1 = evaluate_condition(wm, params_all, win, eval_rows, camera, hand_eye, jax.random.key(7),
+                            num_steps=cfg.sample_steps, sampler=cfg.sampler)
+    gap.update({f"{k}_no_guidance": v for k, v in g1.items() if k.endswith(("true", "zero", "shuffled"))})
   gap.update(flow_loss_gap(wm, params_all, win, eval_rows[:32], camera, hand_eye))
   summary = {"num_windows": int(len(train_rows)), "held_out_windows": int(len(held_rows)),
              **{k: round(v, 4) for k, v in gap.items()}}
