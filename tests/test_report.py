@@ -6,7 +6,7 @@ import re
 import numpy as np
 import pytest
 
-from wmdagger_jax import report, stats
+from wmdagger_jax import report, stats, video
 
 
 def synthetic_report():
@@ -50,6 +50,25 @@ def test_render_from_synthetic_report_json(tmp_path):
   assert "![success vs demos](plots/success_vs_demos.png)" in text
   assert "| psnr | 27.51 |" in text and "| encoder | tokenizer |" in text
   assert "[bc_0.mp4](videos/bc_0.mp4)" in text
+  bars = tmp_path / "plots" / "success_rates.png"  # the main comparison, in every report
+  assert bars.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+  assert "![success rates with 95% intervals](plots/success_rates.png)" in text
+
+
+def test_comparison_bar_chart_holds_rates_and_wilson_intervals():
+  methods = synthetic_report()["methods"]
+  fig = report.comparison_figure(methods)
+  ax = fig.axes[0]
+  order = ["bc", "wm_dagger", "dagger_oracle", "wm_dagger_no_filter"]  # MAIN_ORDER first, then the rest
+  assert [p.get_height() for p in ax.patches] == pytest.approx([100 * methods[m]["success_rate"] for m in order])
+  # error bars: one vertical segment per bar from the Wilson lower to upper bound, computed independently
+  segs = ax.collections[0].get_segments()
+  for m, seg in zip(order, segs):
+    k = methods[m]["successes"]
+    lo, hi = stats.wilson_interval(k, 30)
+    assert sorted(seg[:, 1]) == pytest.approx([100 * lo, 100 * hi])
+  labels = [t.get_text() for t in ax.get_xticklabels()]
+  assert labels[1] == "WM-DAgger (ours)\n(n=30)"
 
 
 def test_validate_report_names_the_field():
@@ -74,6 +93,7 @@ def test_videos_round_trip(tmp_path):
   both = report.side_by_side(frames, frames[:, :, ::-1])
   assert both.shape == (T, 32, 98, 3) and (both[:, :, 48:50] == 255).all()
   mp4, gif = report.write_video(frames, tmp_path / "clip", fps=5)
+  assert video.mp4_codec(mp4) == "avc1"  # H.264 (browsers play it), not MPEG-4 Part 2 ('mp4v')
   cap = cv2.VideoCapture(str(mp4))
   got = []
   while True:

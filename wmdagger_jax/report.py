@@ -1,5 +1,5 @@
 """The run's report: `report.json` (DESIGN.md contract) and `report.md` (tables laid out like the
-paper's, plots of sweeps with 95% intervals, links to videos).
+paper's, a bar chart of the main comparison and plots of sweeps with 95% intervals, links to videos).
 
 report.json:
   {"task", "variant", "num_episodes",
@@ -8,8 +8,8 @@ report.json:
    "sweeps": {"demos" | "samples" | ...: {method: [{"x", "success_rate", "ci95", "n_episodes"}]}},
    "videos": {"rollouts": {method: [relpath]}, "synthesis": [relpath]}}
 
-Plots use matplotlib's Agg backend; videos are written with cv2's mp4v VideoWriter and as GIFs
-(Pillow), both headless.
+Plots use matplotlib's Figure (no pyplot); videos are H.264 mp4 (`wmdagger_jax.video`, which browsers,
+Colab and GitHub play) and GIFs (Pillow), both headless.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from wmdagger_jax import stats
+from wmdagger_jax import stats, video
 
 # Row labels and order of the paper's tables.
 LABELS = {"bc": "Standard BC", "dmd": "DMD-style", "wm_dagger": "WM-DAgger (ours)",
@@ -89,6 +89,42 @@ def sweep_table(axis: str, sweep: dict) -> list[str]:
   return out + [""]
 
 
+def comparison_rows(methods: dict, order: Iterable[str] = MAIN_ORDER) -> list[str]:
+  """The methods of the main comparison in table order: those of `order` first, then the others."""
+  return [m for m in order if m in methods] + [m for m in methods if m not in order]
+
+
+def comparison_figure(methods: dict, order: Iterable[str] = MAIN_ORDER):
+  """A bar chart of every method's success rate (%) with its Wilson 95% interval as an asymmetric
+  error bar, bars in comparison_rows order, the episode count under each label. Returns the
+  matplotlib Figure (no pyplot: the caller's backend is left alone)."""
+  from matplotlib.figure import Figure
+  rows = comparison_rows(methods, order)
+  y = np.array([100 * methods[m]["success_rate"] for m in rows], float)
+  lo = y - np.array([100 * methods[m]["ci95"][0] for m in rows], float)
+  hi = np.array([100 * methods[m]["ci95"][1] for m in rows], float) - y
+  fig = Figure(figsize=(max(4.0, 1.1 * len(rows) + 1.5), 3.6), dpi=120)
+  ax = fig.subplots()
+  x = np.arange(len(rows))
+  ax.bar(x, y, color=["C2" if m == "wm_dagger" else "C0" for m in rows], width=0.6)
+  ax.errorbar(x, y, yerr=[lo, hi], fmt="none", ecolor="black", capsize=4, lw=1.2)
+  ax.set_xticks(x, [f"{LABELS.get(m, m)}\n(n={methods[m]['n_episodes']})" for m in rows], fontsize=7)
+  ax.set_ylabel("Success rate (%)")
+  ax.set_ylim(0, 105)
+  ax.set_title("Closed-loop success, Wilson 95% intervals", fontsize=9)
+  ax.grid(axis="y", alpha=0.3)
+  fig.tight_layout()
+  return fig
+
+
+def plot_comparison(methods: dict, path, order: Iterable[str] = MAIN_ORDER) -> pathlib.Path:
+  """comparison_figure(methods, order) saved as a PNG at path; returns it."""
+  path = pathlib.Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  comparison_figure(methods, order).savefig(path)
+  return path
+
+
 def plot_sweep(axis: str, sweep: dict, path) -> pathlib.Path:
   """Success vs the sweep's x with Wilson 95% intervals as error bars, one line per method."""
   import matplotlib
@@ -150,6 +186,10 @@ def render_markdown(report: dict, out_dir) -> str:
     lines += [f"Closed-loop evaluation in the simulator: {n} episodes per method from the same fixed initial "
               "states (eval.seed); success rates with Wilson 95% intervals.", ""]
   lines += success_table(methods, MAIN_ORDER, "Success rates")
+  if methods:
+    rel = pathlib.Path("plots") / "success_rates.png"
+    plot_comparison(methods, out_dir / rel)
+    lines += [f"![success rates with 95% intervals]({rel.as_posix()})", ""]
   if any(m in methods for m in ABLATION_ORDER[1:]):
     lines += success_table(methods, ABLATION_ORDER, "Ablations")
   for axis, sweep in (report.get("sweeps") or {}).items():
@@ -198,8 +238,8 @@ def write_report(report: dict, out_dir) -> tuple[pathlib.Path, pathlib.Path]:
 
 
 def write_video(frames, path, fps: int = 10, scale: int = 1) -> list[pathlib.Path]:
-  """frames uint8 [T, H, W, 3] (RGB) -> path.mp4 (cv2 mp4v) and path.gif (Pillow); returns both."""
-  import cv2
+  """frames uint8 [T, H, W, 3] (RGB) -> path.mp4 (H.264, yuv420p) and path.gif (Pillow); returns both.
+  scale: integer upscaling (pixel repetition) of small simulator frames."""
   from PIL import Image
   frames = np.asarray(frames)
   if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
@@ -209,11 +249,7 @@ def write_video(frames, path, fps: int = 10, scale: int = 1) -> list[pathlib.Pat
   path = pathlib.Path(path).with_suffix("")
   path.parent.mkdir(parents=True, exist_ok=True)
   mp4, gif = path.with_suffix(".mp4"), path.with_suffix(".gif")
-  h, w = frames.shape[1:3]
-  vw = cv2.VideoWriter(str(mp4), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-  for f in frames:
-    vw.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
-  vw.release()
+  video.write_mp4(frames, mp4, fps=fps)
   imgs = [Image.fromarray(f) for f in frames]
   imgs[0].save(gif, save_all=True, append_images=imgs[1:], duration=int(1000 / fps), loop=0)
   return [mp4, gif]
