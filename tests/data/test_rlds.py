@@ -97,7 +97,23 @@ def test_invalid_episode_is_not_written(tmp_path, eps):
   bad = dict(eps[1], gripper=np.full(4, 2.0, np.float32))
   with pytest.raises(ValueError, match=r"episode '1': field 'gripper' at step 0"):
     rlds.write_episodes(str(tmp_path / "ds"), [eps[0], bad])
-  assert not any(n for n in os.listdir(tmp_path / "ds"))  # nothing left behind
+  assert not (tmp_path / "ds").exists()  # nothing left behind
+  with pytest.raises(ValueError, match="at least one episode"):
+    rlds.write_episodes(str(tmp_path / "ds"), iter([]))
+  assert not (tmp_path / "ds").exists()
+
+
+def test_episodes_are_written_from_a_generator_one_at_a_time(tmp_path, eps):
+  taken = []
+
+  def gen():
+    for i, ep in enumerate(eps):
+      taken.append(i)
+      yield ep
+
+  rlds.write_episodes(str(tmp_path / "ds"), gen(), max_episodes_per_shard=2)
+  assert taken == [0, 1, 2, 3]
+  assert all(E.episodes_equal(a, b) for a, b in zip(eps, rlds.read_episodes(str(tmp_path / "ds"))))
 
 
 KILL_SCRIPT = textwrap.dedent("""

@@ -26,11 +26,11 @@ INTRINSICS = {
                    "skew": 0.0}}
 
 
-def write_umi_zip(path, ends, H=16, W=16, seed=0, widths=None, drop=None):
+def write_umi_zip(path, ends, H=16, W=16, seed=0, widths=None, drop=None, ends_dtype="int64"):
   """A replay buffer as UMI's 07_generate_replay_buffer.py lays it out (zarr v2, zip store)."""
-  imagecodecs_numcodecs.register_codecs()
+  imagecodecs_numcodecs.register_codecs(verbose=False)
   rng = np.random.default_rng(seed)
-  T = int(ends[-1])
+  T = int(np.ceil(ends[-1]))
   data = {
       "camera0_rgb": rng.integers(0, 256, (T, H, W, 3), dtype=np.uint8),
       "robot0_eef_pos": rng.normal(size=(T, 3)).astype(np.float32),
@@ -51,7 +51,7 @@ def write_umi_zip(path, ends, H=16, W=16, seed=0, widths=None, drop=None):
       a = root.create_array(f"data/{k}", shape=v.shape, chunks=v.shape, dtype=v.dtype,
                             compressors=numcodecs.Blosc("lz4"))
     a[:] = v
-  root.create_array("meta/episode_ends", shape=(len(ends),), dtype="int64")[:] = np.asarray(ends, np.int64)
+  root.create_array("meta/episode_ends", shape=(len(ends),), dtype=ends_dtype)[:] = np.asarray(ends, ends_dtype)
   store.close()
   return data
 
@@ -138,3 +138,99 @@ def test_bad_umi_files(tmp_path):
     umi.read_umi(p, {**intr, "intrinsic_type": "PINHOLE"})
   with pytest.raises(FileNotFoundError):
     umi.read_umi(str(tmp_path / "none.zip"), intr)
+
+
+def rewrite_zip(src, dst, drop=(), edit=None):
+  """A copy of the zip `src` without the entries in `drop`, entry bytes passed through edit(name, data)."""
+  import zipfile
+  with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w") as zout:
+    for info in zin.infolist():
+      if info.filename in drop:
+        continue
+      data = zin.read(info.filename)
+      zout.writestr(info, edit(info.filename, data) if edit else data)
+  return dst
+
+
+def test_rectified_buffer_is_a_pinhole_of_the_out_fov(tmp_path):
+  """UMI's --out_fov buffers: the camera must be FisheyeRectConverter's out_K; checked through OpenCV's
+  own rectification map of the full-resolution GoPro fisheye."""
+  p = str(tmp_path / "rect.zarr.zip")
+  write_umi_zip(p, [3, 6], H=16, W=20)
+  eps = umi.read_umi(p, None, out_fov=90.0)
+  cam = eps[0]["camera"]
+  assert cam["model"] == "pinhole" and eps[0]["meta"]["out_fov"] == 90.0 and not any(cam["dist"])
+  it = INTRINSICS["intrinsics"]
+  K_full = np.array([[it["focal_length"], 0, it["principal_pt_x"]], [0, it["focal_length"], it["principal_pt_y"]], [0, 0, 1]])
+  D = np.array([it[f"radial_distortion_{i}"] for i in range(1, 5)])
+  out_K = np.array([[8 / np.tan(np.pi / 4), 0, 10], [0, 8 / np.tan(np.pi / 4), 8], [0, 0, 1]])  # f = (H/2)/tan(fov/2)
+  map_x, map_y = cv2.fisheye.initUndistortRectifyMap(K_full, D, np.eye(3), out_K, (20, 16), cv2.CV_32FC1)
+  pts = np.random.default_rng(1).normal(size=(1, 30, 3)) * [0.4, 0.4, 0.1] + [0, 0, 1.0]
+  full, _ = cv2.fisheye.projectPoints(pts, np.zeros(3), np.zeros(3), K_full, D)  # where the GoPro saw them
+  K = np.asarray(cam["K"])
+  uv = (pts[0, :, :2] / pts[0, :, 2:]) @ K[:2, :2].T + K[:2, 2]  # where our pinhole puts them
+  ui, vi = np.round(uv).astype(int).T
+  ok = (ui >= 0) & (ui < 20) & (vi >= 0) & (vi < 16)
+  assert ok.sum() > 10
+  # the rectified pixel at our projection samples the full frame where the fisheye projected the point
+  got = np.stack([map_x[vi[ok], ui[ok]], map_y[vi[ok], ui[ok]]], -1)
+  du = np.abs(got - full[0][ok]).max()
+  assert du < 0.6 * it["focal_length"] / 8, du  # within about half an output pixel (full-res px per out px)
+  with pytest.raises(ValueError, match="out_fov must be"):
+    umi.read_umi(p, None, out_fov=180)
+  with pytest.raises(ValueError, match="needs the GoPro intrinsics JSON, or out_fov="):
+    umi.read_umi(p, None)
+
+
+@pytest.mark.parametrize("array,chunk,steps", [("camera0_rgb", "4.0.0.0", "4"), ("robot0_eef_pos", "0.0", "0-6")])
+def test_missing_chunk_is_an_error_not_a_black_frame(tmp_path, array, chunk, steps):
+  src = str(tmp_path / "a.zarr.zip")
+  data = write_umi_zip(src, [3, 7])
+  p = rewrite_zip(src, str(tmp_path / "b.zarr.zip"), drop={f"data/{array}/{chunk}"})
+  with pytest.raises(ValueError, match=rf"array 'data/{array}' lacks 1 chunk\(s\), at steps {steps}: zarr would "
+                                       r"read them as its fill value \(a black frame / a zero pose\)"):
+    umi.read_umi(p, INTRINSICS)
+  if array == "camera0_rgb":  # what zarr does when asked to: a black frame at step 4
+    eps = umi.read_umi(p, INTRINSICS, allow_missing_chunks=True)
+    assert (eps[1]["image"][1] == 0).all() and not (data["camera0_rgb"][4] == 0).all()
+
+
+def test_non_integer_episode_ends_are_refused(tmp_path):
+  p = str(tmp_path / "a.zarr.zip")
+  write_umi_zip(p, [3.5, 7.0], ends_dtype="float64")  # int64 would truncate 3.5 to 3 without a word
+  with pytest.raises(ValueError, match=r"meta/episode_ends must be a 1-D integer array .* got float64 \[2\] \[3.5, 7.0\]"):
+    umi.read_umi(p, INTRINSICS)
+
+
+def test_truncated_jpegxl_chunk_names_file_and_step(tmp_path):
+  src = str(tmp_path / "a.zarr.zip")
+  write_umi_zip(src, [3, 7])
+  p = rewrite_zip(src, str(tmp_path / "b.zarr.zip"),
+                  edit=lambda n, d: d[: len(d) // 2] if n == "data/camera0_rgb/5.0.0.0" else d)
+  it = umi.iter_umi(p, INTRINSICS)
+  assert len(next(it)["image"]) == 3  # the first episode is fine
+  with pytest.raises(ValueError, match=rf"{p}: array 'data/camera0_rgb' at step 5: chunk does not decode"):
+    next(it)
+
+
+def test_episodes_are_streamed_in_bounded_memory(tmp_path):
+  """100 episodes: the peak of Python-tracked memory (numpy buffers included) while iterating over all
+  of them is that of iterating over the first 10, and a fraction of the buffer's decoded frames."""
+  import tracemalloc
+  p = str(tmp_path / "big.zarr.zip")
+  write_umi_zip(p, np.cumsum(np.full(100, 5)), H=48, W=48)
+  umi.read_umi(str(tmp_path / "big.zarr.zip"), INTRINSICS, max_gripper_width=1.0)  # warm-up: imports, jit
+
+  def peak(n_eps):
+    tracemalloc.start()
+    it = umi.iter_umi(p, INTRINSICS)
+    total = sum(next(it)["image"].nbytes for _ in range(n_eps))
+    it.close()
+    _, top = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    return top, total
+
+  p10, _ = peak(10)
+  p100, total = peak(100)
+  assert total == 500 * 48 * 48 * 3
+  assert p100 < 1.5 * p10 and p100 < total / 2, (p10, p100, total)

@@ -26,6 +26,7 @@ episodes whose meta says success=True. tensorflow_datasets is imported inside th
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import logging
 import os
@@ -120,22 +121,28 @@ def _fsync_dir(d: str) -> None:
 # Writing
 
 
-def _features(episodes: list[Episode]):
-  """The TFDS FeaturesDict of one round (image size and sim_state spec from the first episode)."""
+def _sim_spec(ep: Episode):
+  ss = ep.get("sim_state")
+  return None if ss is None else {k: (np.asarray(v).dtype, np.shape(v)[1:]) for k, v in ss.items()}
+
+
+def _check_like_first(i: int, ep: Episode, ep0: Episode) -> None:
+  """One image size and one sim_state spec per round: episode i must match episode 0."""
+  H, W = ep0["image"].shape[1:3]
+  if ep["image"].shape[1:3] != (H, W):
+    raise ValueError(f"episode {i}: field 'image': expected {H}x{W} images as episode 0 (one image size "
+                     f"per round), got {ep['image'].shape[1]}x{ep['image'].shape[2]}")
+  if _sim_spec(ep) != _sim_spec(ep0):
+    raise ValueError(f"episode {i}: field 'sim_state': expected the keys, dtypes and shapes of episode 0 "
+                     f"({_sim_spec(ep0)}), got {_sim_spec(ep)}")
+
+
+def _features(ep0: Episode):
+  """The TFDS FeaturesDict of one round (image size and sim_state spec of its first episode)."""
   import tensorflow_datasets as tfds
   tf_ = tfds.features
-  H, W = episodes[0]["image"].shape[1:3]
-  ss0 = episodes[0].get("sim_state")
-  for i, ep in enumerate(episodes):
-    if ep["image"].shape[1:3] != (H, W):
-      raise ValueError(f"episode {i}: field 'image': expected {H}x{W} images as episode 0 (one image size "
-                       f"per round), got {ep['image'].shape[1]}x{ep['image'].shape[2]}")
-    ss = ep.get("sim_state")
-    spec = None if ss is None else {k: (np.asarray(v).dtype, np.shape(v)[1:]) for k, v in ss.items()}
-    spec0 = None if ss0 is None else {k: (np.asarray(v).dtype, np.shape(v)[1:]) for k, v in ss0.items()}
-    if spec != spec0:
-      raise ValueError(f"episode {i}: field 'sim_state': expected the keys, dtypes and shapes of episode 0 "
-                       f"({spec0}), got {spec}")
+  H, W = ep0["image"].shape[1:3]
+  ss0 = ep0.get("sim_state")
   meta = {
       "task": tf_.Text(), "source": tf_.Text(), "camera": tf_.Text(), "meta": tf_.Text(),
       "hand_eye": tf_.Tensor(shape=(4, 4), dtype=np.float32), "has_reward": tf_.Scalar(dtype=np.bool_),
@@ -197,27 +204,37 @@ def _as_numpy(ep: Episode) -> Episode:
   return out
 
 
-def _write_tfds_dir(d: str, episodes: list[Episode], *, split: str, round_index: int,
+def _write_tfds_dir(d: str, episodes: Iterable[Episode], *, split: str, round_index: int,
                     max_episodes_per_shard: int = 16, validate: bool = True) -> None:
-  """Writes a complete TFDS folder `d` (must not exist) with the marker last. `validate=False` is
-  for tests that need malformed datasets on disk."""
+  """Writes a complete TFDS folder `d` (must not exist) with the marker last, one episode in memory at
+  a time (episodes may be a generator). `validate=False` is for tests that need malformed datasets on
+  disk. Raises ValueError for no episode or an invalid one (the caller removes the folder)."""
   import tensorflow_datasets as tfds
-  episodes = [_as_numpy(ep) for ep in episodes]
+  it = iter(episodes)
+  first = next(it, None)
+  if first is None:
+    raise ValueError("a dataset round needs at least one episode")
+  first = _as_numpy(first)
   if validate:
-    for i, ep in enumerate(episodes):
-      validate_episode(ep, name=f"{i}")
+    validate_episode(first, name="0")
   os.makedirs(d)
   info = tfds.core.DatasetInfo(
       builder=tfds.core.DatasetIdentity(name=DATASET_NAME, version="1.0.0", data_dir=d, module_name=""),
       description="WM-DAgger RLDS episodes (eye-in-hand image, end-effector pose, gripper, action).",
-      features=_features(episodes))
+      features=_features(first))
   writer = tfds.core.SequentialWriter(ds_info=info, max_examples_per_shard=max_episodes_per_shard,
                                       file_format="array_record")
   writer.initialize_splits([split])
-  for ep in episodes:
+  n = 0
+  for i, ep in enumerate(itertools.chain([first], it)):
+    ep = first if i == 0 else _as_numpy(ep)
+    if validate and i > 0:
+      validate_episode(ep, name=f"{i}")
+    _check_like_first(i, ep, first)
     writer.add_examples({split: [_to_example(ep)]})
+    n += 1
   writer.close_all()
-  seal_round(d, round_index=round_index, split=split, num_episodes=len(episodes))
+  seal_round(d, round_index=round_index, split=split, num_episodes=n)
 
 
 def seal_round(d: str, *, round_index: int, split: str | None, num_episodes: int | None) -> None:
@@ -260,37 +277,43 @@ def write_episodes(path: str, episodes: Iterable[Episode], *, split: str = "trai
                    round_name: str | None = None, max_episodes_per_shard: int = 16) -> str:
   """Creates the dataset `path` with its first round; returns the round folder.
 
-  Every episode is validated first (ValueError names the episode index and field). Raises
+  Episodes are consumed one at a time (a generator keeps memory at one episode) and validated as
+  they come (ValueError names the episode index and field; nothing is left behind). Raises
   FileExistsError if `path` already holds a dataset (use append_episodes)."""
-  episodes = list(episodes)
-  if not episodes:
-    raise ValueError("write_episodes needs at least one episode")
   if os.path.isdir(path) and (os.path.exists(os.path.join(path, "dataset_info.json"))
                               or any(not n.startswith(".") for n in os.listdir(path))):
     raise FileExistsError(f"{path} is not empty; use append_episodes to add a round")
+  created = not os.path.isdir(path)
   os.makedirs(path, exist_ok=True)
-  return _commit_round(path, episodes, split=split, round_name=round_name, round_index=0,
-                       max_episodes_per_shard=max_episodes_per_shard)
+  try:
+    return _commit_round(path, episodes, split=split, round_name=round_name, round_index=0,
+                         max_episodes_per_shard=max_episodes_per_shard)
+  except BaseException:
+    if created and not os.listdir(path):
+      os.rmdir(path)  # leave nothing behind that this call made
+    raise
 
 
 def append_episodes(path: str, episodes: Iterable[Episode], *, split: str = "train",
                     round_name: str | None = None, max_episodes_per_shard: int = 16) -> str:
   """Adds a new round (new folder) to an existing dataset; earlier rounds are not opened for
-  writing. Images must have the size of the first round's. Returns the new round folder."""
-  episodes = list(episodes)
-  if not episodes:
-    raise ValueError("append_episodes needs at least one episode")
+  writing. Images must have the size of the first round's. Episodes are consumed one at a time.
+  Returns the new round folder."""
   rounds = list_rounds(path)
   if not rounds:
     raise FileNotFoundError(f"{path} holds no complete round; use write_episodes")
   import tensorflow_datasets as tfds
   shape = tuple(tfds.builder_from_directory(rounds[0]).info.features["steps"]["observation"]["image"].shape)
-  for i, ep in enumerate(episodes):
-    if tuple(ep["image"].shape[1:]) != shape:
-      raise ValueError(f"episode {i}: field 'image': expected {shape} images as {rounds[0]}, "
-                       f"got {tuple(ep['image'].shape[1:])}")
+
+  def checked():
+    for i, ep in enumerate(episodes):
+      if tuple(np.shape(ep["image"])[1:]) != shape:
+        raise ValueError(f"episode {i}: field 'image': expected {shape} images as {rounds[0]}, "
+                         f"got {tuple(np.shape(ep['image'])[1:])}")
+      yield ep
+
   index = 1 + max(int(_read_marker(d)["round_index"]) for d in rounds)
-  return _commit_round(path, episodes, split=split, round_name=round_name, round_index=index,
+  return _commit_round(path, checked(), split=split, round_name=round_name, round_index=index,
                        max_episodes_per_shard=max_episodes_per_shard)
 
 
