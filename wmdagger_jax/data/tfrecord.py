@@ -1,5 +1,14 @@
-"""TFRecord TFDS datasets (Open X-Embodiment's format) -> array_record, without TensorFlow.
+"""TFRecord TFDS datasets (Open X-Embodiment's format) <-> our episodes, without TensorFlow.
 
+Export (`export_rlds`): episodes (or one of our datasets) become an RLDS dataset of TFRecord shards
+in TFDS's `<data_dir>/<name>/<version>/` layout, which TF-based loaders (Octo, OpenVLA:
+`tfds.builder(name, data_dir=data_dir).as_dataset(split)`) read: `dataset_info.json` (fileFormat
+tfrecord, shard lengths) and `features.json` are written through tfds' DatasetInfo, the records are
+the tf.train.Example bytes of tfds' own serializer, framed here. Without TensorFlow tfds still
+reads the metadata (`tfds.builder`, `builder_from_directory`) and decodes each record with
+`info.features.deserialize_example_np`; `read_tfrecord` below frames them.
+
+Import (`convert_tfrecord_dataset`):
 OXE datasets are TFDS folders of TFRecord shards, which `as_data_source` cannot open. Their
 records are serialized tf.train.Example protos, the same bytes an array_record shard holds, so a
 dataset converts by copying every record out of its TFRecord framing
@@ -12,12 +21,17 @@ a hidden temporary folder with rlds' completion marker and renamed into place, s
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
+import re
 import shutil
 import struct
 import uuid
-from typing import Iterator
+from typing import Iterable, Iterator
+
+from wmdagger_jax.data import rlds
+from wmdagger_jax.data.episodes import Episode, validate_episode
 
 _MASK_DELTA = 0xA282EAD8
 
@@ -56,15 +70,13 @@ def write_tfrecord(path: str, records) -> None:
   """Writes records with TFRecord framing (for tests and for handing data to TF users)."""
   with open(path, "wb") as f:
     for r in records:
-      n = struct.pack("<Q", len(r))
-      f.write(n + struct.pack("<I", masked_crc32c(n)) + r + struct.pack("<I", masked_crc32c(r)))
+      _write_record(f, r)
 
 
 def convert_tfrecord_dataset(src: str, dst: str, *, verify_crc: bool = True) -> str:
   """Copies the TFDS TFRecord dataset folder `src` to an array_record folder `dst` (must not
   exist); `src` is only read. Returns dst."""
   from array_record.python.array_record_module import ArrayRecordWriter
-  from wmdagger_jax.data import rlds
   info_path = os.path.join(src, "dataset_info.json")
   if not os.path.exists(info_path):
     raise FileNotFoundError(f"{src} is not a TFDS dataset folder (no dataset_info.json)")
@@ -89,7 +101,7 @@ def convert_tfrecord_dataset(src: str, dst: str, *, verify_crc: bool = True) -> 
           w.write(r)
         w.close()
         shards += 1
-      elif name != "dataset_info.json" and os.path.isfile(p):
+      elif name not in ("dataset_info.json", rlds.MARKER) and os.path.isfile(p):  # a new marker is sealed below
         shutil.copyfile(p, os.path.join(tmp, name))
     if shards == 0:
       raise ValueError(f"{src}: no '*.tfrecord-*' shard files")
@@ -102,3 +114,75 @@ def convert_tfrecord_dataset(src: str, dst: str, *, verify_crc: bool = True) -> 
     shutil.rmtree(tmp, ignore_errors=True)
     raise
   return dst
+
+
+def export_rlds(episodes: Iterable[Episode] | str, data_dir: str, *, name: str = rlds.DATASET_NAME,
+                version: str = "1.0.0", split: str = "train", max_episodes_per_shard: int = 16) -> str:
+  """Writes episodes (an iterable, consumed one at a time, or the path of one of our datasets) as
+  the RLDS TFRecord dataset `data_dir/name/version/` (module docstring; the RLDS keys of
+  data/rlds.py); returns that folder.
+
+  name: a TFDS dataset name (snake_case); version: "X.Y.Z". Every episode is validated first
+  (ValueError naming it). Written into a hidden temporary folder and renamed into place, so a
+  killed export leaves no half dataset for `tfds.builder` to find. FileExistsError if the version
+  folder exists."""
+  import tensorflow_datasets as tfds
+  if not re.fullmatch(r"[a-z][a-z0-9_]*", name):
+    raise ValueError(f"name must be a TFDS dataset name (lower snake_case), got {name!r}")
+  if not re.fullmatch(r"\d+\.\d+\.\d+", version):
+    raise ValueError(f"version must be 'X.Y.Z', got {version!r}")
+  if max_episodes_per_shard < 1:
+    raise ValueError(f"max_episodes_per_shard must be >= 1, got {max_episodes_per_shard}")
+  if isinstance(episodes, (str, os.PathLike)):
+    episodes = rlds.iter_episodes(str(episodes))
+  final = os.path.join(data_dir, name, version)
+  if os.path.exists(final):
+    raise FileExistsError(f"{final} exists: pick another version or data_dir")
+  it = iter(episodes)
+  first = next(it, None)
+  if first is None:
+    raise ValueError("export_rlds needs at least one episode")
+  first = validate_episode(rlds._as_numpy(first), name="0")
+  features = rlds._features(first)
+  os.makedirs(os.path.join(data_dir, name), exist_ok=True)
+  tmp = os.path.join(data_dir, name, f".tmp-{version}-{uuid.uuid4().hex[:8]}")
+  os.makedirs(tmp)
+  try:
+    lengths, sizes, f = [], [], None
+    for i, ep in enumerate(itertools.chain([first], it)):
+      if i:
+        ep = validate_episode(rlds._as_numpy(ep), name=f"{i}")
+        rlds._check_like_first(i, ep, first)
+      if i % max_episodes_per_shard == 0:
+        if f is not None:
+          f.close()
+        f = open(os.path.join(tmp, f"shard-{len(lengths)}"), "wb")
+        lengths.append(0)
+      record = features.serialize_example(rlds._to_example(ep))
+      _write_record(f, record)
+      lengths[-1] += 1
+    f.close()
+    template = tfds.core.ShardedFileTemplate(data_dir=tmp, dataset_name=name, split=split, filetype_suffix="tfrecord")
+    for k in range(len(lengths)):
+      dst = template.sharded_filepath(shard_index=k, num_shards=len(lengths))
+      os.rename(os.path.join(tmp, f"shard-{k}"), dst)
+      sizes.append(os.path.getsize(dst))
+    info = tfds.core.DatasetInfo(
+        builder=tfds.core.DatasetIdentity(name=name, version=version, data_dir=tmp, module_name=""),
+        description="WM-DAgger RLDS episodes (eye-in-hand image, end-effector pose, gripper, action).",
+        features=features)
+    info.set_file_format("tfrecord")
+    info.set_splits(tfds.core.SplitDict([tfds.core.SplitInfo(
+        name=split, shard_lengths=lengths, num_bytes=sum(sizes), filename_template=template)]))
+    info.write_to_directory(tmp)
+    rlds.seal_round(tmp, round_index=0, split=split, num_episodes=sum(lengths))
+    os.rename(tmp, final)
+  except BaseException:
+    shutil.rmtree(tmp, ignore_errors=True)
+    raise
+  return final
+
+
+def _write_record(f, r: bytes) -> None:
+  n = struct.pack("<Q", len(r))
+  f.write(n + struct.pack("<I", masked_crc32c(n)) + r + struct.pack("<I", masked_crc32c(r)))
