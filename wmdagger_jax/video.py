@@ -14,6 +14,7 @@ installed on the system. Two encodings:
 
 from __future__ import annotations
 
+import os
 import pathlib
 import struct
 
@@ -24,6 +25,10 @@ _CONTAINERS = {b"moov", b"trak", b"mdia", b"minf", b"stbl"}
 
 
 def _ffmpeg():
+  # imageio-ffmpeg runs os.setpgrp in the forked child (preexec_fn) unless told not to: Python code
+  # between fork and exec in a multithreaded (JAX) process can hang (imageio-ffmpeg issue 58), and
+  # JAX warns about it. Without it, subprocess spawns ffmpeg with vfork/exec.
+  os.environ.setdefault("IMAGEIO_FFMPEG_NO_PREVENT_SIGINT", "1")
   try:
     import imageio_ffmpeg
   except ImportError:
