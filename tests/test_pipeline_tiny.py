@@ -92,6 +92,17 @@ def test_policy_evaluate_report_stages(tmp_path, monkeypatch):
   ok, frame = cap.read()
   assert ok and frame.shape[:2] == (2 * IMG, 2 * (2 * IMG + 2))
   assert "videos/synthesis_0.mp4" in rep["videos"]["synthesis"]
+  from wmdagger_jax import video
+  assert video.mp4_codec(tmp_path / "report" / "videos" / "bc_0.mp4") == "avc1"  # H.264: browsers play it
+  assert (tmp_path / "report" / "plots" / "success_rates.png").exists()  # the main comparison's bar chart
+  try:  # rollouts and synthesised-vs-true clips as TensorBoard images (the tensorboard extra reads them)
+    from tensorboard.backend.event_processing import event_accumulator
+  except ImportError:
+    event_accumulator = None
+  if event_accumulator is not None:
+    ea = event_accumulator.EventAccumulator(str(tmp_path / "logs" / "tensorboard"), size_guidance={"images": 0})
+    ea.Reload()
+    assert {"evaluate/rollout_bc_0", "report/synthesised_vs_true_0"} <= set(ea.Tags()["images"])
   # re-running skips every stage
   again = pipeline.run(cfg, tmp_path, specs=specs, echo=lambda m: None)
   assert set(again.values()) == {"skipped", "not selected"}

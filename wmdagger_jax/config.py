@@ -180,6 +180,8 @@ def base_config() -> ml_collections.ConfigDict:
       overwrite=False,           # re-run a stage whose config changed (its old outputs are replaced)
       log_every=50,
       progress=True,
+      wandb=False,               # also log to Weights & Biases (pip install 'wmdagger_jax[wandb]'); off by default
+      wandb_project="wmdagger_jax",
   ))
   return c
 

@@ -1,7 +1,15 @@
-"""Metric logging: one JSONL file and TensorBoard event files (tensorboardX, no TensorFlow).
+"""Metric logging: one JSONL file, TensorBoard event files (tensorboardX, no TensorFlow) and, behind a
+flag, Weights & Biases.
 
 Written by process 0 only. Every scalar is checked for NaN/inf when logged, and a non-finite value is
 reported in the record (`"nonfinite": [...]`) so that a run's log shows when it went wrong.
+`clip(stage, tag, frames, step)` puts a video clip in TensorBoard's Images tab as a filmstrip (at most
+`max_frames` frames, evenly spaced, side by side): synthesised-vs-true clips and policy rollouts.
+Viewing needs `pip install tensorboard` (extra `tensorboard`): `tensorboard --logdir DIR/logs`.
+
+W&B (`wandb=dict(project=..., name=..., mode=...)`, off by default, extra `wandb`) is imported only
+when asked for; scalars go to `<stage>/<key>` against a per-stage step metric `<stage>/step`, clips
+as wandb.Image filmstrips.
 """
 
 from __future__ import annotations
@@ -11,6 +19,8 @@ import math
 import pathlib
 import time
 from typing import Any, Mapping
+
+import numpy as np
 
 
 def _to_float(v: Any) -> float:
@@ -27,13 +37,18 @@ class MetricLogger:
   tensorboardX cannot be imported the JSONL log is still written.
   """
 
-  def __init__(self, log_dir: str | pathlib.Path, enabled: bool = True, tensorboard: bool = True):
+  def __init__(self, log_dir: str | pathlib.Path, enabled: bool = True, tensorboard: bool = True,
+               wandb: Mapping[str, Any] | None = None):
     self.enabled = enabled
     self.log_dir = pathlib.Path(log_dir)
     self._tb = None
     self._file = None
+    self._wandb = None
+    self._wandb_stages: set[str] = set()
     if not enabled:
       return
+    if wandb is not None:
+      self._wandb = _init_wandb(dict(wandb), self.log_dir)
     self.log_dir.mkdir(parents=True, exist_ok=True)
     self._file = open(self.log_dir / "metrics.jsonl", "a", encoding="utf-8")
     if tensorboard:
@@ -57,7 +72,27 @@ class MetricLogger:
     if self._tb is not None:
       for k, v in values.items():
         self._tb.add_scalar(f"{stage}/{k}", v, int(step))
+    if self._wandb is not None:
+      self._wandb_log(stage, step, {f"{stage}/{k}": v for k, v in values.items()})
     return record
+
+  def clip(self, stage: str, tag: str, frames, step: int = 0, max_frames: int = 8) -> np.ndarray:
+    """Logs the clip uint8 [T, H, W, 3] as one filmstrip image `<stage>/<tag>` at `step`; returns it."""
+    strip = filmstrip(frames, max_frames)
+    if not self.enabled:
+      return strip
+    if self._tb is not None:
+      self._tb.add_image(f"{stage}/{tag}", strip, int(step), dataformats="HWC")
+    if self._wandb is not None:
+      self._wandb_log(stage, step, {f"{stage}/{tag}": self._wandb.Image(strip)})
+    return strip
+
+  def _wandb_log(self, stage: str, step: int, data: dict) -> None:
+    if stage not in self._wandb_stages:  # each stage counts its own steps
+      self._wandb.define_metric(f"{stage}/step")
+      self._wandb.define_metric(f"{stage}/*", step_metric=f"{stage}/step")
+      self._wandb_stages.add(stage)
+    self._wandb.log({**data, f"{stage}/step": int(step)})
 
   def event(self, stage: str, message: str, **fields: Any) -> None:
     """Logs a non-scalar event (stage started, skipped, finished) to the JSONL file."""
@@ -75,9 +110,36 @@ class MetricLogger:
     if self._tb is not None:
       self._tb.close()
       self._tb = None
+    if self._wandb is not None:
+      self._wandb.finish()
+      self._wandb = None
     if self._file is not None:
       self._file.close()
       self._file = None
+
+
+def filmstrip(frames, max_frames: int = 8, gap: int = 2) -> np.ndarray:
+  """uint8 [T, H, W, 3] -> uint8 [H, n W + (n - 1) gap, 3]: n = min(T, max_frames) frames, evenly spaced
+  from the first to the last, side by side with white gaps."""
+  frames = np.asarray(frames)
+  if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3 or len(frames) == 0:
+    raise ValueError(f"a clip must be uint8 [T >= 1, H, W, 3], got {frames.dtype} {list(frames.shape)}")
+  idx = np.unique(np.round(np.linspace(0, len(frames) - 1, min(len(frames), max_frames))).astype(int))
+  sep = np.full((frames.shape[1], gap, 3), 255, np.uint8)
+  parts = [p for i in idx for p in (sep, frames[i])][1:]
+  return np.concatenate(parts, axis=1)
+
+
+def _init_wandb(kw: dict, log_dir: pathlib.Path):
+  """wandb.init(**kw) with dir defaulting to log_dir; ImportError naming the extra if wandb is absent."""
+  try:
+    import wandb
+  except ImportError:
+    raise ImportError("W&B logging was asked for (run.wandb) but wandb is not installed: "
+                      "pip install 'wmdagger_jax[wandb]' (or turn run.wandb off)") from None
+  kw.setdefault("dir", str(log_dir))
+  wandb.init(**kw)
+  return wandb
 
 
 def read_metrics(log_dir: str | pathlib.Path, stage: str | None = None) -> list[dict]:

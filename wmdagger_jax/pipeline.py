@@ -278,7 +278,9 @@ def run(config, workdir: str | os.PathLike | None = None, *, echo: Callable[[str
     echo(f"stages not built yet (skipped): {', '.join(not_built)}")
   if is_main:
     workdir.mkdir(parents=True, exist_ok=True)
-  logger = wm_metrics.MetricLogger(workdir / "logs", enabled=is_main)
+  wandb = (dict(project=config.run.wandb_project, name=config.name, config=config.to_dict())
+           if config.run.get("wandb", False) else None)
+  logger = wm_metrics.MetricLogger(workdir / "logs", enabled=is_main, wandb=wandb)
   results = {}
   try:
     for name in wm_config.STAGES:

@@ -141,7 +141,7 @@ def test_export_reads_with_tf_data(tmp_path, exported):
   import tensorflow_datasets as tfds
   d, eps = exported
   ds = tfds.builder("wmdagger_push", data_dir=str(tmp_path / "tfds")).as_dataset(split="train")
-  got = list(ds.as_numpy_iterator())
+  got = list(tfds.as_numpy(ds))  # nested steps datasets become iterables of numpy dicts
   assert len(got) == 5 and isinstance(ds, tf.data.Dataset)
   for ep, ex in zip(eps, got):
     steps = list(ex["steps"])

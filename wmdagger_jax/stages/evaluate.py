@@ -56,8 +56,11 @@ def sim_harness(config, progress=None) -> Callable:
 
 
 def evaluate_methods(config, policy_dir, out_dir, harness: Callable, *, methods=None, log=None,
-                     progress=None, reuse_dir=None, reuse_key: Callable[[str], str] | None = None) -> dict:
+                     progress=None, reuse_dir=None, reuse_key: Callable[[str], str] | None = None,
+                     log_clip: Callable[[str, int, np.ndarray], None] | None = None) -> dict:
   """Runs `harness` for every method; returns results.json's content (also written).
+
+  log_clip(method, i, frames): called with each rollout video written (TensorBoard / W&B images).
 
   reuse_dir / reuse_key: a method whose reuse_dir/methods/<m>.json carries reuse_key(m) (same policy
   inputs, same evaluation config) is copied from there with its videos instead of evaluated again."""
@@ -91,6 +94,8 @@ def evaluate_methods(config, policy_dir, out_dir, harness: Callable, *, methods=
     videos = out.get("videos")
     for i, clip in enumerate([] if videos is None else videos):
       wm_report.write_video(np.asarray(clip, np.uint8), out_dir / "videos" / f"{m}_{i}", scale=2)
+      if log_clip is not None:
+        log_clip(m, i, np.asarray(clip, np.uint8))
     results[m] = {"success": success.tolist(), "length": length.tolist()}
     pipeline.write_json_atomic(done, {**results[m], **({"reuse_key": key} if key is not None else {})})
     if log is not None:
@@ -107,5 +112,6 @@ def run(ctx) -> dict:
   res = evaluate_methods(ctx.config, ctx.input_dir("policy"), ctx.out_dir, harness,
                          log=lambda m, v: ctx.log.write(f"evaluate.{m}", 0, v), progress=ctx.progress,
                          reuse_dir=ctx.workdir / ctx.name,  # the last complete evaluation, if any
-                         reuse_key=lambda m: pipeline.method_fingerprint(ctx.config, ctx.name, m))
+                         reuse_key=lambda m: pipeline.method_fingerprint(ctx.config, ctx.name, m),
+                         log_clip=lambda m, i, clip: ctx.log.clip("evaluate", f"rollout_{m}_{i}", clip))
   return {m: stats.success_summary(r["success"]) for m, r in res["methods"].items()}

@@ -49,9 +49,10 @@ def load_sweeps(workdir) -> dict:
   return out
 
 
-def synthesis_videos(workdir, out_dir, num: int) -> list[str]:
+def synthesis_videos(workdir, out_dir, num: int, log_clip=None) -> list[str]:
   """The first `num` synthesised clips Î_1..Î_2k beside the simulator's frames for the same actions
-  (when the synthesize stage stored them), as out_dir/videos/synthesis_<i>.{mp4,gif}."""
+  (when the synthesize stage stored them), as out_dir/videos/synthesis_<i>.{mp4,gif}; each clip is
+  also passed to log_clip(i, frames) when given (TensorBoard / W&B images)."""
   import numpy as np
   shard = pathlib.Path(workdir) / "synthesize" / "shards" / "shard_00000.npz"
   if num <= 0 or not shard.exists():
@@ -62,13 +63,16 @@ def synthesis_videos(workdir, out_dir, num: int) -> list[str]:
   out = []
   for i in range(len(frames)):
     clip = frames[i] if truth is None else wm_report.side_by_side(frames[i], truth[i])
+    if log_clip is not None:
+      log_clip(i, clip)
     for f in wm_report.write_video(clip, out_dir / "videos" / f"synthesis_{i}", fps=4, scale=2):
       out.append(f"videos/{f.name}")
   return out
 
 
-def build_report(config, workdir, out_dir) -> dict:
-  """The report.json dict of a run directory (videos/figures copied under out_dir)."""
+def build_report(config, workdir, out_dir, log_clip=None) -> dict:
+  """The report.json dict of a run directory (videos/figures copied under out_dir); log_clip(i,
+  frames) receives each synthesised-vs-true clip."""
   workdir, out_dir = pathlib.Path(workdir), pathlib.Path(out_dir)
   results_path = workdir / "evaluate" / "results.json"
   if not results_path.exists():
@@ -95,7 +99,7 @@ def build_report(config, workdir, out_dir) -> dict:
         shutil.copy2(f, dst)
         method = f.stem.rsplit("_", 1)[0]
         videos["rollouts"].setdefault(method, []).append(f"videos/{f.name}")
-  videos["synthesis"] += synthesis_videos(workdir, out_dir, config.eval.num_videos)
+  videos["synthesis"] += synthesis_videos(workdir, out_dir, config.eval.num_videos, log_clip=log_clip)
   for stage in ("collect", "world_model", "synthesize", "filter"):
     src = workdir / stage
     if not src.exists():
@@ -124,7 +128,9 @@ def copy_to_workdir(rep: dict, workdir) -> None:
 
 @pipeline.stage("report", sections=("seed", "sim", "data", "policy", "eval"), deps=("evaluate",))
 def run(ctx) -> dict:
-  rep = build_report(ctx.config, ctx.workdir, ctx.out_dir)
+  # TensorBoard: left the world model's clip, right the simulator's frames for the same actions
+  rep = build_report(ctx.config, ctx.workdir, ctx.out_dir,
+                     log_clip=lambda i, clip: ctx.log.clip("report", f"synthesised_vs_true_{i}", clip))
   wm_report.write_report(rep, ctx.out_dir)
   if ctx.is_main:
     pipeline.write_json_atomic(ctx.workdir / "report.json", rep)
