@@ -256,3 +256,20 @@ def test_policy_stage_trains_each_method(stage_workdir):
   assert a.shape == (2, 4, 8) and np.isfinite(a).all()
   again = stage.run(ctx)  # complete methods are not retrained
   assert again["methods"]["bc"]["steps"] == 20
+
+
+def test_readme_snippet_loads_and_acts(trained):
+  """The README's three lines, run as written (only the folder and the observation are ours)."""
+  import pathlib
+  import re
+  eps, out, _, _, _ = trained
+  readme = (pathlib.Path(__file__).parents[1] / "README.md").read_text()
+  block = re.search(r"```python\n(from wmdagger_jax.policy_training import load_policy\n.*?)```", readme, re.S).group(1)
+  assert len(block.strip().splitlines()) == 3
+  ep = eps[0]
+  scope = {"image": ep["image"][5], "pose": ep["pose"][5], "gripper": ep["gripper"][5]}
+  exec(block.replace('"runs/push/policy/wm_dagger"', repr(str(out))), scope)
+  policy = pt.load_policy(out)
+  assert scope["chunk"].shape == (1, policy.horizon, 8)
+  np.testing.assert_allclose(np.asarray(scope["chunk"]), np.asarray(policy.jitted(ep["image"][5:6], ep["pose"][5:6])),
+                             atol=1e-5)
