@@ -241,6 +241,28 @@ def test_classifier_free_guidance_on_the_ray_map():
     tiny.sample_latents(params["dit"], ctx, cond, key, n, "euler", guidance=2.0)
 
 
+def test_auto_attention_is_xla_off_gpu_and_probes_outside_the_trace():
+  """attention_impl="auto" (the config default) picks cuDNN only on a GPU where a probe runs: here (CPU)
+  the DiT's output equals XLA's bit for bit, and the probe, called while a program is traced, is
+  evaluated at once (a failure is caught there, not staged into the traced program)."""
+  from wmdagger_jax.models import layers
+  spec_x = _spec(p=1, q=2, size=16).dit
+  spec_a = dataclasses.replace(spec_x, attention_impl="auto")
+  spec_x = dataclasses.replace(spec_x, attention_impl="xla")
+  r = np.random.default_rng(1)
+  z, cond = jnp.asarray(r.normal(size=(2, 3, 4, 4, 4)), jnp.float32), jnp.asarray(r.normal(size=(2, 3, 4, 4, 7)), jnp.float32)
+  lam = jnp.asarray([[0.0, 0.3, 0.3]] * 2)
+  graphdef_a, params = nnx.split(VideoDiT(spec_a, rngs=nnx.Rngs(0)))
+  graphdef_x, _ = nnx.split(VideoDiT(spec_x, rngs=nnx.Rngs(0)))
+  params = jax.tree.map(lambda x: x + 0.05 * jax.random.normal(jax.random.key(x.size), x.shape), params)
+  run = lambda g: np.asarray(jax.jit(lambda p: nnx.merge(g, p)(z, cond, lam))(params))
+  np.testing.assert_array_equal(run(graphdef_a), run(graphdef_x))
+  assert layers.attention_implementation("cudnn", jnp.bfloat16) == "xla"  # a GPU-saved choice, loaded on CPU
+  layers._CUDNN_OK.clear()
+  probed = jax.jit(lambda x: x + float(layers._cudnn_works(64, jnp.bfloat16)))(jnp.zeros(()))
+  assert float(probed) == 0.0 and layers._CUDNN_OK == {(64, "bfloat16"): False}  # no cuDNN on a CPU
+
+
 def test_chunked_map_equals_plain_call():
   from wmdagger_jax.models.world_model import _chunked
   x = jnp.arange(46.0).reshape(23, 2)

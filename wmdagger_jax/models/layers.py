@@ -57,8 +57,12 @@ def _cudnn_works(head_dim: int, dtype) -> bool:
   key = (int(head_dim), jnp.dtype(dtype).name)
   if key not in _CUDNN_OK:
     try:
-      x = jnp.ones((1, 128, 1, head_dim), dtype)
-      jax.block_until_ready(jax.jit(lambda a: jax.nn.dot_product_attention(a, a, a, implementation="cudnn"))(x))
+      # evaluated now, also when called while a model is being traced (else it would be staged into
+      # the traced program and a failure would surface only when that program compiles)
+      with jax.ensure_compile_time_eval():
+        x = jnp.ones((1, 128, 1, head_dim), dtype)
+        out = jax.jit(lambda a: jax.nn.dot_product_attention(a, a, a, implementation="cudnn"))(x)
+        jax.block_until_ready(out)
       _CUDNN_OK[key] = True
     except Exception as e:  # noqa: BLE001  (any failure means: use XLA's attention)
       print(f"cuDNN attention unavailable for head_dim={head_dim} {key[1]} ({type(e).__name__}: "
@@ -72,6 +76,8 @@ def attention_implementation(implementation: str | None, dtype, head_dim: int = 
   flash attention on a GPU backend for 16-bit inputs when it runs here (`_cudnn_works`; it
   materialises no N x N score matrix) and XLA's otherwise; None / "xla" / "cudnn" are passed through
   (None: JAX's own default, XLA today)."""
+  if implementation == "cudnn" and jax.default_backend() != "gpu":
+    return "xla"  # a model saved on a GPU with cuDNN attention, loaded where there is none
   if implementation != "auto":
     return implementation
   half = jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
