@@ -23,8 +23,8 @@ import numpy as np
 # Mirrors config.base_config()/apply_tiny() (tests/test_world_model.py checks they agree): ml_collections
 # is not installed on the GPU machine, so the benchmark does not import the config module.
 SIZES = {
-    "gpu": dict(image_size=64, downsample=8, latent_channels=8, base_channels=64, patch_size=1, hidden_size=384,
-                depth=8, num_heads=6, mlp_ratio=4.0, context_frames=2, future_frames=8, batch_size=64,
+    "gpu": dict(image_size=64, downsample=4, latent_channels=8, base_channels=64, patch_size=2, hidden_size=384,
+                depth=8, num_heads=6, mlp_ratio=4.0, context_frames=2, future_frames=16, batch_size=64,
                 sample_batch=256, deviation_steps=8, sample_steps=8, dtype="bfloat16"),
     # the gpu size before 2026-12-13 (the 2026-12-12 figures of BENCHMARKS.md): 128 px, 512 x 12, patch 2
     "gpu128": dict(image_size=128, downsample=8, latent_channels=8, base_channels=64, patch_size=2,

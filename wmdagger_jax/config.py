@@ -69,40 +69,45 @@ def base_config() -> ml_collections.ConfigDict:
       num_demos=20,              # few-shot task demos D kept (successful only)
       play_steps=6000,           # control steps of goal-agnostic play data D_P (5 min at 20 Hz)
       play_episode_steps=200,    # play data is cut into episodes of this many steps
-      play_hold_orientation=0.0,  # fraction of play segments that keep their orientation (pure translations)
+      # fraction of play segments that keep their orientation (pure translations, like the corrective
+      # clips; 0 = every segment turns to a random yaw, as before 2026-12-15)
+      play_hold_orientation=0.5,
       context_frames=2,          # p: clean context frames for the world model
-      future_frames=8,           # q: frames the world model predicts per call
+      future_frames=16,          # q: frames the world model predicts per call (2k: the clip in one call)
       action_mode="relative",    # policy actions: "relative" (inv(T_t) @ T_target) or "absolute"
       rotation_repr="6d",        # policy rotation: "6d" or "quat"
       prefetch=2,                # host-side batches prepared ahead of the device
   ))
   c.tokenizer = ml_collections.ConfigDict(dict(
-      downsample=8,              # spatial factor image -> latent grid (4 or 8)
+      downsample=4,              # spatial factor image -> latent grid (4 or 8)
       latent_channels=8,
       base_channels=64,
       kl_weight=1e-6,
       edge_weight=0.1,           # image-gradient L1 term (perceptual-free sharpness)
-      steps=1000,
+      steps=1500,
       batch_size=64,
       learning_rate=2e-4,
       warmup_steps=200,
       recon="l1",                # per-pixel reconstruction loss: "l1" or "l2"
       weight_decay=0.0,
       ema_decay=0.999,           # EMA of the weights; the EMA weights are the ones used downstream
+      # the EMA as the normalised average of the weights after each update (Adam's bias correction,
+      # training/state.py): the initialisation gets no weight. False: the plain EMA from the init
+      ema_bias_correction=True,
       checkpoint_every=1000,
   ))
   c.world_model = ml_collections.ConfigDict(dict(
       use_play_data=True,        # False = the "w/o play data" ablation
-      patch_size=1,              # latent patch side
+      patch_size=2,              # latent patch side
       hidden_size=384,
       depth=8,
       num_heads=6,
       mlp_ratio=4.0,
       condition="action2image",  # "action2image" ([dO, dD, g]) or "plucker" ([o x d, d, g])
-      condition_frame="world",   # vectors of the ray map in "world" (the paper) or "anchor" camera frame
+      condition_frame="anchor",  # vectors of the ray map in "world" (the paper) or "anchor" camera frame
       # action2image's per-pixel ray shift dD: "unit" (the paper: (d' - d) / |d' - d|, a direction only,
       # 0 for a pure translation) or "raw" (d' - d: its length grows with the rotation)
-      ray_shift="unit",
+      ray_shift="raw",
       # The [t, q, g] that places each frame's camera: "pose" (the frame's own recorded EE pose and
       # gripper: the ray map of frame i describes image i) or "action" (action[i], the target commanded
       # after frame i = roughly the pose of frame i+1: one step ahead of its image; kept to measure it).
@@ -110,13 +115,14 @@ def base_config() -> ml_collections.ConfigDict:
       cond_injection="concat",   # "concat" (channels, GE-Sim), "add" (after patch embedding) or "both"
       attention="full",          # "full" spatio-temporal attention or "factorized" (spatial, then temporal)
       attention_impl="auto",     # "auto" (cuDNN flash attention on a GPU in bf16, XLA otherwise) or "xla"
-      steps=2500,
+      steps=3000,
       batch_size=64,
       learning_rate=3e-4,
       warmup_steps=500,
       weight_decay=0.01,
       grad_clip=1.0,
       ema_decay=0.999,
+      ema_bias_correction=True,
       timestep_sampling="logit_normal",  # "logit_normal" (SD3) or "uniform"
       logit_mean=0.0,
       logit_std=1.0,
@@ -162,7 +168,8 @@ def base_config() -> ml_collections.ConfigDict:
       divergence="auto",
       divergence_margin_db=6.0,
       divergence_psnr=22.0,
-      candidates="pixels,tokenizer,dinov2,dinov2_random",  # encoders measured against sim ground truth
+      # encoders measured against sim ground truth (also "dinov2_random": AUROC 0.68 on 2026-12-13)
+      candidates="pixels,tokenizer,dinov2",
   ))
   c.policy = ml_collections.ConfigDict(dict(
       horizon=16,                # H: actions per predicted chunk
@@ -181,6 +188,7 @@ def base_config() -> ml_collections.ConfigDict:
       color_jitter=0.1,
       grad_clip=1.0,
       ema_decay=0.999,           # the EMA weights are the ones saved for acting
+      ema_bias_correction=True,
       checkpoint_every=1000,
       dagger_rounds=3,           # dagger_oracle: rounds of rollouts relabelled by the scripted expert
       dagger_episodes=64,        # dagger_oracle: policy rollouts per round

@@ -298,10 +298,23 @@ def write_video(frames, path, fps: int = 10, scale: int = 1) -> list[pathlib.Pat
   path = pathlib.Path(path).with_suffix("")
   path.parent.mkdir(parents=True, exist_ok=True)
   mp4, gif = path.with_suffix(".mp4"), path.with_suffix(".gif")
-  video.write_mp4(frames, mp4, fps=fps)
   imgs = [Image.fromarray(f) for f in frames]
   imgs[0].save(gif, save_all=True, append_images=imgs[1:], duration=int(1000 / fps), loop=0)
+  try:
+    video.write_mp4(frames, mp4, fps=fps)
+  except ImportError as e:  # an environment without imageio-ffmpeg (a declared dependency): GIF only
+    _warn_once(f"{e}; writing GIFs only")
+    return [gif]
   return [mp4, gif]
+
+
+_WARNED: set = set()
+
+
+def _warn_once(msg: str) -> None:
+  if msg not in _WARNED:
+    _WARNED.add(msg)
+    print(f"warning: {msg}")
 
 
 def side_by_side(*clips, gap: int = 2):
