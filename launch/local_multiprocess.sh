@@ -5,7 +5,8 @@
 #   launch/local_multiprocess.sh 2 -- python -m wmdagger_jax.train --config configs/push.py:tiny
 #   NUM_DEVICES=2 PORT=12400 launch/local_multiprocess.sh 2 -- python my_script.py
 #
-# Logs: LOG_DIR (default /tmp/wmdagger_mp)/process_<i>.log; the exit code is the first non-zero one.
+# Logs: LOG_DIR (default /tmp/wmdagger_mp)/process_<i>.log. Exit code: 0 when every process exits 0,
+# else the first failing process's (in process order), each failing process named on stderr.
 set -euo pipefail
 n=${1:?usage: local_multiprocess.sh N -- command ...}
 shift
@@ -24,9 +25,10 @@ for ((i = 0; i < n; i++)); do
 done
 rc=0
 for i in "${!pids[@]}"; do
-  if ! wait "${pids[$i]}"; then
-    code=$?
-    echo "process $i exited with $code (log: $log_dir/process_$i.log)" >&2
+  code=0
+  wait "${pids[$i]}" || code=$?  # not `if ! wait`: $? would then be the negation's 0
+  if [ "$code" -ne 0 ]; then
+    echo "process $i (pid ${pids[$i]}) exited with $code (log: $log_dir/process_$i.log)" >&2
     [ "$rc" -eq 0 ] && rc=$code
   fi
 done
