@@ -209,3 +209,29 @@ def test_jax_arrays_and_lazy_iteration(tmp_path, eps):
   assert all(E.episodes_equal(a, b) for a, b in zip(eps[1:], it))
   with pytest.raises(ValueError, match="no round has split 'val'"):
     rlds.iter_episodes(root, split="val")  # checked before the first episode
+
+
+def test_feature_classes_outside_tfds_are_refused_unimported(tmp_path, eps, monkeypatch):
+  d = rlds.write_episodes(str(tmp_path / "ds"), eps)
+  planted = tmp_path / "planted"
+  planted.mkdir()
+  ours = "tensorflow_datasets.core.features.text_feature.Text"
+  evil = "evil_features".ljust(len(ours) - len(".Text"), "_")  # same size: the marker's check passes
+  (planted / f"{evil}.py").write_text(f"open({str(tmp_path / 'ran')!r}, 'w').write('imported')\n")
+  monkeypatch.syspath_prepend(str(planted))
+  p = os.path.join(d, "features.json")
+  spec = open(p).read()
+  open(p, "w").write(spec.replace(ours, f"{evil}.Text", 1))
+  with pytest.raises(ValueError, match=rf"features\.json: feature classes outside TFDS's own \({evil}\.Text\)"):
+    rlds.read_episodes(str(tmp_path / "ds"))
+  assert not (tmp_path / "ran").exists() and evil not in sys.modules
+
+
+def test_altered_shard_lengths_are_caught(tmp_path, eps):
+  d = rlds.write_episodes(str(tmp_path / "ds"), eps)  # one shard of 4 episodes
+  p = os.path.join(d, "dataset_info.json")
+  text = open(p).read()
+  assert text.count('"4"') == 1
+  open(p, "w").write(text.replace('"4"', '"2"'))  # same size: the marker's size check passes
+  with pytest.raises(ValueError, match=r"reads as 2 episodes, but its writer recorded 4"):
+    rlds.read_episodes(str(tmp_path / "ds"))

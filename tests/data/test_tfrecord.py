@@ -78,3 +78,29 @@ def test_damaged_tfrecord_shard(tmp_path, oxe_tfrecord, damage):
   with pytest.raises(ValueError, match="truncated record" if damage == "truncate" else "checksum mismatch"):
     tfrecord.convert_tfrecord_dataset(src, str(tmp_path / "converted"))
   assert tree_hashes(str(tmp_path)) == before  # nothing left behind, source untouched
+
+
+def test_huge_record_length_with_a_valid_checksum(tmp_path):
+  import struct
+  path = str(tmp_path / "x.tfrecord-00000-of-00001")
+  tfrecord.write_tfrecord(path, [b"first record", b"second"])
+  n = struct.pack("<Q", 1 << 60)  # a length no file holds, with its correct checksum
+  with open(path, "ab") as f:
+    f.write(n + struct.pack("<I", tfrecord.masked_crc32c(n)) + b"tail")
+  got = []
+  with pytest.raises(ValueError, match=r"truncated record at byte 50: its length field says 1152921504606846976 bytes, 0 are left"):
+    for r in tfrecord.read_tfrecord(path):
+      got.append(r)
+  assert got == [b"first record", b"second"]
+
+
+def test_converted_dataset_records_its_episode_count(tmp_path, oxe_tfrecord):
+  src, _, defaults = oxe_tfrecord
+  dst = tfrecord.convert_tfrecord_dataset(src, str(tmp_path / "converted"))
+  assert json.load(open(os.path.join(dst, rlds.MARKER)))["split_episodes"] == {"train": 4}
+  info = os.path.join(dst, "dataset_info.json")
+  text = open(info).read()
+  assert text.count('"4"') == 1
+  open(info, "w").write(text.replace('"4"', '"3"'))  # same size
+  with pytest.raises(ValueError, match="reads as 3 episodes, but its writer recorded 4"):
+    rlds.read_episodes(dst, key_map=KEY_MAP, defaults=defaults)

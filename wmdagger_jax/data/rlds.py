@@ -220,8 +220,11 @@ def _write_tfds_dir(d: str, episodes: list[Episode], *, split: str, round_index:
   seal_round(d, round_index=round_index, split=split, num_episodes=len(episodes))
 
 
-def seal_round(d: str, *, round_index: int, split: str | None, num_episodes: int | None) -> None:
-  """fsyncs every file of the folder `d`, then writes the completion marker (sizes, sha256) last."""
+def seal_round(d: str, *, round_index: int, split: str | None, num_episodes: int | None,
+               split_episodes: dict[str, int] | None = None) -> None:
+  """fsyncs every file of the folder `d`, then writes the completion marker (sizes, sha256, and the
+  episodes written: num_episodes of `split`, or split_episodes {split: count}) last; readers compare
+  the episodes they read with it."""
   files = {}
   for name in sorted(os.listdir(d)):
     p = os.path.join(d, name)
@@ -230,6 +233,8 @@ def seal_round(d: str, *, round_index: int, split: str | None, num_episodes: int
     files[name] = {"size": os.path.getsize(p), "sha256": _sha256(p)}
   marker = {"format": FORMAT_VERSION, "round_index": round_index, "split": split,
             "num_episodes": num_episodes, "files": files}
+  if split_episodes is not None:
+    marker["split_episodes"] = dict(split_episodes)
   with open(os.path.join(d, MARKER), "w") as f:
     json.dump(marker, f, indent=1, sort_keys=True)
     f.flush()
@@ -284,6 +289,7 @@ def append_episodes(path: str, episodes: Iterable[Episode], *, split: str = "tra
   if not rounds:
     raise FileNotFoundError(f"{path} holds no complete round; use write_episodes")
   import tensorflow_datasets as tfds
+  check_feature_classes(rounds[0])
   shape = tuple(tfds.builder_from_directory(rounds[0]).info.features["steps"]["observation"]["image"].shape)
   for i, ep in enumerate(episodes):
     if tuple(ep["image"].shape[1:]) != shape:
@@ -383,9 +389,46 @@ def _to_episode(ex: dict, name: str, key_map: dict, defaults: dict) -> Episode:
   return ep
 
 
+TFDS_FEATURE_PREFIX = "tensorflow_datasets."
+
+
+def check_feature_classes(d: str) -> None:
+  """ValueError when d/features.json names a feature class outside TFDS's own package.
+
+  TFDS imports the module of every `pythonClassName` (and legacy `type`) it finds there with
+  importlib, so a dataset could make a reader import any module on sys.path (a planted file runs at
+  read time); only `tensorflow_datasets.*` classes are let through to TFDS."""
+  p = os.path.join(d, "features.json")
+  if not os.path.exists(p):
+    return
+  try:
+    with open(p) as f:
+      spec = json.load(f)
+  except (OSError, ValueError) as e:
+    raise ValueError(f"{p}: unreadable features spec ({e})") from None
+  bad: list[str] = []
+
+  def walk(o):
+    if isinstance(o, dict):
+      for k, v in o.items():
+        if k in ("pythonClassName", "type") and isinstance(v, str) and "." in v \
+            and not v.startswith(TFDS_FEATURE_PREFIX):
+          bad.append(v)
+        walk(v)
+    elif isinstance(o, list):
+      for v in o:
+        walk(v)
+  walk(spec)
+  if bad:
+    raise ValueError(f"{p}: feature classes outside TFDS's own ({', '.join(sorted(set(bad))[:5])}); reading "
+                     f"it would import their modules, so it is refused (only {TFDS_FEATURE_PREFIX}* classes "
+                     f"are read)")
+
+
 def _open_dir(d: str, split: str):
   """The tfds data source of `split` in the folder d, or None when d lacks that split."""
   import tensorflow_datasets as tfds
+  check_feature_classes(d)
   try:
     builder = tfds.builder_from_directory(d)
   except Exception as e:  # tfds raises assorted types for a broken dataset_info.json
@@ -398,9 +441,16 @@ def _open_dir(d: str, split: str):
                      "convert it first with data.tfrecord.convert_tfrecord_dataset(src, dst)")
   try:
     source = builder.as_data_source(split, decoders=_decoders(builder.info.features))
-    len(source)
+    n = len(source)
   except Exception as e:
     raise ValueError(f"{d}: cannot open split {split!r} ({type(e).__name__}: {e})") from None
+  marker = _read_marker(d) or {}
+  recorded = (marker.get("split_episodes") or {}).get(split)
+  if recorded is None and marker.get("split") == split:
+    recorded = marker.get("num_episodes")
+  if recorded is not None and n != recorded:
+    raise ValueError(f"{d}: split {split!r} reads as {n} episodes, but its writer recorded {recorded} in {MARKER} "
+                     f"(dataset_info.json's shardLengths were altered or the shards damaged)")
   return source
 
 

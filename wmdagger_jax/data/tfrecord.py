@@ -30,9 +30,11 @@ def masked_crc32c(data: bytes) -> int:
 
 
 def read_tfrecord(path: str, *, verify_crc: bool = True) -> Iterator[bytes]:
-  """The records of one TFRecord file; ValueError naming the file and offset when it is truncated
-  or a checksum fails."""
+  """The records of one TFRecord file; ValueError naming the file and offset when it is truncated,
+  a checksum fails or a record's length exceeds the bytes left in the file (checked before reading,
+  so a damaged length with a valid checksum never allocates it)."""
   with open(path, "rb") as f:
+    size = os.fstat(f.fileno()).st_size
     offset = 0
     while True:
       header = f.read(12)
@@ -43,6 +45,10 @@ def read_tfrecord(path: str, *, verify_crc: bool = True) -> Iterator[bytes]:
       (length,), (crc_len,) = struct.unpack("<Q", header[:8]), struct.unpack("<I", header[8:])
       if verify_crc and masked_crc32c(header[:8]) != crc_len:
         raise ValueError(f"{path}: corrupt record length at byte {offset} (checksum mismatch)")
+      left = size - offset - 12
+      if length + 4 > left:
+        raise ValueError(f"{path}: truncated record at byte {offset}: its length field says {length} bytes, "
+                         f"{max(left - 4, 0)} are left in the file (a truncated file or a damaged length)")
       data, footer = f.read(length), f.read(4)
       if len(data) < length or len(footer) < 4:
         raise ValueError(f"{path}: truncated record at byte {offset} ({len(data)} of {length} bytes)")
@@ -80,23 +86,30 @@ def convert_tfrecord_dataset(src: str, dst: str, *, verify_crc: bool = True) -> 
   tmp = os.path.join(parent, f".tmp-{os.path.basename(dst)}-{uuid.uuid4().hex[:8]}")
   os.makedirs(tmp)
   try:
-    shards = 0
+    shards, counts = 0, {}
     for name in sorted(os.listdir(src)):
       p = os.path.join(src, name)
       if ".tfrecord-" in name:
         w = ArrayRecordWriter(os.path.join(tmp, name.replace(".tfrecord-", ".array_record-")), "group_size:1")
+        split = name.split(".tfrecord-")[0].rsplit("-", 1)[-1]  # <dataset>-<split>.tfrecord-<shard>
         for r in read_tfrecord(p, verify_crc=verify_crc):
           w.write(r)
+          counts[split] = counts.get(split, 0) + 1
         w.close()
         shards += 1
       elif name != "dataset_info.json" and os.path.isfile(p):
         shutil.copyfile(p, os.path.join(tmp, name))
     if shards == 0:
       raise ValueError(f"{src}: no '*.tfrecord-*' shard files")
+    for sp in info.get("splits", []):  # the source's own count must match the records it holds
+      listed = sum(int(x) for x in sp.get("shardLengths", []))
+      if sp.get("name") in counts and listed != counts[sp["name"]]:
+        raise ValueError(f"{info_path}: split {sp['name']!r} lists {listed} records in shardLengths, its "
+                         f"shards hold {counts[sp['name']]}")
     info["fileFormat"] = "array_record"
     with open(os.path.join(tmp, "dataset_info.json"), "w") as f:
       json.dump(info, f, indent=2)
-    rlds.seal_round(tmp, round_index=0, split=None, num_episodes=None)
+    rlds.seal_round(tmp, round_index=0, split=None, num_episodes=None, split_episodes=counts)
     os.rename(tmp, dst)
   except BaseException:
     shutil.rmtree(tmp, ignore_errors=True)
