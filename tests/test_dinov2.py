@@ -177,3 +177,13 @@ def test_flax_dinov2_matches_transformers(hf_models, variant):
   cfg, params = dinov2_convert.convert(dinov2_convert.read_safetensors(path), image_size=224,
                                        register_variant=variant != "registers")
   assert np.abs(params[("pos_embed",)] - np.asarray(model.pos_embed[...])).max() > 1e-3
+
+
+def test_non_finite_weights_are_refused_at_load(tmp_path):
+  sd = _random_hf_checkpoint(np.random.default_rng(2))
+  sd["encoder.layer.1.mlp.fc1.weight"][3, 5] = np.nan
+  sd["encoder.layer.1.mlp.fc1.weight"][4, 0] = np.inf
+  save_file(sd, str(tmp_path / "model.safetensors"))
+  with pytest.raises(ValueError, match=r"model\.safetensors'?: DINOv2 weight 'encoder\.layer\.1\.mlp\.fc1\.weight' "
+                                       r"holds 2 non-finite values \(NaN/inf\) of 4096"):
+    dinov2.load(tmp_path / "model.safetensors", image_size=28)

@@ -137,6 +137,9 @@ def base_config() -> ml_collections.ConfigDict:
       threshold="mean",          # "mean", "quantile", "fixed" or "none" (= the "w/o Filter" ablation)
       quantile=0.5,
       value=0.0,
+      # the filter stage stops when it keeps fewer than ceil(this x the clips) (0: never): a filter
+      # that keeps nothing would make WM-DAgger plain BC under another name
+      min_kept_fraction=0.01,
       batch_size=256,
       # Ground truth: a clip truly diverges if PSNR(terminal, true terminal) < a threshold: with
       # divergence="auto" (the tokenizer's own PSNR on the true terminal frames) - divergence_margin_db
@@ -383,6 +386,7 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "filter.fallback": _one_of("tokenizer", "pixels"),
     "filter.threshold": _one_of("mean", "quantile", "fixed", "none"),
     "filter.quantile": _in_range(0.0, 1.0),
+    "filter.min_kept_fraction": _in_range(0.0, 1.0),
     "filter.batch_size": _positive_int,
     "filter.divergence": _one_of("auto", "absolute"),
     "filter.divergence_psnr": _positive,

@@ -109,3 +109,43 @@ def test_precision_recall_by_hand():
   assert (pr["tp"], pr["fp"], pr["fn"]) == (2, 1, 1)
   assert pr["precision"] == pytest.approx(2 / 3) and pr["recall"] == pytest.approx(2 / 3)
   assert filtering.precision_recall(np.zeros(3, bool), np.zeros(3, bool))["precision"] is None
+
+
+def test_non_finite_similarities_are_refused():
+  with pytest.raises(ValueError, match=r"2 of 4 similarities are not finite"):
+    filtering.filter_clips(np.array([0.1, np.nan, 0.5, np.inf]), "mean")
+
+
+def test_filter_stage_stops_on_nan_similarities_and_on_too_few_kept(tmp_path, monkeypatch):
+  """The stage, on a synthetic run (6 clips): a NaN similarity, or a filter keeping fewer clips than
+  filter.min_kept_fraction, stops it naming the counts instead of producing a WM-DAgger equal to BC."""
+  from test_policy import make_synthetic_run, tiny_config
+  from wmdagger_jax import pipeline
+  from wmdagger_jax.stages import filter as filter_stage
+  demos = make_synthetic_run(tmp_path, markers=False)[0]
+  cfg = tiny_config()
+  cfg.filter.update(encoder="pixels", candidates="pixels", divergence="absolute")
+  cfg.synthesis.update(continuation_steps=3, shard_size=64)
+  real_encoder = filtering.pixels_encoder
+  run = lambda name: filter_stage.run_filter(cfg, demos, tmp_path / "synthesize", tmp_path / name, None)
+
+  def poisoned(x, enc=real_encoder()):
+    out = np.array(enc.embed(x))
+    out[0] = np.nan
+    return out
+  monkeypatch.setattr(filtering, "pixels_encoder", lambda: filtering.Encoder("pixels", poisoned))
+  (tmp_path / "f1").mkdir()
+  with pytest.raises(pipeline.StageError, match=r"1 of 6 clips have a non-finite similarity \(NaN/inf\) under the "
+                                                r"'pixels' encoder"):
+    run("f1")
+  monkeypatch.setattr(filtering, "pixels_encoder", real_encoder)
+  cfg.filter.update(threshold="fixed", value=2.0)  # above any cosine similarity: keeps nothing
+  (tmp_path / "f2").mkdir()
+  with pytest.raises(pipeline.StageError, match=r"kept 0 of 6 clips, fewer than filter\.min_kept_fraction=0\.01 x 6 = 1"):
+    run("f2")
+  cfg.filter.min_kept_fraction = 0.0  # the check off: an empty D_virtual, as asked
+  (tmp_path / "f3").mkdir()
+  assert run("f3")["num_kept"] == 0
+  cfg.filter.update(threshold="mean", min_kept_fraction=0.01)
+  (tmp_path / "f4").mkdir()
+  assert run("f4")["num_kept"] == 3

@@ -63,8 +63,12 @@ def threshold_value(similarity, mode: str, *, quantile: float = 0.5, value: floa
 
 
 def filter_clips(similarity, mode: str, *, quantile: float = 0.5, value: float = 0.0) -> tuple[np.ndarray, dict]:
-  """keep mask [N] bool (similarity >= threshold) and statistics (JSON-able)."""
+  """keep mask [N] bool (similarity >= threshold) and statistics (JSON-able). ValueError when a
+  similarity is NaN/inf (a NaN mean threshold would keep no clip)."""
   s = np.asarray(similarity, np.float64)
+  if not np.isfinite(s).all():
+    raise ValueError(f"{int((~np.isfinite(s)).sum())} of {s.size} similarities are not finite (NaN/inf): the "
+                     f"clips cannot be ranked")
   thr = threshold_value(s, mode, quantile=quantile, value=value)
   keep = s >= thr
   stats = {"threshold_mode": mode, "threshold": None if not np.isfinite(thr) else thr,

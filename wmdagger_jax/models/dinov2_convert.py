@@ -222,8 +222,16 @@ def convert(raw: dict[str, np.ndarray], *, image_size: int = 224, register_varia
 
 
 def load_model(path, *, image_size: int = 224, register_variant: bool | None = None) -> dinov2_lib.Dinov2:
-  """Reads `path` (a model.safetensors file or a directory holding one) into a Dinov2 module."""
-  cfg, params = convert(read_safetensors(path), image_size=image_size, register_variant=register_variant)
+  """Reads `path` (a model.safetensors file or a directory holding one) into a Dinov2 module.
+  ValueError naming the file and the key when a weight is NaN/inf (it would make every similarity of
+  the filter NaN)."""
+  raw = read_safetensors(path)
+  for key, v in raw.items():
+    v = np.asarray(v)
+    if np.issubdtype(v.dtype, np.floating) and not np.isfinite(v).all():
+      raise ValueError(f"{os.fspath(path)!r}: DINOv2 weight {key!r} holds {int((~np.isfinite(v)).sum())} non-finite "
+                       f"values (NaN/inf) of {v.size}: the weights file is damaged; download it again")
+  cfg, params = convert(raw, image_size=image_size, register_variant=register_variant)
   model = nnx.eval_shape(lambda: dinov2_lib.Dinov2(cfg, rngs=nnx.Rngs(0)))
   state = nnx.state(model, nnx.Param)
   flat = dict(nnx.to_flat_state(state))

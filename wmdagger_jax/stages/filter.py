@@ -24,6 +24,7 @@ every clip of an early world model as divergent, leaving precision/recall/AUROC 
 
 from __future__ import annotations
 
+import math
 import pathlib
 import shutil
 
@@ -131,6 +132,29 @@ def _figures(fig_dir, fid, cand):
     fig.savefig(fig_dir / "similarity_vs_psnr.png", dpi=100)
 
 
+def check_similarities(sim, encoder: str) -> None:
+  """StageError naming how many clips have a NaN/inf similarity [N] and why."""
+  bad = ~np.isfinite(sim)
+  if bad.any():
+    raise pipeline.StageError(
+        f"filter: {int(bad.sum())} of {len(sim)} clips have a non-finite similarity (NaN/inf) under the "
+        f"{encoder!r} encoder: its embeddings of those clips are not finite (non-finite encoder weights or "
+        f"latents). A mean threshold over them is NaN and keeps no clip, which would make WM-DAgger plain BC; "
+        f"check filter.encoder / filter.dinov2_weights and the tokenizer stage's outputs")
+
+
+def check_kept(keep, f) -> None:
+  """StageError when the filter keeps fewer than ceil(filter.min_kept_fraction x N) of the N clips."""
+  n, kept = len(keep), int(np.sum(keep))
+  need = math.ceil(f.min_kept_fraction * n)
+  if kept < need:
+    raise pipeline.StageError(
+        f"filter: kept {kept} of {n} clips, fewer than filter.min_kept_fraction={f.min_kept_fraction} x {n} "
+        f"= {need} (filter.threshold={f.threshold!r}, filter.value={f.value}): WM-DAgger would train on the "
+        f"demos alone, BC under another name. Change filter.threshold / filter.value, or lower "
+        f"filter.min_kept_fraction (0 turns the check off)")
+
+
 def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
   from wmdagger_jax.data import rlds
   f, s = config.filter, config.synthesis
@@ -146,7 +170,9 @@ def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
   name = filtering.resolve_encoder(f)
   enc = _make_encoder(name, config, wm_bundle)
   sim = filtering.similarities(enc, terminal, real, f.batch_size)
+  check_similarities(sim, name)
   keep, stats = filtering.filter_clips(sim, f.threshold, quantile=f.quantile, value=f.value)
+  check_kept(keep, f)
   np.savez(out_dir / "filter.npz", similarity=sim, keep=keep)
 
   kept = np.flatnonzero(keep)
