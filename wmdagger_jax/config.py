@@ -83,7 +83,10 @@ def base_config() -> ml_collections.ConfigDict:
       recon="l1",                # per-pixel reconstruction loss: "l1" or "l2"
       weight_decay=0.0,
       ema_decay=0.999,           # EMA of the weights; the EMA weights are the ones used downstream
-      checkpoint_every=1000,
+      # the EMA as the normalised average of the weights after each update (Adam's bias correction,
+      # training/state.py): the initialisation gets no weight. False: the plain EMA from the init
+      ema_bias_correction=True,
+      checkpoint_every=0,        # steps between checkpoints; 0 = steps / 5 rounded up (training/loop.py)
   ))
   c.world_model = ml_collections.ConfigDict(dict(
       use_play_data=True,        # False = the "w/o play data" ablation
@@ -107,6 +110,7 @@ def base_config() -> ml_collections.ConfigDict:
       weight_decay=0.01,
       grad_clip=1.0,
       ema_decay=0.999,
+      ema_bias_correction=True,
       timestep_sampling="logit_normal",  # "logit_normal" (SD3) or "uniform"
       logit_mean=0.0,
       logit_std=1.0,
@@ -114,7 +118,7 @@ def base_config() -> ml_collections.ConfigDict:
       sampler="euler",           # "euler" or "heun"
       sample_steps=8,
       dtype="bfloat16",          # compute dtype; parameters stay float32
-      checkpoint_every=1000,
+      checkpoint_every=0,        # 0 = steps / 5 rounded up
       sample_every=2000,
   ))
   c.synthesis = ml_collections.ConfigDict(dict(
@@ -167,7 +171,8 @@ def base_config() -> ml_collections.ConfigDict:
       color_jitter=0.1,
       grad_clip=1.0,
       ema_decay=0.999,           # the EMA weights are the ones saved for acting
-      checkpoint_every=1000,
+      ema_bias_correction=True,
+      checkpoint_every=0,        # 0 = steps / 5 rounded up
       dagger_rounds=3,           # dagger_oracle: rounds of rollouts relabelled by the scripted expert
       dagger_episodes=64,        # dagger_oracle: policy rollouts per round
   ))
@@ -206,17 +211,17 @@ def apply_tiny(c: ml_collections.ConfigDict) -> None:
   # batch 16 (32 before) at the same 300 steps: half the compute; 300 x 16 frames are ~3 passes over
   # the ~1,500 frames of demos + play
   c.tokenizer.update(downsample=4, latent_channels=4, base_channels=16, steps=300, batch_size=16,
-                     warmup_steps=20, ema_decay=0.99, checkpoint_every=100)
+                     warmup_steps=20, ema_decay=0.99)
   # 200 steps (600 before: ~10 min alone on 2 cores, the whole budget); sample_every = steps: no
   # mid-training sample images (each a generation pass), only the final ones. Size and batch stay
   # (bench.SIZES["tiny"] mirrors them)
   c.world_model.update(patch_size=2, hidden_size=128, depth=4, num_heads=4, steps=200, batch_size=16, warmup_steps=20,
-                       checkpoint_every=100, sample_every=200, ema_decay=0.99, dtype="float32")
+                       sample_every=200, ema_decay=0.99, dtype="float32")
   # 64 clips (128 before): 2 world-model batches; the filter keeps about half of them
   c.synthesis.update(num_samples=64, deviation_steps=4, batch_size=32, shard_size=64)
   c.filter.update(batch_size=64, candidates="pixels,tokenizer")
   c.policy.update(encoder_channels=(16, 32, 64, 64), hidden_size=256, steps=600, batch_size=64,
-                  warmup_steps=50, ema_decay=0.99, checkpoint_every=300,
+                  warmup_steps=50, ema_decay=0.99,
                   dagger_rounds=1, dagger_episodes=8)
   # on CPU the sim caps envs per jitted call at 8 (sim.expert.safe_batch: XLA:CPU deadlocks); the
   # evaluation compiles one closed-loop rollout for both methods and their videos
@@ -348,7 +353,7 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "tokenizer.recon": _one_of("l1", "l2"),
     "tokenizer.weight_decay": _nonneg,
     "tokenizer.ema_decay": _in_range(0.0, 1.0),
-    "tokenizer.checkpoint_every": _positive_int,
+    "tokenizer.checkpoint_every": _nonneg_int,
     "world_model.patch_size": _positive_int,
     "world_model.hidden_size": _positive_int,
     "world_model.depth": _positive_int,
@@ -372,7 +377,7 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "world_model.sampler": _one_of("euler", "heun"),
     "world_model.sample_steps": _positive_int,
     "world_model.dtype": _one_of("bfloat16", "float32"),
-    "world_model.checkpoint_every": _positive_int,
+    "world_model.checkpoint_every": _nonneg_int,
     "world_model.sample_every": _positive_int,
     "synthesis.num_samples": _positive_int,
     "synthesis.deviation_steps": _positive_int,
@@ -407,7 +412,7 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "policy.color_jitter": _in_range(0.0, 1.0),
     "policy.grad_clip": _positive,
     "policy.ema_decay": _in_range(0.0, 1.0),
-    "policy.checkpoint_every": _positive_int,
+    "policy.checkpoint_every": _nonneg_int,
     "policy.dagger_rounds": _positive_int,
     "policy.dagger_episodes": _positive_int,
     "eval.methods": _csv_of(METHODS),

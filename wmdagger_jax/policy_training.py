@@ -124,7 +124,7 @@ def train_policy(episodes: Sequence[dict], out_dir, config, *, seed: int = 0, lo
     if log is not None:
       log(step, values)
 
-  ckpt = wm_ckpt.Checkpointer(out_dir / "ckpt", max_to_keep=1)
+  ckpt = wm_ckpt.Checkpointer(out_dir / "ckpt", max_to_keep=2)  # 2: a damaged latest falls back to the other
   try:
     state = wm_loop.train_loop(state=state, train_step=step_fn, get_batch=get_batch, num_steps=pc.steps,
                                rng=jax.random.key(seed), checkpointer=ckpt, checkpoint_every=pc.checkpoint_every,
@@ -152,14 +152,15 @@ def _train_step(graphdef, spec: dict, pc, optimizer, schedule, repl, mesh):
   """The jitted train step, shared by every policy of the same architecture and optimiser settings
   (the methods of a run differ only in their data), so it is compiled once per process, not once per
   method (each compile of the tiny step costs seconds to tens of seconds of CPU)."""
-  keys = ("learning_rate", "steps", "warmup_steps", "weight_decay", "grad_clip", "ema_decay", "augment_shift",
-          "color_jitter")
+  keys = ("learning_rate", "steps", "warmup_steps", "weight_decay", "grad_clip", "ema_decay", "ema_bias_correction",
+          "augment_shift", "color_jitter")
   key = (graphdef, json.dumps(spec, sort_keys=True), tuple(float(pc[k]) for k in keys), mesh, repl)
   if key not in _STEP_CACHE:
     if len(_STEP_CACHE) >= 8:
       _STEP_CACHE.clear()
     _STEP_CACHE[key] = wm_steps.make_train_step(make_loss(graphdef, pc), optimizer, ema_decay=pc.ema_decay,
-                                                schedule=schedule, state_sharding=repl)
+                                                ema_bias_correction=pc.ema_bias_correction, schedule=schedule,
+                                                state_sharding=repl)
   return _STEP_CACHE[key]
 
 

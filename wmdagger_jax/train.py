@@ -4,6 +4,8 @@ Intentionally thin: flags -> config -> pipeline.run(config, workdir). Everything
 that tests and notebooks import.
 """
 
+import sys
+
 from absl import app, flags, logging
 from ml_collections import config_flags
 
@@ -29,11 +31,21 @@ def main(argv):
   from wmdagger_jax import parallel  # multi-host initialisation before any device is touched
   parallel.initialize()
   workdir = _WORKDIR.value or pipeline.default_workdir(config)
+  from wmdagger_jax.training import checkpoint, loop
   try:
     results = pipeline.run(config, workdir)
   except pipeline.StageError as e:
     raise app.UsageError(str(e)) from None
+  except loop.TrainingInterrupted as e:  # SIGTERM/SIGINT: checkpointed, the rerun resumes
+    sys.exit(_stopped(str(e), 128 + e.signum))
+  except checkpoint.CheckpointWriteError as e:  # disk full: one line, not orbax's tracebacks
+    sys.exit(_stopped(str(e), 1))
   print("pipeline:", ", ".join(f"{k}={v}" for k, v in results.items()))
+
+
+def _stopped(message: str, code: int) -> int:
+  print(f"stopped: {message}", file=sys.stderr)
+  return code
 
 
 if __name__ == "__main__":

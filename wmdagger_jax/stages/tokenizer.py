@@ -146,8 +146,8 @@ def train_tokenizer(config, frames: np.ndarray, out_dir, *, log=None, progress=N
     return vae_loss(nnx.merge(graphdef, p), batch, rng, kl_weight=cfg.kl_weight, edge_weight=cfg.edge_weight,
                     recon=cfg.recon)
 
-  step_fn = make_train_step(loss_fn, optimizer, ema_decay=cfg.ema_decay, schedule=schedule,
-                            state_sharding=parallel.replicated(mesh))
+  step_fn = make_train_step(loss_fn, optimizer, ema_decay=cfg.ema_decay, ema_bias_correction=cfg.ema_bias_correction,
+                            schedule=schedule, state_sharding=parallel.replicated(mesh))
   sampler = frame_sampler(len(frames), cfg.batch_size, config.seed)
   ckpt = ckpt_lib.Checkpointer(out_dir / "checkpoints")
   try:

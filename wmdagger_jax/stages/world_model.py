@@ -162,7 +162,8 @@ def train_world_model(config, episodes, tokenizer_dir, out_dir, *, log=None, pro
   rep = parallel.replicated(mesh)
   state = jax.device_put(create_train_state(params, optimizer), rep)
   step_fn = make_train_step(make_loss_fn(wm, graphdef, camera, jnp.asarray(hand_eye), cfg), optimizer,
-                            ema_decay=cfg.ema_decay, schedule=schedule, state_sharding=rep)
+                            ema_decay=cfg.ema_decay, ema_bias_correction=cfg.ema_bias_correction, schedule=schedule,
+                            state_sharding=rep)
   sampler = window_sampler(len(train_rows), cfg.batch_size, config.seed)
 
   def get_batch(step):

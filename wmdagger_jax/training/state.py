@@ -54,5 +54,22 @@ def create_train_state(params, optimizer) -> TrainState:
 
 
 def ema_update(ema, params, decay):
-  """ema <- decay * ema + (1 - decay) * params (leaf-wise)."""
+  """ema <- decay * ema + (1 - decay) * params (leaf-wise). `decay` may be a traced scalar."""
   return jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, ema, params)
+
+
+def ema_decay_at(decay: float, count, bias_correction: bool = True):
+  """The decay the `count`-th update (1, 2, ...) applies, as a float32 scalar.
+
+  Without bias correction it is `decay`: after t updates the EMA still holds decay^t of the
+  initialisation (0.999^1000 = 37 %). With it, d_t = decay (1 - decay^(t-1)) / (1 - decay^t) (Adam's
+  bias correction, applied to the running average itself): the EMA after t updates is then exactly
+  sum_i decay^(t-i) params_i / sum_i decay^(t-i), the normalised exponential average of the
+  parameters after each update, with no weight on the initialisation (d_1 = 0: the first update's
+  parameters), and d_t -> decay as t grows."""
+  if not bias_correction or decay == 0.0:
+    return jnp.float32(decay)
+  t = jnp.asarray(count, jnp.float32)
+  log_d = jnp.log(jnp.float32(decay))
+  # 1 - decay^n as -expm1(n log decay): exact for decay near 1, where 1 - decay**n loses digits
+  return jnp.float32(decay) * (-jnp.expm1((t - 1.0) * log_d)) / (-jnp.expm1(t * log_d))

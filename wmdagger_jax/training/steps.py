@@ -16,12 +16,15 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from wmdagger_jax.training.state import TrainState, ema_update
+from wmdagger_jax.training.state import TrainState, ema_decay_at, ema_update
 
 
-def make_train_step(loss_fn: Callable, optimizer, *, ema_decay: float = 0.999, schedule=None,
-                    state_sharding=None, donate: bool = True):
+def make_train_step(loss_fn: Callable, optimizer, *, ema_decay: float = 0.999, ema_bias_correction: bool = False,
+                    schedule=None, state_sharding=None, donate: bool = True):
   """Returns jitted `step(state, batch, base_rng) -> (state, metrics)`.
+
+  ema_bias_correction: the EMA's decay at update t is state.ema_decay_at(ema_decay, t) (no weight on
+  the initialisation) instead of the constant ema_decay; the configs turn it on.
 
   state_sharding: optional sharding (e.g. parallel.replicated(mesh)) for the output state, so that
   parameters stay replicated while the batch is sharded on the data axis. Buffers of `state` are
@@ -35,7 +38,8 @@ def make_train_step(loss_fn: Callable, optimizer, *, ema_decay: float = 0.999, s
     updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     new = TrainState(step=state.step + 1, params=params, opt_state=opt_state,
-                     ema_params=ema_update(state.ema_params, params, ema_decay))
+                     ema_params=ema_update(state.ema_params, params,
+                                           ema_decay_at(ema_decay, state.step + 1, ema_bias_correction)))
     finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
     new = jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, state)
     metrics = dict(metrics, loss=loss, grad_norm=grad_norm, finite=finite.astype(jnp.float32))
