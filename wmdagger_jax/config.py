@@ -12,6 +12,7 @@ Sections (each stage reads its own, DESIGN.md):
 from __future__ import annotations
 
 import math
+import re
 from typing import Any, Callable, Iterable
 
 import ml_collections
@@ -44,7 +45,7 @@ def base_config() -> ml_collections.ConfigDict:
   policy alone took longer than ten minutes; larger budgets (image_size=(128, 128),
   world_model.steps=20000, ...) are one override away."""
   c = ml_collections.ConfigDict()
-  c.name = "push"  # names the default workdir: runs/<name>[_<variant>]
+  c.name = "push"  # names the default workdir: runs/<name>_<variant> (letters, digits, '_', '-', '.')
   c.variant = "gpu"
   c.seed = 0
 
@@ -186,6 +187,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.run = ml_collections.ConfigDict(dict(
       stages="all",              # "all" or a comma-separated subset of STAGES, in pipeline order
       overwrite=False,           # re-run a stage whose config changed (its old outputs are replaced)
+      rerun="",                  # comma-separated stages to build again though complete (repair a damaged one)
       log_every=50,
       progress=True,
   ))
@@ -262,8 +264,26 @@ def _nonneg(v):
 
 def _in_range(lo, hi):
   def check(v):
-    return isinstance(v, (int, float)) and lo <= v <= hi, f"a number in [{lo}, {hi}]"
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and lo <= v <= hi, f"a number in [{lo}, {hi}]"
   return check
+
+
+def _finite(v):
+  return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v), "a finite number"
+
+
+def _ema_decay(v):
+  ok = isinstance(v, (int, float)) and not isinstance(v, bool) and 0.0 <= v < 1.0
+  return ok, "a number in [0.0, 1.0) (at 1.0 the EMA weights used downstream stay the initialisation)"
+
+
+def _run_name(v):
+  ok = isinstance(v, str) and re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", v) is not None and ".." not in v
+  return ok, "a plain name of letters, digits, '_', '-' and '.' (no '/' or '..': it names runs/<name>_<variant>)"
+
+
+def _stage_list(v):
+  return v == "" or _csv_of(STAGES)(v)[0], "'' or a comma-separated list of " + ", ".join(STAGES)
 
 
 def parse_workspace(v):
@@ -322,6 +342,7 @@ def _stages(v):
 
 _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "seed": _nonneg_int,
+    "name": _run_name,
     "variant": _one_of("tiny", "gpu"),
     "sim.task": _one_of(*TASKS),
     "sim.image_size": _image_size,
@@ -352,7 +373,7 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "tokenizer.warmup_steps": _nonneg_int,
     "tokenizer.recon": _one_of("l1", "l2"),
     "tokenizer.weight_decay": _nonneg,
-    "tokenizer.ema_decay": _in_range(0.0, 1.0),
+    "tokenizer.ema_decay": _ema_decay,
     "tokenizer.checkpoint_every": _nonneg_int,
     "world_model.patch_size": _positive_int,
     "world_model.hidden_size": _positive_int,
@@ -370,8 +391,9 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "world_model.warmup_steps": _nonneg_int,
     "world_model.weight_decay": _nonneg,
     "world_model.grad_clip": _positive,
-    "world_model.ema_decay": _in_range(0.0, 1.0),
+    "world_model.ema_decay": _ema_decay,
     "world_model.timestep_sampling": _one_of("logit_normal", "uniform"),
+    "world_model.logit_mean": _finite,
     "world_model.logit_std": _positive,
     "world_model.loss_weighting": _one_of("none", "logit_normal"),
     "world_model.sampler": _one_of("euler", "heun"),
@@ -391,6 +413,7 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "filter.fallback": _one_of("tokenizer", "pixels"),
     "filter.threshold": _one_of("mean", "quantile", "fixed", "none"),
     "filter.quantile": _in_range(0.0, 1.0),
+    "filter.value": _finite,
     "filter.min_kept_fraction": _in_range(0.0, 1.0),
     "filter.batch_size": _positive_int,
     "filter.divergence": _one_of("auto", "absolute"),
@@ -411,7 +434,7 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "policy.augment_shift": _nonneg_int,
     "policy.color_jitter": _in_range(0.0, 1.0),
     "policy.grad_clip": _positive,
-    "policy.ema_decay": _in_range(0.0, 1.0),
+    "policy.ema_decay": _ema_decay,
     "policy.checkpoint_every": _nonneg_int,
     "policy.dagger_rounds": _positive_int,
     "policy.dagger_episodes": _positive_int,
@@ -421,6 +444,7 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "eval.seed": _nonneg_int,
     "eval.num_videos": _nonneg_int,
     "run.stages": _stages,
+    "run.rerun": _stage_list,
     "run.log_every": _positive_int,
 }
 
@@ -444,6 +468,8 @@ _RELATIONS: tuple[tuple[str, Callable[[Any], bool]], ...] = (
     (f"eval.methods: dagger_oracle needs a task whose expert can label any state (one of "
      f"{', '.join(DAGGER_TASKS)}; the others' phase machines cannot follow a policy, baselines/dagger.py)",
      lambda c: "dagger_oracle" not in methods(c) or c.sim.task in DAGGER_TASKS),
+    ("run.rerun must name only stages that run.stages selects",
+     lambda c: set(rerun_stages(c)) <= set(selected_stages(c))),
 )
 
 
@@ -504,6 +530,12 @@ def selected_stages(config) -> tuple[str, ...]:
   if config.run.stages == "all":
     return STAGES
   wanted = {s.strip() for s in config.run.stages.split(",") if s.strip()}
+  return tuple(s for s in STAGES if s in wanted)
+
+
+def rerun_stages(config) -> tuple[str, ...]:
+  """The stages `run.rerun` names (built again though complete), in pipeline order."""
+  wanted = {s.strip() for s in config.run.rerun.split(",") if s.strip()}
   return tuple(s for s in STAGES if s in wanted)
 
 

@@ -11,7 +11,15 @@ On disk, for a run directory DIR:
   DIR/<stage>/           once complete: the partial directory renamed atomically, with `_stage.json`
                          holding the fingerprint, the config values the stage depends on, a summary
                          and timings. A complete stage is skipped.
+  DIR/<stage>.old/       a replaced stage's previous outputs, between the new ones' rename and their
+                         removal (its `_stage.json` is deleted last, so a killed removal stays ours).
   DIR/logs/              metrics.jsonl and TensorBoard events of every stage.
+  DIR/_lock.json         while a run holds DIR (workdir.WorkdirLock): a second run is refused naming it.
+
+Only those names are the pipeline's: a `DIR/<stage>/` or `DIR/<stage>.old/` without `_stage.json`
+(data put there by hand or by notebook 03), or a `DIR/<stage>.partial/` without `_started.json`, is
+never deleted or renamed; the run stops saying what is there. A complete stage is re-run (outputs replaced once the new ones
+are complete) by naming it in `run.rerun`; docs/RELIABILITY.md lists every guarantee.
 
 A stage's fingerprint hashes the seed, the config sections it declares and its dependencies'
 fingerprints, so a changed `policy` section re-runs only `policy` and what follows it. A stage whose
@@ -28,20 +36,17 @@ import importlib
 import json
 import os
 import pathlib
-import shutil
 import sys
 import time
 from typing import Any, Callable, Iterable
 
 from wmdagger_jax import config as wm_config
 from wmdagger_jax import metrics as wm_metrics
+from wmdagger_jax import workdir as wm_workdir
+from wmdagger_jax.workdir import StageError, WorkdirInUse, link_outputs  # noqa: F401  (re-exported)
 
 MARKER = "_stage.json"
 STARTED = "_started.json"
-
-
-class StageError(RuntimeError):
-  """A stage cannot run as asked (config changed, dependency missing); the message says why."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,6 +104,7 @@ class StageContext:
   out_dir: pathlib.Path
   log: wm_metrics.MetricLogger
   is_main: bool = True
+  rerun: bool = False  # named in run.rerun: build afresh, reuse nothing from the stage's last outputs
 
   def input_dir(self, stage_name: str) -> pathlib.Path:
     d = self.workdir / stage_name
@@ -150,11 +156,14 @@ def fingerprints(config, specs: dict[str, StageSpec]) -> dict[str, str]:
     spec = specs.get(name)
     if spec is None or any(d not in fps for d in spec.deps):
       continue
-    payload = {"stage": name, "seed": config.seed, "config": _section_values(config, spec),
-               "deps": {d: fps[d] for d in spec.deps}}
-    blob = json.dumps(payload, sort_keys=True, default=_json_default).encode()
-    fps[name] = hashlib.sha256(blob).hexdigest()[:16]
+    fps[name] = _fingerprint(name, config.seed, _section_values(config, spec), {d: fps[d] for d in spec.deps})
   return fps
+
+
+def _fingerprint(name: str, seed, section_values: dict, dep_fps: dict) -> str:
+  payload = {"stage": name, "seed": seed, "config": section_values, "deps": dep_fps}
+  blob = json.dumps(payload, sort_keys=True, default=_json_default).encode()
+  return hashlib.sha256(blob).hexdigest()[:16]
 
 
 def method_fingerprint(config, stage_name: str, method: str, specs: dict[str, StageSpec] | None = None) -> str:
@@ -169,34 +178,6 @@ def method_fingerprint(config, stage_name: str, method: str, specs: dict[str, St
   return fingerprints(cfg, registered_stages() if specs is None else specs)[stage_name]
 
 
-def link_outputs(src_root: pathlib.Path, dst_root: pathlib.Path, relpaths: Iterable[str]) -> None:
-  """Each of `relpaths` (a file or a directory) of src_root appears under dst_root as hard links
-  (copies where the filesystem refuses), whole or not at all (built beside it, then renamed); a path
-  missing in src_root, or already in dst_root, is skipped. The per-method stages use it to take a
-  method's outputs from their last complete run (workdir/<stage>/, replaced only once this run
-  completes) into out_dir; outputs are only ever replaced by rename, never edited, so a link is safe."""
-  for rel in relpaths:
-    src, dst = pathlib.Path(src_root) / rel, pathlib.Path(dst_root) / rel
-    if dst.exists() or not src.exists():
-      continue
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(f".{dst.name}.link{os.getpid()}")
-    if tmp.exists():
-      shutil.rmtree(tmp) if tmp.is_dir() else tmp.unlink()
-    if src.is_dir():
-      shutil.copytree(src, tmp, copy_function=_link_or_copy, symlinks=True)
-    else:
-      _link_or_copy(src, tmp)
-    os.replace(tmp, dst)
-
-
-def _link_or_copy(src, dst) -> None:
-  try:
-    os.link(src, dst)
-  except OSError:
-    shutil.copy2(src, dst)
-
-
 def _diff(old: dict, new: dict) -> list[str]:
   """Changed keys between the saved config (read back from JSON: tuples are lists) and the live one."""
   new = json.loads(json.dumps(new, default=_json_default))  # the same JSON form as the saved side
@@ -206,8 +187,19 @@ def _diff(old: dict, new: dict) -> list[str]:
 
 
 def stage_status(workdir: pathlib.Path, name: str) -> dict | None:
-  marker = pathlib.Path(workdir) / name / MARKER
-  return json.loads(marker.read_text()) if marker.exists() else None
+  """The completion record (`_stage.json`) of stage `name` in workdir, None if the stage is not
+  complete; StageError naming the file when it is damaged."""
+  return wm_workdir.read_record(
+      pathlib.Path(workdir) / name / MARKER, what=f"the completion record of stage {name!r}",
+      fix=f"Re-run the stage with --config.run.rerun={name} (its outputs are replaced once the new ones "
+          f"are complete), or restore the file.", types={"fingerprint": str, "config": dict})
+
+
+def _started_record(workdir: pathlib.Path, name: str) -> dict | None:
+  return wm_workdir.read_record(
+      workdir / f"{name}.partial" / STARTED, what=f"the start record of an interrupted run of stage {name!r}",
+      fix=f"--config.run.rerun={name} (or run.overwrite=True) discards that interrupted run and starts the "
+          f"stage again.", types={"fingerprint": str})
 
 
 def default_workdir(config) -> pathlib.Path:
@@ -222,6 +214,89 @@ def _is_main_process() -> bool:
     return True
 
 
+def _changed_why(workdir, name, spec, status, config, fps) -> str:
+  """Why a complete stage's fingerprint differs from this config's: the changed keys, the upstream
+  stages re-run since, or a record that no longer matches itself."""
+  changed = _diff(status["config"], _section_values(config, spec))
+  if changed:
+    return "\n    ".join(changed)
+  marker = workdir / name / MARKER
+  dep_fps, seed = status.get("dep_fingerprints"), status.get("seed", config.seed)
+  if not isinstance(dep_fps, dict):  # a record written before dep_fingerprints were kept
+    return f"an upstream stage's outputs changed, or the fingerprint in {marker} was edited"
+  if seed != config.seed:
+    return f"seed: {seed!r} -> {config.seed!r}"
+  ups = [d for d in spec.deps if dep_fps.get(d) != fps[d]]
+  if ups:
+    return f"upstream stage(s) {', '.join(ups)} completed with another config after this one"
+  return (f"the fingerprint in {marker} ({status['fingerprint']}) does not match the config and upstream "
+          f"fingerprints it records ({_fingerprint(name, seed, status['config'], dep_fps)}): the file was "
+          f"edited or damaged. --config.run.rerun={name} rebuilds the stage")
+
+
+def _plan(config, workdir: pathlib.Path, specs, fps) -> tuple[dict[str, str], set[str]]:
+  """{stage: "run" | "skipped" | "not built" | "blocked" | "not selected"} and the stages whose
+  partial directory is discarded before they run; StageError (before any work) for a changed config,
+  a damaged record or a directory the pipeline did not write."""
+  selected = wm_config.selected_stages(config)
+  rerun = set(wm_config.rerun_stages(config))
+  plan: dict[str, str] = {}
+  discard: set[str] = set()
+  for name in wm_config.STAGES:
+    spec = specs.get(name)
+    if name not in selected:
+      plan[name] = "not selected"
+      continue
+    if spec is None:
+      plan[name] = "not built"
+      continue
+    if name not in fps or any(plan.get(d) in ("not built", "blocked") for d in spec.deps):
+      plan[name] = "blocked"
+      continue
+    try:
+      status = stage_status(workdir, name)
+    except StageError:
+      if name not in rerun:
+        raise
+      status = None  # damaged, and to be rebuilt: replaced like any complete stage
+    replace = config.run.overwrite or name in rerun
+    if status is None:
+      wm_workdir.refuse_foreign(workdir / name, MARKER, "is not a completed stage of this pipeline")
+    wm_workdir.refuse_foreign(workdir / f"{name}.old", MARKER, "is not the pipeline's")
+    if status is not None and status["fingerprint"] == fps[name] and name not in rerun:
+      plan[name] = "skipped"
+      continue
+    if status is not None and status["fingerprint"] != fps[name] and not replace:
+      raise StageError(
+          f"stage {name!r} in {workdir} was completed with a different config:\n    "
+          f"{_changed_why(workdir, name, spec, status, config, fps)}\n"
+          f"Use another --workdir, or --config.run.overwrite=True to replace its outputs.")
+    partial = workdir / f"{name}.partial"
+    try:
+      started = _started_record(workdir, name)
+    except StageError:
+      if not replace:
+        raise
+      discard.add(name)  # damaged start record: the interrupted run is discarded
+      started = None
+    if started is None and name not in discard:
+      wm_workdir.refuse_foreign(partial, STARTED, "is not an interrupted run of this pipeline")
+    elif started is not None and started["fingerprint"] != fps[name]:
+      if not replace:
+        raise StageError(
+            f"stage {name!r} has an interrupted run in {partial} started with a different config. "
+            f"Use --config.run.overwrite=True to discard it, or re-run with the config it was started with.")
+      discard.add(name)
+    plan[name] = "run"
+  for name in wm_config.STAGES:
+    if plan[name] == "run":
+      missing = [d for d in specs[name].deps if plan[d] not in ("run", "skipped") and stage_status(workdir, d) is None]
+      if missing:
+        raise StageError(f"stage {name!r} needs {missing}, which are not complete in {workdir}; "
+                         f"select them too (--config.run.stages) or run them first.")
+  return plan, discard
+
+
 def run(config, workdir: str | os.PathLike | None = None, *, echo: Callable[[str], None] = print,
         specs: dict[str, StageSpec] | None = None) -> dict:
   """Runs the selected stages of `config` in `workdir`; returns {stage: status}.
@@ -229,57 +304,40 @@ def run(config, workdir: str | os.PathLike | None = None, *, echo: Callable[[str
   `specs` replaces the registry (tests use it to drive the mechanism with small stages).
   Status per stage: "done" (ran now), "skipped" (complete with the same config), "not built",
   "blocked" (a dependency is not built or not complete), "not selected".
+  The main process holds the workdir's lock (workdir.WorkdirLock) from before the plan to the end:
+  a second run on the same directory is refused naming the first. A read-only workdir is accepted
+  when every selected stage is complete (nothing is written, not even the log).
   """
   wm_config.validate_config(config)
   workdir = pathlib.Path(workdir) if workdir is not None else default_workdir(config)
+  if workdir.exists() and not workdir.is_dir():
+    raise StageError(f"--workdir {workdir} is a file, expected a directory (it is created if missing)")
   specs = registered_stages() if specs is None else specs
   fps = fingerprints(config, specs)
-  selected = wm_config.selected_stages(config)
   is_main = _is_main_process()
-
-  # Refuse changed configs before any work starts.
-  plan: dict[str, str] = {}
-  for name in wm_config.STAGES:
-    spec = specs.get(name)
-    if name not in selected:
-      plan[name] = "not selected"
-    elif spec is None:
-      plan[name] = "not built"
-    elif name not in fps or any(plan.get(d) in ("not built", "blocked") for d in spec.deps):
-      plan[name] = "blocked"
-    else:
-      status = stage_status(workdir, name)
-      partial = workdir / f"{name}.partial" / STARTED
-      if status is not None and status["fingerprint"] == fps[name]:
-        plan[name] = "skipped"
-      elif status is not None and not config.run.overwrite:
-        changed = _diff(status["config"], _section_values(config, spec))
-        why = ("\n    ".join(changed) if changed else "an upstream stage's outputs changed")
-        raise StageError(
-            f"stage {name!r} in {workdir} was completed with a different config:\n    {why}\n"
-            f"Use another --workdir, or --config.run.overwrite=True to replace its outputs.")
-      elif partial.exists() and json.loads(partial.read_text())["fingerprint"] != fps[name] \
-          and not config.run.overwrite:
-        raise StageError(
-            f"stage {name!r} has an interrupted run in {partial.parent} started with a different config. "
-            f"Use --config.run.overwrite=True to discard it, or re-run with the config it was started with.")
-      else:
-        plan[name] = "run"
-  for name in wm_config.STAGES:
-    spec = specs.get(name)
-    if plan[name] == "run":
-      missing = [d for d in spec.deps if plan[d] not in ("run", "skipped") and stage_status(workdir, d) is None]
-      if missing:
-        raise StageError(f"stage {name!r} needs {missing}, which are not complete in {workdir}; "
-                         f"select them too (--config.run.stages) or run them first.")
-
+  lock, created, read_only = wm_workdir.WorkdirLock(workdir, warn=echo), not workdir.exists(), None
+  if is_main:
+    try:
+      workdir.mkdir(parents=True, exist_ok=True)
+      lock.acquire()
+    except OSError as e:
+      read_only = e
+  try:
+    plan, discard = _plan(config, workdir, specs, fps)
+    todo = [n for n, s in plan.items() if s == "run"]
+    if read_only is not None and todo:
+      raise StageError(f"{workdir} is not writable ({read_only.strerror or read_only}) and stages "
+                       f"{', '.join(todo)} need to run: make it writable, or copy it and pass the copy as --workdir")
+  except BaseException:
+    lock.release()
+    if created and is_main and workdir.is_dir() and not any(workdir.iterdir()):
+      workdir.rmdir()  # refused before any work: leave no empty directory behind
+    raise
   not_built = [n for n, s in plan.items() if s == "not built"]
   if not_built:
     echo(f"stages not built yet (skipped): {', '.join(not_built)}")
-  if is_main:
-    workdir.mkdir(parents=True, exist_ok=True)
-  logger = wm_metrics.MetricLogger(workdir / "logs", enabled=is_main)
   results = {}
+  logger = wm_metrics.MetricLogger(workdir / "logs", enabled=is_main and bool(todo))
   try:
     for name in wm_config.STAGES:
       if plan[name] != "run":
@@ -291,45 +349,58 @@ def run(config, workdir: str | os.PathLike | None = None, *, echo: Callable[[str
       for d in specs[name].deps:
         if stage_status(workdir, d) is None:
           raise StageError(f"stage {name!r} needs {d!r}, which did not complete")
-      _run_stage(specs[name], config, workdir, fps[name], logger, is_main, echo)
+      _run_stage(specs[name], config, workdir, fps, logger, is_main, echo, discard=name in discard,
+                 rerun=name in wm_config.rerun_stages(config))
       results[name] = "done"
   finally:
     logger.close()
+    lock.release()
   return results
 
 
-def _run_stage(spec: StageSpec, config, workdir: pathlib.Path, fp: str, logger, is_main: bool, echo) -> None:
+def _run_stage(spec: StageSpec, config, workdir: pathlib.Path, fps: dict, logger, is_main: bool, echo, *,
+               discard: bool = False, rerun: bool = False) -> None:
+  fp = fps[spec.name]
   final = workdir / spec.name
   partial = workdir / f"{spec.name}.partial"
+  old = workdir / f"{spec.name}.old"
+  started = partial / STARTED
   if is_main:
-    started = partial / STARTED
-    if partial.exists() and (not started.exists() or json.loads(started.read_text())["fingerprint"] != fp):
-      shutil.rmtree(partial)  # only reached with run.overwrite=True (checked in run())
+    if discard:  # only with run.overwrite / run.rerun (checked in _plan)
+      wm_workdir.remove_tree(partial, STARTED)
     partial.mkdir(parents=True, exist_ok=True)
     if not started.exists():
       write_json_atomic(started, {"stage": spec.name, "fingerprint": fp,
                                   "started_at": datetime.datetime.now().isoformat(timespec="seconds")})
-  resumed = any(p.name != STARTED for p in partial.iterdir()) if partial.exists() else False
-  echo(f"[{spec.name}] {'resuming' if resumed else 'running'} -> {final}")
-  logger.event(spec.name, "start", fingerprint=fp, resumed=resumed)
-  ctx = StageContext(spec.name, config, workdir, partial, logger, is_main)
-  t0, c0 = time.time(), time.process_time()
-  summary = spec.fn(ctx) or {}
-  seconds, cpu_seconds = time.time() - t0, time.process_time() - c0
+  # a run killed between writing the completion record and the rename: only the rename is left
+  done = wm_workdir.read_record(partial / MARKER, what=f"the completion record of stage {spec.name!r}",
+                                fix=f"Remove {partial / MARKER}; the stage then finishes again.")
+  if done is not None and done["fingerprint"] == fp:
+    echo(f"[{spec.name}] completed before an interrupt: moving it into place")
+    summary, seconds, cpu_seconds = done.get("summary", {}), done.get("seconds", 0.0), 0.0
+  else:
+    resumed = any(p.name != STARTED for p in partial.iterdir()) if partial.exists() else False
+    echo(f"[{spec.name}] {'resuming' if resumed else 'running'} -> {final}")
+    logger.event(spec.name, "start", fingerprint=fp, resumed=resumed)
+    ctx = StageContext(spec.name, config, workdir, partial, logger, is_main, rerun=rerun)
+    t0, c0 = time.time(), time.process_time()
+    try:
+      summary = spec.fn(ctx) or {}
+    except BaseException as e:
+      logger.event(spec.name, "stopped", error=f"{type(e).__name__}: {e}"[:500])
+      raise
+    seconds, cpu_seconds = time.time() - t0, time.process_time() - c0
+    if is_main:
+      write_json_atomic(partial / MARKER, {
+          "stage": spec.name, "fingerprint": fp, "config": _section_values(config, spec), "seed": config.seed,
+          "deps": list(spec.deps), "dep_fingerprints": {d: fps[d] for d in spec.deps}, "summary": summary,
+          "seconds": round(seconds, 2), "finished_at": datetime.datetime.now().isoformat(timespec="seconds")})
   if is_main:
-    write_json_atomic(partial / MARKER, {
-        "stage": spec.name, "fingerprint": fp, "config": _section_values(config, spec),
-        "deps": list(spec.deps), "summary": summary, "seconds": round(seconds, 2),
-        "finished_at": datetime.datetime.now().isoformat(timespec="seconds")})
-    old = None
-    if final.exists():  # overwrite: keep the old outputs until the new ones are in place
-      old = workdir / f"{spec.name}.old"
-      if old.exists():
-        shutil.rmtree(old)
+    wm_workdir.remove_tree(old, MARKER)  # a leftover of a promotion or removal that was killed
+    if final.exists() or final.is_symlink():  # replaced: keep the old outputs until the new ones are in place
       os.replace(final, old)
     os.replace(partial, final)
-    if old is not None:
-      shutil.rmtree(old)
+    wm_workdir.remove_tree(old, MARKER)
   logger.event(spec.name, "done", seconds=round(seconds, 2), summary=summary)
   # CPU seconds of this process (all its threads): on a shared machine the wall time says more about
   # the other jobs than about the stage

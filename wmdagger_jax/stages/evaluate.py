@@ -106,6 +106,6 @@ def run(ctx) -> dict:
   harness = sim_harness(ctx.config, progress=ctx.progress)  # a bar over each method's episode batches
   res = evaluate_methods(ctx.config, ctx.input_dir("policy"), ctx.out_dir, harness,
                          log=lambda m, v: ctx.log.write(f"evaluate.{m}", 0, v), progress=ctx.progress,
-                         reuse_dir=ctx.workdir / ctx.name,  # the last complete evaluation, if any
+                         reuse_dir=None if ctx.rerun else ctx.workdir / ctx.name,  # the last complete one
                          reuse_key=lambda m: pipeline.method_fingerprint(ctx.config, ctx.name, m))
   return {m: stats.success_summary(r["success"]) for m, r in res["methods"].items()}

@@ -98,7 +98,7 @@ def run_variant(ctx, method: str) -> pathlib.Path:
     sec, name = key.split(".")
     cfg[sec][name] = value
   cfg.run.stages = "collect,tokenizer,world_model,synthesize,filter"
-  cfg.run.overwrite = False
+  cfg.run.overwrite, cfg.run.rerun = False, ""
   cfg.lock()
   sub = ctx.out_dir / "variants" / method
   from wmdagger_jax import sweep
@@ -135,7 +135,7 @@ def _reusable(ctx, method: str, key: str) -> bool:
   """Links `method`'s policy (and its `_aux_dirs`) from this stage's previous complete outputs if it
   was trained with the same inputs (`reuse_key`); True if it did."""
   meta = ctx.workdir / ctx.name / method / policy_training.META_FILE
-  if not meta.exists() or json.loads(meta.read_text()).get("reuse_key") != key:
+  if ctx.rerun or not meta.exists() or json.loads(meta.read_text()).get("reuse_key") != key:
     return False
   pipeline.link_outputs(ctx.workdir / ctx.name, ctx.out_dir, [*_aux_dirs(method), method])  # policy.json last
   return True
