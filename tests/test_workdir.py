@@ -286,3 +286,17 @@ def test_every_float_key_refuses_nan_and_inf():
       (cfg[sec] if sec else cfg)[name] = bad
       with pytest.raises(wm_config.ConfigError, match=key.replace(".", r"\.")):
         wm_config.validate_config(cfg)
+
+
+def test_a_torn_metrics_line_of_a_killed_run_is_ended_and_skipped(tmp_path, caplog):
+  from wmdagger_jax import metrics
+  log = metrics.MetricLogger(tmp_path, tensorboard=False)
+  log.write("tokenizer", 10, {"loss": 1.0})
+  log.close()
+  with open(tmp_path / "metrics.jsonl", "a") as f:
+    f.write('{"stage": "tokenizer", "step": 20, "lo')  # killed mid-line
+  log = metrics.MetricLogger(tmp_path, tensorboard=False)  # the resumed run
+  log.write("tokenizer", 30, {"loss": 0.5})
+  log.close()
+  assert [r["step"] for r in metrics.read_metrics(tmp_path)] == [10, 30]
+  assert any("torn line" in r.getMessage() for r in caplog.records)

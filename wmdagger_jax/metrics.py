@@ -1,12 +1,15 @@
 """Metric logging: one JSONL file and TensorBoard event files (tensorboardX, no TensorFlow).
 
 Written by process 0 only. Every scalar is checked for NaN/inf when logged, and a non-finite value is
-reported in the record (`"nonfinite": [...]`) so that a run's log shows when it went wrong.
+reported in the record (`"nonfinite": [...]`) so that a run's log shows when it went wrong. A run
+killed mid-line leaves a torn last line: the next run ends it before appending, and `read_metrics`
+skips such a line with a warning.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import math
 import pathlib
 import time
@@ -35,7 +38,11 @@ class MetricLogger:
     if not enabled:
       return
     self.log_dir.mkdir(parents=True, exist_ok=True)
-    self._file = open(self.log_dir / "metrics.jsonl", "a", encoding="utf-8")
+    path = self.log_dir / "metrics.jsonl"
+    torn = path.exists() and path.stat().st_size > 0 and _last_byte(path) != b"\n"
+    self._file = open(path, "a", encoding="utf-8")
+    if torn:  # a run killed mid-write: keep its torn line on a line of its own
+      self._file.write("\n")
     if tensorboard:
       try:
         from tensorboardX import SummaryWriter  # lazy: optional on the GPU image
@@ -80,15 +87,27 @@ class MetricLogger:
       self._file = None
 
 
+def _last_byte(path: pathlib.Path) -> bytes:
+  with open(path, "rb") as f:
+    f.seek(-1, 2)
+    return f.read(1)
+
+
 def read_metrics(log_dir: str | pathlib.Path, stage: str | None = None) -> list[dict]:
-  """The records of `log_dir/metrics.jsonl` (of one stage if given), in order."""
+  """The records of `log_dir/metrics.jsonl` (of one stage if given), in order; a torn line (a killed
+  run's last) is skipped with a warning."""
   path = pathlib.Path(log_dir) / "metrics.jsonl"
   if not path.exists():
     return []
   out = []
   for line in path.read_text(encoding="utf-8").splitlines():
     if line.strip():
-      rec = json.loads(line)
+      try:
+        rec = json.loads(line)
+      except ValueError:
+        logging.getLogger(__name__).warning("%s: skipping a torn line (a run killed while writing it): %.80s",
+                                            path, line)
+        continue
       if stage is None or rec.get("stage") == stage:
         out.append(rec)
   return out
