@@ -101,16 +101,18 @@ def test_damaged_latest_checkpoint_falls_back_and_is_set_aside(tmp_path, caplog)
 
 
 def test_disk_full_is_one_message(tmp_path, monkeypatch, caplog):
-  """orbax's disk-full failure as it looks (an absl ERROR with the traceback per save thread, then this
-  ValueError): CheckpointWriteError, one message, and none of those tracebacks logged."""
+  """orbax's disk-full failure as it looks (an absl ERROR with the traceback per save thread, asyncio's
+  per unretrieved write task, then this ValueError): CheckpointWriteError, one message, and none of
+  those tracebacks logged."""
   msg = ('RESOURCE_EXHAUSTED: Error writing "w/0" in OCDBT database at local file "...": Failed to write 4276224 '
          "bytes to file 4: No space left on device [os_error_code='28']")
 
   def full_disk(self, *a, **kw):
     try:
       raise ValueError(msg)
-    except ValueError:
+    except ValueError as e:
       logging.getLogger("absl").exception("_SignalingThread.run() raised an exception: %s", msg)
+      logging.getLogger("asyncio").error("Task exception was never retrieved", exc_info=(ValueError, e, None))
       raise
   monkeypatch.setattr(ocp.CheckpointManager, "save", full_disk)
   with caplog.at_level(logging.WARNING):
@@ -118,7 +120,7 @@ def test_disk_full_is_one_message(tmp_path, monkeypatch, caplog):
                                                    r".*d: free space there .* training starts again") as e:
       _run(6, tmp_path / "d")
   assert "\n" not in str(e.value) and e.value.__cause__ is None
-  assert not [r for r in caplog.records if "raised an exception" in r.getMessage()]
+  assert not [r for r in caplog.records if "raised an exception" in r.getMessage() or "never retrieved" in r.getMessage()]
   assert ckpt_lib._is_disk_full(e.value)
 
 

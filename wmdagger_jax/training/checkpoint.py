@@ -43,8 +43,9 @@ def _is_disk_full(e: BaseException) -> bool:
 
 
 class _DropDiskFullTracebacks(logging.Filter):
-  """orbax logs every failing save thread's traceback (hundreds of lines for one full disk); the error
-  itself reaches the caller as CheckpointWriteError, so those records are dropped."""
+  """orbax logs every failing save thread's traceback, and asyncio each of its unretrieved write
+  tasks' (563 lines for the tiny tokenizer's first checkpoint on a full disk); the error itself
+  reaches the caller as CheckpointWriteError, so those records are dropped."""
 
   def filter(self, record: logging.LogRecord) -> bool:
     exc = record.exc_info[1] if record.exc_info else None
@@ -60,7 +61,7 @@ class Checkpointer:
     options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, save_interval_steps=save_interval_steps,
                                            create=True, cleanup_tmp_directories=True)
     self._mgr = ocp.CheckpointManager(self.directory, options=options, item_names=("state", "meta"))
-    for name in ("absl", "orbax"):
+    for name in ("absl", "orbax", "asyncio"):
       if _FILTER not in logging.getLogger(name).filters:
         logging.getLogger(name).addFilter(_FILTER)
     self._saving = None
