@@ -262,10 +262,10 @@ def _plan(config, workdir: pathlib.Path, specs, fps) -> tuple[dict[str, str], se
     replace = config.run.overwrite or name in rerun
     if status is None:
       wm_workdir.refuse_foreign(workdir / name, MARKER, "is not a completed stage of this pipeline")
-    wm_workdir.refuse_foreign(workdir / f"{name}.old", MARKER, "is not the pipeline's")
     if status is not None and status["fingerprint"] == fps[name] and name not in rerun:
       plan[name] = "skipped"
       continue
+    wm_workdir.refuse_foreign(workdir / f"{name}.old", MARKER, "is not the pipeline's")
     if status is not None and status["fingerprint"] != fps[name] and not replace:
       raise StageError(
           f"stage {name!r} in {workdir} was completed with a different config:\n    "
