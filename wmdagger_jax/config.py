@@ -12,6 +12,7 @@ Sections (each stage reads its own, DESIGN.md):
 from __future__ import annotations
 
 import math
+import re
 from typing import Any, Callable, Iterable
 
 import ml_collections
@@ -49,7 +50,7 @@ def base_config() -> ml_collections.ConfigDict:
   policy alone took longer than ten minutes; larger budgets (image_size=(128, 128),
   world_model.steps=20000, ...) are one override away."""
   c = ml_collections.ConfigDict()
-  c.name = "push"  # names the default workdir: runs/<name>[_<variant>]
+  c.name = "push"  # names the default workdir: runs/<name>_<variant> (letters, digits, '_', '-', '.')
   c.variant = "gpu"
   c.seed = 0
 
@@ -94,7 +95,7 @@ def base_config() -> ml_collections.ConfigDict:
       # the EMA as the normalised average of the weights after each update (Adam's bias correction,
       # training/state.py): the initialisation gets no weight. False: the plain EMA from the init
       ema_bias_correction=True,
-      checkpoint_every=1000,
+      checkpoint_every=0,        # steps between checkpoints; 0 = steps / 5 rounded up (training/loop.py)
   ))
   c.world_model = ml_collections.ConfigDict(dict(
       use_play_data=True,        # False = the "w/o play data" ablation
@@ -134,7 +135,7 @@ def base_config() -> ml_collections.ConfigDict:
       cond_dropout=0.0,
       guidance=1.0,
       dtype="bfloat16",          # compute dtype; parameters stay float32
-      checkpoint_every=1000,
+      checkpoint_every=0,        # 0 = steps / 5 rounded up
       sample_every=2000,
   ))
   c.synthesis = ml_collections.ConfigDict(dict(
@@ -160,6 +161,9 @@ def base_config() -> ml_collections.ConfigDict:
       threshold="mean",          # "mean", "quantile", "fixed" or "none" (= the "w/o Filter" ablation)
       quantile=0.5,
       value=0.0,
+      # the filter stage stops when it keeps fewer than ceil(this x the clips) (0: never): a filter
+      # that keeps nothing would make WM-DAgger plain BC under another name
+      min_kept_fraction=0.01,
       batch_size=256,
       # Ground truth: a clip truly diverges if PSNR(terminal, true terminal) < a threshold: with
       # divergence="auto" (the tokenizer's own PSNR on the true terminal frames) - divergence_margin_db
@@ -189,7 +193,7 @@ def base_config() -> ml_collections.ConfigDict:
       grad_clip=1.0,
       ema_decay=0.999,           # the EMA weights are the ones saved for acting
       ema_bias_correction=True,
-      checkpoint_every=1000,
+      checkpoint_every=0,        # 0 = steps / 5 rounded up
       dagger_rounds=3,           # dagger_oracle: rounds of rollouts relabelled by the scripted expert
       dagger_episodes=64,        # dagger_oracle: policy rollouts per round
   ))
@@ -203,6 +207,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.run = ml_collections.ConfigDict(dict(
       stages="all",              # "all" or a comma-separated subset of STAGES, in pipeline order
       overwrite=False,           # re-run a stage whose config changed (its old outputs are replaced)
+      rerun="",                  # comma-separated stages to build again though complete (repair a damaged one)
       log_every=50,
       progress=True,
       wandb=False,               # also log to Weights & Biases (pip install 'wmdagger_jax[wandb]'); off by default
@@ -230,17 +235,17 @@ def apply_tiny(c: ml_collections.ConfigDict) -> None:
   # batch 16 (32 before) at the same 300 steps: half the compute; 300 x 16 frames are ~3 passes over
   # the ~1,500 frames of demos + play
   c.tokenizer.update(downsample=4, latent_channels=4, base_channels=16, steps=300, batch_size=16,
-                     warmup_steps=20, ema_decay=0.99, checkpoint_every=100)
+                     warmup_steps=20, ema_decay=0.99)
   # 200 steps (600 before: ~10 min alone on 2 cores, the whole budget); sample_every = steps: no
   # mid-training sample images (each a generation pass), only the final ones. Size and batch stay
   # (bench.SIZES["tiny"] mirrors them)
   c.world_model.update(patch_size=2, hidden_size=128, depth=4, num_heads=4, steps=200, batch_size=16, warmup_steps=20,
-                       checkpoint_every=100, sample_every=200, ema_decay=0.99, dtype="float32")
+                       sample_every=200, ema_decay=0.99, dtype="float32")
   # 64 clips (128 before): 2 world-model batches; the filter keeps about half of them
   c.synthesis.update(num_samples=64, deviation_steps=4, batch_size=32, shard_size=64)
   c.filter.update(batch_size=64, candidates="pixels,tokenizer")
   c.policy.update(encoder_channels=(16, 32, 64, 64), hidden_size=256, steps=600, batch_size=64,
-                  warmup_steps=50, ema_decay=0.99, checkpoint_every=300,
+                  warmup_steps=50, ema_decay=0.99,
                   dagger_rounds=1, dagger_episodes=8)
   # on CPU the sim caps envs per jitted call at 8 (sim.expert.safe_batch: XLA:CPU deadlocks); the
   # evaluation compiles one closed-loop rollout for both methods and their videos
@@ -281,8 +286,26 @@ def _nonneg(v):
 
 def _in_range(lo, hi):
   def check(v):
-    return isinstance(v, (int, float)) and lo <= v <= hi, f"a number in [{lo}, {hi}]"
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and lo <= v <= hi, f"a number in [{lo}, {hi}]"
   return check
+
+
+def _finite(v):
+  return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v), "a finite number"
+
+
+def _ema_decay(v):
+  ok = isinstance(v, (int, float)) and not isinstance(v, bool) and 0.0 <= v < 1.0
+  return ok, "a number in [0.0, 1.0) (at 1.0 the EMA weights used downstream stay the initialisation)"
+
+
+def _run_name(v):
+  ok = isinstance(v, str) and re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", v) is not None and ".." not in v
+  return ok, "a plain name of letters, digits, '_', '-' and '.' (no '/' or '..': it names runs/<name>_<variant>)"
+
+
+def _stage_list(v):
+  return v == "" or _csv_of(STAGES)(v)[0], "'' or a comma-separated list of " + ", ".join(STAGES)
 
 
 def parse_workspace(v):
@@ -341,6 +364,7 @@ def _stages(v):
 
 _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "seed": _nonneg_int,
+    "name": _run_name,
     "variant": _one_of("tiny", "gpu"),
     "sim.task": _one_of(*TASKS),
     "sim.image_size": _image_size,
@@ -372,8 +396,8 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "tokenizer.warmup_steps": _nonneg_int,
     "tokenizer.recon": _one_of("l1", "l2"),
     "tokenizer.weight_decay": _nonneg,
-    "tokenizer.ema_decay": _in_range(0.0, 1.0),
-    "tokenizer.checkpoint_every": _positive_int,
+    "tokenizer.ema_decay": _ema_decay,
+    "tokenizer.checkpoint_every": _nonneg_int,
     "world_model.patch_size": _positive_int,
     "world_model.hidden_size": _positive_int,
     "world_model.depth": _positive_int,
@@ -392,8 +416,9 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "world_model.warmup_steps": _nonneg_int,
     "world_model.weight_decay": _nonneg,
     "world_model.grad_clip": _positive,
-    "world_model.ema_decay": _in_range(0.0, 1.0),
+    "world_model.ema_decay": _ema_decay,
     "world_model.timestep_sampling": _one_of("logit_normal", "uniform"),
+    "world_model.logit_mean": _finite,
     "world_model.logit_std": _positive,
     "world_model.loss_weighting": _one_of("none", "logit_normal"),
     "world_model.sampler": _one_of("euler", "heun"),
@@ -401,7 +426,7 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "world_model.cond_dropout": _in_range(0.0, 0.5),
     "world_model.guidance": _in_range(0.0, 10.0),
     "world_model.dtype": _one_of("bfloat16", "float32"),
-    "world_model.checkpoint_every": _positive_int,
+    "world_model.checkpoint_every": _nonneg_int,
     "world_model.sample_every": _positive_int,
     "synthesis.num_samples": _positive_int,
     "synthesis.deviation_steps": _positive_int,
@@ -416,6 +441,8 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "filter.fallback": _one_of("tokenizer", "pixels"),
     "filter.threshold": _one_of("mean", "quantile", "fixed", "none"),
     "filter.quantile": _in_range(0.0, 1.0),
+    "filter.value": _finite,
+    "filter.min_kept_fraction": _in_range(0.0, 1.0),
     "filter.batch_size": _positive_int,
     "filter.divergence": _one_of("auto", "absolute"),
     "filter.divergence_psnr": _positive,
@@ -435,8 +462,8 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "policy.augment_shift": _nonneg_int,
     "policy.color_jitter": _in_range(0.0, 1.0),
     "policy.grad_clip": _positive,
-    "policy.ema_decay": _in_range(0.0, 1.0),
-    "policy.checkpoint_every": _positive_int,
+    "policy.ema_decay": _ema_decay,
+    "policy.checkpoint_every": _nonneg_int,
     "policy.dagger_rounds": _positive_int,
     "policy.dagger_episodes": _positive_int,
     "eval.methods": _csv_of(METHODS),
@@ -445,6 +472,7 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "eval.seed": _nonneg_int,
     "eval.num_videos": _nonneg_int,
     "run.stages": _stages,
+    "run.rerun": _stage_list,
     "run.log_every": _positive_int,
 }
 
@@ -470,6 +498,8 @@ _RELATIONS: tuple[tuple[str, Callable[[Any], bool]], ...] = (
     (f"eval.methods: dagger_oracle needs a task whose expert can label any state (one of "
      f"{', '.join(DAGGER_TASKS)}; the others' phase machines cannot follow a policy, baselines/dagger.py)",
      lambda c: "dagger_oracle" not in methods(c) or c.sim.task in DAGGER_TASKS),
+    ("run.rerun must name only stages that run.stages selects",
+     lambda c: set(rerun_stages(c)) <= set(selected_stages(c))),
 )
 
 
@@ -530,6 +560,12 @@ def selected_stages(config) -> tuple[str, ...]:
   if config.run.stages == "all":
     return STAGES
   wanted = {s.strip() for s in config.run.stages.split(",") if s.strip()}
+  return tuple(s for s in STAGES if s in wanted)
+
+
+def rerun_stages(config) -> tuple[str, ...]:
+  """The stages `run.rerun` names (built again though complete), in pipeline order."""
+  wanted = {s.strip() for s in config.run.rerun.split(",") if s.strip()}
   return tuple(s for s in STAGES if s in wanted)
 
 

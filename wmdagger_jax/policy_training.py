@@ -124,7 +124,7 @@ def train_policy(episodes: Sequence[dict], out_dir, config, *, seed: int = 0, lo
     if log is not None:
       log(step, values)
 
-  ckpt = wm_ckpt.Checkpointer(out_dir / "ckpt", max_to_keep=1)
+  ckpt = wm_ckpt.Checkpointer(out_dir / "ckpt", max_to_keep=2)  # 2: a damaged latest falls back to the other
   try:
     state = wm_loop.train_loop(state=state, train_step=step_fn, get_batch=get_batch, num_steps=pc.steps,
                                rng=jax.random.key(seed), checkpointer=ckpt, checkpoint_every=pc.checkpoint_every,
