@@ -208,7 +208,8 @@ def test_world_model_window_sizes_do_not_invalidate_collect_or_the_tokenizer():
   specs = pipeline.registered_stages()
   cfg = load_config("tiny")
   base = pipeline.fingerprints(cfg, specs)
-  for key, value in (("data.future_frames", 8), ("data.context_frames", 3), ("world_model.ray_shift", "raw")):
+  other_shift = "unit" if cfg.world_model.ray_shift == "raw" else "raw"
+  for key, value in (("data.future_frames", 8), ("data.context_frames", 3), ("world_model.ray_shift", other_shift)):
     other = cfg.copy_and_resolve_references()
     sec, name = key.split(".")
     other[sec][name] = value
@@ -216,5 +217,5 @@ def test_world_model_window_sizes_do_not_invalidate_collect_or_the_tokenizer():
     assert fps["collect"] == base["collect"] and fps["tokenizer"] == base["tokenizer"], key
     assert fps["world_model"] != base["world_model"], key
   other = cfg.copy_and_resolve_references()
-  other.data.play_hold_orientation = 0.5  # collect reads it: everything downstream changes
+  other.data.play_hold_orientation = 0.0 if cfg.data.play_hold_orientation else 0.5  # collect reads it
   assert pipeline.fingerprints(other, specs)["tokenizer"] != base["tokenizer"]
