@@ -1,12 +1,8 @@
-"""Base config: every key of the pipeline with gpu-sized defaults (see wmdagger_jax/config.py).
+"""The base config: every key of the pipeline with the gpu-sized defaults: a re-export of the packaged `wmdagger_jax/configs/base.py`.
 
-Task files (configs/push.py, ...) start from this. Run it directly only to inspect the defaults:
-
-  python -m wmdagger_jax.train --config configs/base.py:tiny --config.run.stages=collect
+The configs ship inside the package, so that after `pip install` `--config base:tiny` finds them from
+any directory; this file keeps `--config configs/base.py:tiny` working in a clone. Edit the packaged
+file, or copy it to start a config of your own.
 """
 
-from wmdagger_jax import config as wm_config
-
-
-def get_config(arg=None):
-  return wm_config.get_variant(wm_config.base_config(), arg)
+from wmdagger_jax.configs.base import get_config  # noqa: F401

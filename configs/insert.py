@@ -1,23 +1,8 @@
-"""Insertion (the paper's Task 3): grasp a thin plate and insert it into a narrow slot.
+"""Insertion (the paper's Task 3): a re-export of the packaged `wmdagger_jax/configs/insert.py`.
 
-  # two CPU cores, minutes:
-  python -m wmdagger_jax.train --config configs/insert.py:tiny
-  # one H100:
-  python -m wmdagger_jax.train --config configs/insert.py:gpu --workdir runs/insert_gpu
-
-Any key can be overridden: --config.data.num_demos=5 --config.run.stages=collect,tokenizer
+The configs ship inside the package, so that after `pip install` `--config insert:tiny` finds them from
+any directory; this file keeps `--config configs/insert.py:tiny` working in a clone. Edit the packaged
+file, or copy it to start a config of your own.
 """
 
-from wmdagger_jax import config as wm_config
-
-
-def get_config(arg=None):
-  c = wm_config.base_config()
-  c.name = "insert"
-  c.sim.task = "insert"
-  c.eval.methods = wm_config.default_methods(c.sim.task)  # every method: config.DAGGER_TASKS
-  c.sim.max_episode_steps = 150
-  c = wm_config.get_variant(c, arg)
-  if c.variant == "tiny":
-    c.sim.max_episode_steps = 130
-  return c
+from wmdagger_jax.configs.insert import get_config  # noqa: F401

@@ -1,18 +1,8 @@
-"""Soft-object pushing (the paper's Task 1): push a deformable bag into the target zone.
+"""Soft-object pushing (the paper's Task 1): a re-export of the packaged `wmdagger_jax/configs/push.py`.
 
-  # two CPU cores, minutes:
-  python -m wmdagger_jax.train --config configs/push.py:tiny
-  # one H100 (the main comparison of RESULTS.md):
-  python -m wmdagger_jax.train --config configs/push.py:gpu --workdir runs/push_gpu
-
-Any key can be overridden: --config.data.num_demos=5 --config.run.stages=collect,tokenizer
+The configs ship inside the package, so that after `pip install` `--config push:tiny` finds them from
+any directory; this file keeps `--config configs/push.py:tiny` working in a clone. Edit the packaged
+file, or copy it to start a config of your own.
 """
 
-from wmdagger_jax import config as wm_config
-
-
-def get_config(arg=None):
-  c = wm_config.base_config()
-  c.name = "push"
-  c.sim.task = "push"
-  return wm_config.get_variant(c, arg)
+from wmdagger_jax.configs.push import get_config  # noqa: F401

@@ -1,17 +1,24 @@
 """The run configuration: one ml_collections tree, built here, checked here.
 
-`configs/<task>.py` files call `base_config()`, set the task's values, pick a variant ("tiny" for two
-CPU cores and CI, "gpu" for one H100) and return the result; `validate_config` is run on it by the
-pipeline before any stage starts, so a wrong key, a wrong type or an impossible value stops the run at
-once with the field's dotted name and what was expected.
+The config files (`wmdagger_jax/configs/<task>.py`) call `base_config()`, set the task's values, pick
+a variant ("tiny" for two CPU cores and CI, "gpu" for one H100) and return the result;
+`validate_config` is run on it by the pipeline before any stage starts, so a wrong key, a wrong type,
+an impossible value or a missing input file stops the run at once with the field's dotted name and
+what was expected.
 
-Sections (each stage reads its own, DESIGN.md):
+Sections (each stage reads its own, docs/design.md):
   sim, data, tokenizer, world_model, synthesis, filter, policy, eval, run.
+
+The packaged config files are in `wmdagger_jax/configs/` (`--config push:tiny`); the command line
+that loads them, applies `--config.KEY=VALUE` overrides and reports errors in one line is
+`wmdagger_jax/cli.py`.
 """
 
 from __future__ import annotations
 
+import difflib
 import math
+import os
 from typing import Any, Callable, Iterable
 
 import ml_collections
@@ -171,7 +178,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.eval = ml_collections.ConfigDict(dict(
       methods=default_methods("push"),  # the base task's; each task's config sets its own
       num_episodes=256,
-      batch_size=256,            # episodes stepped together (CPU: keep <= 256, notes/mjx.md)
+      batch_size=256,            # episodes stepped together (CPU: keep <= 256, docs/simulation.md)
       seed=12345,                # initial states shared by every method
       num_videos=4,
   ))
@@ -284,7 +291,11 @@ def _workspace(v):
 
 def _one_of(*options):
   def check(v):
-    return v in options, "one of " + ", ".join(repr(o) for o in options)
+    expected = "one of " + ", ".join(repr(o) for o in options)
+    if v not in options and isinstance(v, str):
+      close = difflib.get_close_matches(v, [o for o in options if isinstance(o, str)], n=1)
+      expected += f" (did you mean {close[0]!r}?)" if close else ""
+    return v in options, expected
   return check
 
 
@@ -415,6 +426,12 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "run.log_every": _positive_int,
 }
 
+# Keys holding a path to an input file: checked at start (validate_config), so that a wrong path stops
+# the run before any stage trains. An empty string means "not given". key -> what the file is.
+FILE_KEYS: dict[str, str] = {
+    "filter.dinov2_weights": "facebook/dinov2-small's model.safetensors, or '' for the fallback encoder",
+}
+
 # Relations between fields: (message, predicate).
 _RELATIONS: tuple[tuple[str, Callable[[Any], bool]], ...] = (
     ("policy.execute_steps must be <= policy.horizon", lambda c: c.policy.execute_steps <= c.policy.horizon),
@@ -452,10 +469,16 @@ def flatten(config) -> dict[str, Any]:
   return dict(_flatten(config))
 
 
+def suggest(name: str, candidates: Iterable[str]) -> str:
+  """" (did you mean X?)" for the candidate closest to `name`, or ""."""
+  close = difflib.get_close_matches(str(name), list(candidates), n=1)
+  return f" (did you mean {close[0]}?)" if close else ""
+
+
 def _check_keys(config, template, prefix="") -> Iterable[str]:
   keys, expected = set(config.keys()), set(template.keys())
   for k in sorted(keys - expected):
-    yield f"unknown config key {prefix}{k!s}"
+    yield f"unknown config key {prefix}{k!s}" + suggest(f"{prefix}{k}", (f"{prefix}{e}" for e in expected))
   for k in sorted(expected - keys):
     yield f"missing config key {prefix}{k!s}"
   for k in sorted(keys & expected):
@@ -472,11 +495,24 @@ def _check_keys(config, template, prefix="") -> Iterable[str]:
 
 
 class ConfigError(ValueError):
-  """A config value a user set is wrong; the message names every offending field."""
+  """A config value a user set is wrong; the message names every offending field, one a line
+  (`problems` holds them: the command line prints them on one line)."""
+
+  def __init__(self, problems: Iterable[str]):
+    self.problems = list(problems)
+    super().__init__("invalid config:\n  " + "\n  ".join(self.problems))
+
+
+def _check_files(flat: dict[str, Any]) -> Iterable[str]:
+  for key, what in FILE_KEYS.items():
+    value = flat.get(key)
+    if value and not os.path.isfile(os.path.expanduser(str(value))):
+      yield f"{key}={value!r}: no such file (expected {what})"
 
 
 def validate_config(config) -> None:
-  """Raises ConfigError naming each wrong key, type or value, before any work starts."""
+  """Raises ConfigError naming each wrong key, type or value, and each input file (FILE_KEYS) that does
+  not exist, before any work starts."""
   problems = list(_check_keys(config, base_config()))
   if not problems:
     flat = flatten(config)
@@ -486,8 +522,9 @@ def validate_config(config) -> None:
         problems.append(f"{path}={flat[path]!r} is invalid: expected {expected}")
   if not problems:
     problems += [msg for msg, pred in _RELATIONS if not pred(config)]
+    problems += list(_check_files(flatten(config)))
   if problems:
-    raise ConfigError("invalid config:\n  " + "\n  ".join(problems))
+    raise ConfigError(problems)
 
 
 def selected_stages(config) -> tuple[str, ...]:

@@ -5,6 +5,8 @@ A stage is a function `fn(ctx: StageContext) -> dict` registered with `@stage(..
 not exist yet is reported as "not built" (and so is everything downstream of it), never faked.
 
 On disk, for a run directory DIR:
+  DIR/config.json        the resolved config of the last run started here (every key, overrides
+                         applied), written once the run's plan is accepted, before any stage runs.
   DIR/<stage>.partial/   while a stage runs; its files stay there if the run is interrupted, and the
                          stage resumes from them (e.g. training checkpoints) when re-run with the same
                          config. `_started.json` records the fingerprint it was started with.
@@ -38,6 +40,7 @@ from wmdagger_jax import metrics as wm_metrics
 
 MARKER = "_stage.json"
 STARTED = "_started.json"
+CONFIG_JSON = "config.json"
 
 
 class StageError(RuntimeError):
@@ -278,6 +281,7 @@ def run(config, workdir: str | os.PathLike | None = None, *, echo: Callable[[str
     echo(f"stages not built yet (skipped): {', '.join(not_built)}")
   if is_main:
     workdir.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(workdir / CONFIG_JSON, config.to_dict())  # the resolved config of this run
   logger = wm_metrics.MetricLogger(workdir / "logs", enabled=is_main)
   results = {}
   try:

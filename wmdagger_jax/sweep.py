@@ -1,8 +1,8 @@
 """Sweeps: one pipeline run per value of a config key, sharing every stage the value does not change.
 
-  python -m wmdagger_jax.sweep --sweep configs/sweeps/push_samples.py:tiny --workdir runs/push_tiny
+  python -m wmdagger_jax.sweep --sweep sweeps/push_samples:tiny --workdir runs/push_tiny
 
-A sweep file's `get_config(variant)` returns {base (run-config file), variant, axis (a name: "demos",
+A sweep file's `get_config(variant)` returns {base (a packaged run-config name or a file), variant, axis (a name: "demos",
 "samples", ...), key (dotted config key), points (tuple of values), overrides (a nested dict like the run config,
 e.g. {"eval": {"methods": "bc,wm_dagger"}}, applied to every cell)}. Cell v runs in WORKDIR/sweeps/<axis>/<v>/ with `key = v`. Before it runs, each stage
 directory of the base run (WORKDIR) or of an earlier cell whose fingerprint equals the cell's is
@@ -15,25 +15,23 @@ tables and plots if the base run has been evaluated.
 
 from __future__ import annotations
 
-import importlib.util
 import pathlib
+import sys
 from typing import Iterable
 
+from wmdagger_jax import cli
 from wmdagger_jax import config as wm_config
+from wmdagger_jax import configs as wm_configs
 from wmdagger_jax import pipeline
 
 STAGES_TO_SHARE = wm_config.STAGES
 
 
 def load_config_file(path: str, arg: str | None = None):
-  """get_config(arg) of a config file (as `--config path:arg` does)."""
-  p = pathlib.Path(path)
-  if not p.exists():
-    raise FileNotFoundError(f"config file {path} does not exist")
-  spec = importlib.util.spec_from_file_location(f"_cfg_{p.stem}", p)
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
-  return mod.get_config(arg)
+  """get_config(arg) of a config file or a packaged config name ("push"), as `--config path:arg` does;
+  configs.ConfigFileError (one line) if there is none or it fails."""
+  file, _ = wm_configs.resolve(path)
+  return wm_configs.load_file(file, arg, label=f"sweep base {path}:{arg or ''}")
 
 
 def with_overrides(config, overrides: dict):
@@ -101,21 +99,64 @@ def run_sweep(sweep, workdir, *, echo=print, specs=None) -> dict:
   return results
 
 
-def main(argv):
-  from absl import flags
-  if len(argv) > 1:
-    raise SystemExit(f"unexpected arguments: {argv[1:]}")
-  sweep = flags.FLAGS.sweep
-  workdir = flags.FLAGS.workdir or str(pipeline.default_workdir(load_config_file(sweep.base, sweep.variant)))
-  wm_config.validate_config(load_config_file(sweep.base, sweep.variant))
-  out = run_sweep(sweep, workdir)
+def parse_sweep_args(args: list[str]):
+  """(sweep config, workdir or None, help) of `--sweep SPEC [--workdir DIR]`; cli.UsageError (one line)."""
+  if any(a in ("-h", "--help", "-help", "--helpfull") for a in args):
+    return None, None, True
+  spec = workdir = None
+  i = 0
+  while i < len(args):
+    name, eq, value = args[i].partition("=")
+    if name in ("--sweep", "--workdir"):
+      if not eq:
+        if i + 1 >= len(args) or args[i + 1].startswith("--"):
+          raise cli.UsageError(f"{name} needs a value")
+        value, i = args[i + 1], i + 1
+      spec, workdir = (value, workdir) if name == "--sweep" else (spec, value)
+    else:
+      raise cli.UsageError(f"unexpected argument {args[i]!r}; expected --sweep NAME[:VARIANT] and --workdir DIR")
+    i += 1
+  if spec is None:
+    raise cli.UsageError(f"--sweep is required, e.g. --sweep {wm_configs.SWEEPS[0]}:tiny (packaged: "
+                         f"{', '.join(wm_configs.SWEEPS)}; or FILE.py[:VARIANT])")
+  try:
+    sweep = wm_configs.load(spec, sweep=True)
+    for key in ("base", "variant", "axis", "key", "points"):
+      if key not in sweep:
+        raise cli.UsageError(f"--sweep {spec}: the sweep has no {key!r} (expected base, variant, axis, key, points)")
+    base = sweep.base if not isinstance(sweep.base, str) else load_config_file(sweep.base, sweep.variant)
+    wm_config.validate_config(with_overrides(base, wm_config.flatten(sweep.get("overrides", {}))))
+  except wm_configs.ConfigFileError as e:
+    raise cli.UsageError(str(e)) from None
+  except wm_config.ConfigError as e:
+    raise cli.UsageError(f"--sweep {spec}: invalid config: " + "; ".join(e.problems)) from None
+  except KeyError as e:
+    raise cli.UsageError(f"--sweep {spec}: {e.args[0]}") from None
+  return sweep, workdir, False
+
+
+def main(argv: list[str] | None = None) -> int:
+  """`python -m wmdagger_jax.sweep --sweep NAME[:VARIANT] [--workdir DIR]`; returns the exit status
+  (2 and one line on stderr for a usage or config error)."""
+  argv = sys.argv if argv is None else list(argv)
+  try:
+    sweep, workdir, want_help = parse_sweep_args(argv[1:])
+  except cli.UsageError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  if want_help:
+    print(__doc__.strip() + f"\n\nPackaged sweeps: {', '.join(wm_configs.SWEEPS)}")
+    return 0
+  base = sweep.base if not isinstance(sweep.base, str) else load_config_file(sweep.base, sweep.variant)
+  workdir = workdir or str(pipeline.default_workdir(base))
+  try:
+    out = run_sweep(sweep, workdir)
+  except pipeline.StageError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
   print("sweep:", ", ".join(f"{k}: {v.get('evaluate')}" for k, v in out.items()))
+  return 0
 
 
 if __name__ == "__main__":
-  from absl import app, flags
-  from ml_collections import config_flags
-  config_flags.DEFINE_config_file("sweep", None, "Sweep file, e.g. configs/sweeps/push_samples.py:tiny.")
-  flags.DEFINE_string("workdir", None, "The base run directory (default: runs/<name>_<variant>).")
-  flags.mark_flag_as_required("sweep")
-  app.run(main)
+  sys.exit(main())

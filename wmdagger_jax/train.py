@@ -1,40 +1,56 @@
-"""Command line: `python -m wmdagger_jax.train --config configs/push.py:tiny [--workdir DIR]`.
+"""Command line: `python -m wmdagger_jax.train --config push:tiny [--config.KEY=VALUE ...] [--workdir DIR]`.
 
-Intentionally thin: flags -> config -> pipeline.run(config, workdir). Everything else is in libraries
-that tests and notebooks import.
+Intentionally thin: arguments -> config (`cli.parse_run_args`) -> pipeline.run(config, workdir).
+Everything else is in libraries that tests and notebooks import. `--help` lists the packaged configs,
+tasks, variants, stages and methods.
+
+Exit status: 0 done (or --help, --print_config); 2 a command-line, config or run-directory error,
+printed as `error: ...` on stderr before any device work (one line for config errors); anything else
+is a failure inside a stage and keeps its traceback.
 """
 
-from absl import app, flags, logging
-from ml_collections import config_flags
+from __future__ import annotations
 
-from wmdagger_jax import config as wm_config
+import pathlib
+import sys
+
+from absl import logging
+
+from wmdagger_jax import cli
 from wmdagger_jax import pipeline
 
-_CONFIG = config_flags.DEFINE_config_file("config", None, "Config file, e.g. configs/push.py:tiny.",
-                                          lock_config=True)
-_WORKDIR = flags.DEFINE_string("workdir", None, "Run directory (default: runs/<name>_<variant>).")
-flags.mark_flag_as_required("config")
 
-
-def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-  if not flags.FLAGS["verbosity"].present:
-    logging.set_verbosity(logging.WARNING)  # orbax/absl INFO lines would bury the progress bars
-  config = _CONFIG.value
+def main(argv: list[str] | None = None) -> int:
+  """Runs the command line `argv` (program name first; default sys.argv); returns the exit status."""
+  argv = sys.argv if argv is None else list(argv)
   try:
-    wm_config.validate_config(config)
-  except wm_config.ConfigError as e:
-    raise app.UsageError(str(e)) from None
+    args = cli.parse_run_args(argv[1:])
+  except cli.UsageError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  if args.help:
+    print(cli.help_text())
+    return 0
+  if args.print_config:
+    print(cli.config_json(args.config))
+    return 0
+  # orbax/absl INFO lines would bury the progress bars
+  logging.set_verbosity(logging.WARNING if args.verbosity is None else args.verbosity)
   from wmdagger_jax import parallel  # multi-host initialisation before any device is touched
-  parallel.initialize()
-  workdir = _WORKDIR.value or pipeline.default_workdir(config)
   try:
-    results = pipeline.run(config, workdir)
+    parallel.initialize()
+  except ValueError as e:  # an incomplete multi-process environment, named by parallel
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  workdir = pathlib.Path(args.workdir) if args.workdir else pipeline.default_workdir(args.config)
+  try:
+    results = pipeline.run(args.config, workdir)
   except pipeline.StageError as e:
-    raise app.UsageError(str(e)) from None
+    print(f"error: {e}", file=sys.stderr)
+    return 2
   print("pipeline:", ", ".join(f"{k}={v}" for k, v in results.items()))
+  return 0
 
 
 if __name__ == "__main__":
-  app.run(main)
+  sys.exit(main())

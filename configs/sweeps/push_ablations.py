@@ -1,23 +1,8 @@
-"""The paper's Table 3 (20-shot pushing): WM-DAgger vs w/o play data, w/o filter, w/o direction
-constraint, with BC, DMD-style and the oracles for reference. A run config, not a sweep: the
-ablations are methods of one run, and the policy stage runs the no_dir / no_play syntheses as nested
-pipelines that share this run's collect/tokenizer (and, for no_dir, world model).
+"""The ablation table's methods in one run (a run config): a re-export of the packaged `wmdagger_jax/configs/sweeps/push_ablations.py`.
 
-  python -m wmdagger_jax.train --config configs/sweeps/push_ablations.py:gpu --workdir runs/push_gpu_ablations
+The configs ship inside the package, so that after `pip install` `--config sweeps/push_ablations:tiny` finds them from
+any directory; this file keeps `--config configs/sweeps/push_ablations.py:tiny` working in a clone. Edit the packaged
+file, or copy it to start a config of your own.
 """
 
-from wmdagger_jax import config as wm_config
-
-
-def get_config(arg=None):
-  c = wm_config.base_config()
-  c.name = "push_ablations"
-  c.sim.task = "push"
-  variant = (arg or "gpu").strip()
-  if variant == "tiny":
-    wm_config.apply_tiny(c)
-  c.eval.methods = ("bc,wm_dagger,wm_dagger_no_filter,wm_dagger_no_dir,wm_dagger_no_play,oracle_wm"
-                    + (",dmd,dagger_oracle" if variant == "gpu" else ""))
-  if variant == "gpu":
-    c.data.num_demos = 20
-  return wm_config.get_variant(c, "gpu") if variant == "gpu" else (c.lock() or c)
+from wmdagger_jax.configs.sweeps.push_ablations import get_config  # noqa: F401

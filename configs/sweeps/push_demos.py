@@ -1,21 +1,8 @@
-"""Success vs number of expert demonstrations (the paper's Table 1: 1/3/5/10/20-shot pushing).
+"""Sweep: success vs number of demos: a re-export of the packaged `wmdagger_jax/configs/sweeps/push_demos.py`.
 
-  python -m wmdagger_jax.sweep --sweep configs/sweeps/push_demos.py:gpu --workdir runs/push_gpu
-  python -m wmdagger_jax.sweep --sweep configs/sweeps/push_demos.py:tiny --workdir runs/push_tiny
-
-Each cell re-runs the whole pipeline (the k-shot world model sees only those k demos, as in the paper).
+The configs ship inside the package, so that after `pip install` `--sweep sweeps/push_demos:tiny` finds them from
+any directory; this file keeps `--sweep configs/sweeps/push_demos.py:tiny` working in a clone. Edit the packaged
+file, or copy it to start a config of your own.
 """
 
-import ml_collections
-
-
-def get_config(arg=None):
-  variant = (arg or "gpu").strip()
-  c = ml_collections.ConfigDict()
-  c.base = "configs/push.py"
-  c.variant = variant
-  c.axis = "demos"
-  c.key = "data.num_demos"
-  c.points = (1, 3, 5, 10, 20) if variant == "gpu" else (1, 3, 5)
-  c.overrides = {"eval": {"methods": "bc,dmd,wm_dagger" if variant == "gpu" else "bc,wm_dagger"}}
-  return c
+from wmdagger_jax.configs.sweeps.push_demos import get_config  # noqa: F401

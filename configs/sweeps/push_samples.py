@@ -1,21 +1,8 @@
-"""Success vs number of synthesised samples (the paper's Table 2: 300/900/1500/3000, 20-shot pushing).
+"""Sweep: success vs number of synthesised samples: a re-export of the packaged `wmdagger_jax/configs/sweeps/push_samples.py`.
 
-  python -m wmdagger_jax.sweep --sweep configs/sweeps/push_samples.py:gpu --workdir runs/push_gpu
-
-collect, tokenizer and world_model are shared with the base run (same fingerprint): only synthesis,
-filter, policy and evaluation run per cell; the cell equal to the base run is linked whole.
+The configs ship inside the package, so that after `pip install` `--sweep sweeps/push_samples:tiny` finds them from
+any directory; this file keeps `--sweep configs/sweeps/push_samples.py:tiny` working in a clone. Edit the packaged
+file, or copy it to start a config of your own.
 """
 
-import ml_collections
-
-
-def get_config(arg=None):
-  variant = (arg or "gpu").strip()
-  c = ml_collections.ConfigDict()
-  c.base = "configs/push.py"
-  c.variant = variant
-  c.axis = "samples"
-  c.key = "synthesis.num_samples"
-  c.points = (300, 900, 1500, 3000) if variant == "gpu" else (32, 64, 128)
-  c.overrides = {"eval": {"methods": "wm_dagger"}}
-  return c
+from wmdagger_jax.configs.sweeps.push_samples import get_config  # noqa: F401

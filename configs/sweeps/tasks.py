@@ -1,18 +1,8 @@
-"""The main comparison on each task of the sim (the paper's Tasks 1-4).
+"""Sweep: the main comparison on each task: a re-export of the packaged `wmdagger_jax/configs/sweeps/tasks.py`.
 
-  python -m wmdagger_jax.sweep --sweep configs/sweeps/tasks.py:gpu --workdir runs/tasks_gpu
+The configs ship inside the package, so that after `pip install` `--sweep sweeps/tasks:tiny` finds them from
+any directory; this file keeps `--sweep configs/sweeps/tasks.py:tiny` working in a clone. Edit the packaged
+file, or copy it to start a config of your own.
 """
 
-import ml_collections
-
-
-def get_config(arg=None):
-  variant = (arg or "gpu").strip()
-  c = ml_collections.ConfigDict()
-  c.base = "configs/push.py"
-  c.variant = variant
-  c.axis = "task"
-  c.key = "sim.task"
-  c.points = ("push", "pick_place", "insert", "fold")
-  c.overrides = {"eval": {"methods": "bc,dmd,wm_dagger" if variant == "gpu" else "bc,wm_dagger"}}
-  return c
+from wmdagger_jax.configs.sweeps.tasks import get_config  # noqa: F401

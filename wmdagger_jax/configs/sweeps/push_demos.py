@@ -1,0 +1,21 @@
+"""Success vs number of expert demonstrations (the paper's Table 1: 1/3/5/10/20-shot pushing).
+
+  python -m wmdagger_jax.sweep --sweep sweeps/push_demos:gpu --workdir runs/push_gpu
+  python -m wmdagger_jax.sweep --sweep sweeps/push_demos:tiny --workdir runs/push_tiny
+
+Each cell re-runs the whole pipeline (the k-shot world model sees only those k demos, as in the paper).
+"""
+
+import ml_collections
+
+
+def get_config(arg=None):
+  variant = (arg or "gpu").strip()
+  c = ml_collections.ConfigDict()
+  c.base = "push"  # a packaged config (wmdagger_jax/configs/push.py) or a file path
+  c.variant = variant
+  c.axis = "demos"
+  c.key = "data.num_demos"
+  c.points = (1, 3, 5, 10, 20) if variant == "gpu" else (1, 3, 5)
+  c.overrides = {"eval": {"methods": "bc,dmd,wm_dagger" if variant == "gpu" else "bc,wm_dagger"}}
+  return c
