@@ -1,9 +1,18 @@
 """One code path for 1 device, N devices and N hosts: a mesh over every device, batches sharded on
-its `data` axis, parameters replicated.
+its `data` axis, parameters replicated (docs/scaling.md).
+
+Every jitted step is `jax.jit` with `NamedSharding`s over the mesh that `make_mesh` builds with
+`jax.make_mesh`; XLA's SPMD partitioner inserts the gradient all-reduce. `jax.pmap` is not used: JAX
+keeps it in maintenance mode, with jit + shardings as its successor.
 
 `initialize()` calls `jax.distributed.initialize()` only when the environment says the run is
-multi-process: explicit variables (WMDAGGER_COORDINATOR=host:port, WMDAGGER_NUM_PROCESSES,
-WMDAGGER_PROCESS_ID) or a SLURM job step with more than one task. On one process it does nothing.
+multi-process (`multiprocess_env`, in this order):
+  JAX_COORDINATOR_ADDRESS=host:port with JAX_NUM_PROCESSES and JAX_PROCESS_ID  (JAX's own names;
+      JAX_LOCAL_DEVICE_IDS, JAX_COORDINATOR_PORT and JAX_COORDINATOR_BIND_ADDRESS are read by JAX)
+  WMDAGGER_COORDINATOR=host:port with WMDAGGER_NUM_PROCESSES and WMDAGGER_PROCESS_ID  (the launchers')
+  JAX_COORDINATOR_ADDRESS alone, or a cluster JAX detects itself (a SLURM job step or an Open MPI
+      launch with more than one task): `jax.distributed.initialize()` fills in the rest.
+On one process it does nothing.
 """
 
 from __future__ import annotations
@@ -16,21 +25,31 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 DATA_AXIS = "data"
 _initialized = False
+# (coordinator, number of processes, process id) variable names, in the order they are looked for
+_EXPLICIT = (("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID"),
+             ("WMDAGGER_COORDINATOR", "WMDAGGER_NUM_PROCESSES", "WMDAGGER_PROCESS_ID"))
 
 
-def multiprocess_env() -> dict | None:
-  """The jax.distributed.initialize() arguments the environment asks for, or None (one process)."""
-  env = os.environ
-  if "WMDAGGER_COORDINATOR" in env:
+def multiprocess_env(env=None) -> dict | None:
+  """The jax.distributed.initialize() arguments the environment asks for ({} = let JAX detect them),
+  or None for one process. ValueError naming the variables when a set of them is incomplete."""
+  env = os.environ if env is None else env
+  for coord, num, pid in _EXPLICIT:
+    if coord not in env:
+      continue
+    if num not in env and pid not in env and coord.startswith("JAX_"):
+      return {}  # JAX reads the address itself; the cluster (SLURM, Open MPI, ...) gives the ids
     try:
-      return dict(coordinator_address=env["WMDAGGER_COORDINATOR"],
-                  num_processes=int(env["WMDAGGER_NUM_PROCESSES"]),
-                  process_id=int(env["WMDAGGER_PROCESS_ID"]))
+      return dict(coordinator_address=env[coord], num_processes=int(env[num]), process_id=int(env[pid]))
     except (KeyError, ValueError) as e:
-      raise ValueError("WMDAGGER_COORDINATOR is set, so WMDAGGER_NUM_PROCESSES and WMDAGGER_PROCESS_ID must "
-                       f"be integers too ({e})") from None
-  if int(env.get("SLURM_NTASKS", "1")) > 1 and "SLURM_PROCID" in env:
-    return {}  # jax's SLURM cluster detection fills in the coordinator and ids
+      raise ValueError(f"{coord} is set, so {num} and {pid} must be integers too ({e!r} is missing or not "
+                       f"an integer)") from None
+  for count in ("SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE"):
+    try:
+      if int(env.get(count, "1")) > 1:
+        return {}  # jax's cluster detection fills in the coordinator and ids
+    except ValueError:
+      pass
   return None
 
 
@@ -46,9 +65,12 @@ def initialize() -> None:
 
 
 def make_mesh(devices=None) -> Mesh:
-  """A 1-D mesh with axis `data` over every device of every process."""
-  devices = np.asarray(jax.devices() if devices is None else devices)
-  return Mesh(devices.reshape(-1), (DATA_AXIS,))
+  """A 1-D mesh with axis `data` over every device of every process (or over `devices`), built by
+  `jax.make_mesh` (which orders devices for the interconnect). The axis is Auto: shardings are set on
+  jit's inputs and outputs and XLA propagates them, as the steps are written for."""
+  devices = list(jax.devices() if devices is None else np.asarray(devices).reshape(-1))
+  return jax.make_mesh((len(devices),), (DATA_AXIS,), axis_types=(jax.sharding.AxisType.Auto,),
+                       devices=devices)
 
 
 def data_sharding(mesh: Mesh) -> NamedSharding:
