@@ -1,20 +1,34 @@
 """The Colab-style notebooks of notebooks/: committed clean, and executed top to bottom (slow).
 
 Each notebook runs with nbclient on the `python3` kernel in a fresh temporary directory (its run
-directories land there), with WMDAGGER_REPO pointing at this checkout so that the install cell finds
-the package and the config files. What a notebook produced is then checked against independent
+directories land there), with WMDAGGER_SOURCE pointing at this checkout (the install cell finds the
+package installed and installs nothing). What a notebook produced is then checked against independent
 references: files it wrote (report.json against the per-episode flags and the Wilson formula), its
 outputs (the figures and videos it displayed), and, through a check cell appended to the executed copy
 and run in the same kernel, the arrays it computed (numpy / scipy / zarr recomputations).
 
 Measured on the shared 2-core machine: each notebook takes several minutes (MJX and XLA compiles on
 CPU dominate), so every execution test is `slow`.
+
+The install cell itself runs in the default suite the way Colab runs it (`test_colab_install_cell`): in
+a fresh virtual environment where wmdagger_jax is not installed, from a directory holding a clone named
+`wmdagger_jax` (which Python imports as an empty namespace package), through IPython; then
+`wmdagger_jax.sim` and the packaged configs are imported in the same process. To keep it fast (~20 s)
+the new venv sees this environment's site-packages through a .pth file, so pip finds every dependency
+already satisfied and installs only wmdagger_jax (built from the clone, non-editable); this
+environment's own editable wmdagger_jax stays invisible there (its import hook is a .pth file of this
+environment, which a path added by a .pth line does not run). What it does not test is downloading the
+dependencies: the README's test command does that on every CI run, with constraints.txt.
 """
 
 import json
 import math
 import os
 import pathlib
+import shutil
+import subprocess
+import sys
+import venv
 
 import nbformat
 import pytest
@@ -42,12 +56,77 @@ def test_committed_notebook_is_clean(name):
       assert c.execution_count is None, f"{name}: code cell {i} has execution_count {c.execution_count}"
     assert "attachments" not in c or not c.attachments, f"{name}: cell {i} has attachments"
   first = _code_cells(nb)[0].source
-  assert "%pip install" in first and "find_spec(\"wmdagger_jax\")" in first
+  assert 'find_spec("wmdagger_jax.sim")' in first and '"-m", "pip", "install"' in first and "-e" not in first.split()
+  assert nb.metadata["accelerator"] == "GPU" and "colab" in nb.metadata  # Colab opens it on a GPU runtime
+  intro = nb.cells[0].source
+  assert nb.cells[0].cell_type == "markdown" and "Runtime" in intro and "CPU" in intro and "GPU" in intro
+  # one install cell for all: the same code but for the extras
+  ref = _code_cells(nbformat.read(NB_DIR / EXPECTED[0], as_version=4))[0].source
+  strip = lambda src: [ln for ln in src.splitlines() if not ln.startswith("EXTRAS = ")]
+  assert strip(first) == strip(ref)
 
 
 def test_no_other_notebooks_uncleaned():
   """Every notebook in notebooks/ is one of the tested ones (a new one needs its test)."""
   assert sorted(p.name for p in NB_DIR.glob("*.ipynb")) == sorted(EXPECTED)
+
+
+COLAB_RUN = r'''
+import importlib.util, json, pathlib, sys, time
+from IPython.core.interactiveshell import InteractiveShell
+spec = importlib.util.find_spec("wmdagger_jax")
+trap = spec is not None and spec.origin is None  # the clone's folder: a namespace package, no __init__
+shell = InteractiveShell.instance()
+cell = pathlib.Path(sys.argv[1]).read_text()
+t0 = time.time()
+shell.run_cell(cell).raise_error()
+first = time.time() - t0
+t0 = time.time()
+shell.run_cell(cell).raise_error()  # the guard: installed now, nothing to do
+again = time.time() - t0
+import wmdagger_jax, wmdagger_jax.sim
+from wmdagger_jax import configs
+print(json.dumps({"trap": trap, "file": wmdagger_jax.__file__, "sim": wmdagger_jax.sim.__file__,
+                  "push": configs.load("push:tiny").sim.task, "first_s": first, "again_s": again,
+                  "configs_dir": str(configs.DIR)}))
+'''
+
+
+def _copy_checkout(dest: pathlib.Path) -> None:
+  """The working tree as a clone would have it (no venv, caches, build outputs or run directories)."""
+  shutil.copytree(ROOT, dest, ignore=shutil.ignore_patterns(
+      ".git", ".venv*", "__pycache__", "*.egg-info", "build", "dist", "runs", "workdirs", ".pytest_cache",
+      ".ipynb_checkpoints", "bench"))
+
+
+def test_colab_install_cell(tmp_path):
+  """The install cell of the notebooks, run as on Colab: `!git clone URL wmdagger_jax` made the folder
+  ./wmdagger_jax, the package is not installed, the cell installs it (non-editable) from the clone
+  it finds there and `import wmdagger_jax.sim` works in the same process, without a restart."""
+  content = tmp_path / "content"  # Colab's working directory
+  _copy_checkout(content / "wmdagger_jax")
+  env_dir = tmp_path / "venv"
+  venv.EnvBuilder(with_pip=False).create(env_dir)
+  site = next((env_dir / "lib").glob("python3*/site-packages"))
+  here = [p for p in sys.path if p.endswith("site-packages") and pathlib.Path(p).is_dir()]
+  (site / "_outer_env.pth").write_text("\n".join(here) + "\n")  # dependencies and pip, not wmdagger_jax
+  cell = tmp_path / "install_cell.py"
+  cell.write_text(_code_cells(nbformat.read(NB_DIR / EXPECTED[0], as_version=4))[0].source)
+  env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "WMDAGGER_SOURCE", "VIRTUAL_ENV")}
+  env["PATH"] = f"{env_dir / 'bin'}{os.pathsep}{env.get('PATH', '')}"
+  py = env_dir / "bin" / "python"
+  probe = subprocess.run([str(py), "-c", "import wmdagger_jax.sim"], cwd=tmp_path, env=env, capture_output=True, text=True)
+  assert probe.returncode != 0, "wmdagger_jax must not be importable in the new venv before the cell runs"
+  r = subprocess.run([str(py), "-c", COLAB_RUN, str(cell)], cwd=content, env=env, capture_output=True, text=True,
+                     timeout=600)
+  assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+  out = json.loads(r.stdout.strip().splitlines()[-1])
+  assert out["trap"], "the clone's folder should have been importable as a namespace package"
+  assert pathlib.Path(out["file"]).is_relative_to(site), out["file"]  # installed into the new venv
+  assert pathlib.Path(out["configs_dir"]).is_relative_to(site) and out["push"] == "push"
+  assert "installing wmdagger_jax @ file://" in r.stdout and "wmdagger_jax is installed: nothing to do" in r.stdout
+  assert out["again_s"] < 5  # the second run installs nothing
+  assert "Failed to import warp" not in r.stdout + r.stderr
 
 
 # ------------------------------------------------------------------------------------------ execution
@@ -60,7 +139,7 @@ def execute(name, cwd, monkeypatch, check_cell: str | None = None):
   nb = nbformat.read(NB_DIR / name, as_version=4)
   if check_cell:
     nb.cells.append(nbformat.v4.new_code_cell(check_cell))
-  monkeypatch.setenv("WMDAGGER_REPO", str(ROOT))
+  monkeypatch.setenv("WMDAGGER_SOURCE", str(ROOT))
   monkeypatch.setenv("JAX_PLATFORMS", "cpu")
   client = NotebookClient(nb, timeout=1500, kernel_name="python3", resources={"metadata": {"path": str(cwd)}})
   client.execute()
