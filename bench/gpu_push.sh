@@ -15,7 +15,7 @@ import jax; d = jax.devices()[0]
 print("device:", d.platform, d.device_kind, "x", jax.device_count(), "jax", jax.__version__)
 PY
 start=$(date +%s)
-timeout "$LIMIT" python -m wmdagger_jax.train --config configs/push.py:gpu --workdir "$W" "$@" \
+timeout "$LIMIT" python -m wmdagger_jax.train --config push:gpu --workdir "$W" "$@" \
   > >(tee "$OUT/train.log" | grep --line-buffered -v "it/s]$" | tail -c 20000) 2> "$OUT/train.err"
 echo "rc=$? wall=$(( $(date +%s) - start ))s" | tee -a "$OUT/train.log"
 tail -c 6000 "$OUT/train.err"

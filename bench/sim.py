@@ -6,7 +6,7 @@
 One jitted program per (envs, render): reset, then a `lax.scan` of `--steps` control steps (each
 `sim.substeps` physics substeps + one rendered frame) driven by the task's scripted expert; timed
 after one warm-up call. Prints one JSON line per setting. Needs only jax + mujoco/mjx (no tfds,
-no ml_collections). On CPU keep --envs <= 256 (notes/mjx.md: larger batches deadlocked on jax 0.10.2).
+no ml_collections). On CPU keep --envs <= 256 (docs/simulation.md: larger batches deadlocked on jax 0.10.2).
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 # Starts N JAX processes on this machine, wired together through jax.distributed (localhost), to
 # exercise the multi-host code path on CPUs. Each process sees DEVICES fake CPU devices.
 #
-#   launch/local_multiprocess.sh 2 -- python -m wmdagger_jax.train --config configs/push.py:tiny
+#   launch/local_multiprocess.sh 2 -- python -m wmdagger_jax.train --config push:tiny
 #   NUM_DEVICES=2 PORT=12400 launch/local_multiprocess.sh 2 -- python my_script.py
 #
 # Logs: LOG_DIR (default /tmp/wmdagger_mp)/process_<i>.log; the exit code is the first non-zero one.

@@ -3,7 +3,7 @@
 # and --gpus-per-task=1), or one process per node (--ntasks-per-node=1, all GPUs of the node).
 # jax.distributed.initialize() reads the SLURM variables; the coordinator is the first node of the job.
 #
-#   sbatch --nodes=2 launch/slurm.sbatch configs/push.py:gpu runs/push_gpu [--config.key=value ...]
+#   sbatch --nodes=2 launch/slurm.sbatch push:gpu runs/push_gpu [--config.key=value ...]
 #
 #SBATCH --job-name=wmdagger
 #SBATCH --nodes=2

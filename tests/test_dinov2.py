@@ -96,7 +96,7 @@ def test_checkpoint_errors_name_the_problem(tmp_path):
 
 def test_vit_s_parameter_count():
   model = nnx.eval_shape(lambda: dinov2.Dinov2(dinov2.Dinov2Config(image_size=518), rngs=nnx.Rngs(0)))
-  assert dinov2.num_params(model) == 22_056_576  # notes/dinov2.md, facebook/dinov2-small
+  assert dinov2.num_params(model) == 22_056_576  # docs/data_formats.md#dinov2-weights, facebook/dinov2-small
 
 
 def test_embed_preprocessing_matches_manual_normalisation(tmp_path):

@@ -1,4 +1,4 @@
-"""The run's report: `report.json` (DESIGN.md contract) and `report.md` (tables laid out like the
+"""The run's report: `report.json` (docs/design.md contract) and `report.md` (tables laid out like the
 paper's, plots of sweeps with 95% intervals, links to videos).
 
 report.json:

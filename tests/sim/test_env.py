@@ -1,6 +1,6 @@
 """The env contract, the renderer and the camera geometry on the push scene (fast: one env module).
 
-Compiles a handful of programs once per module on few envs (notes/mjx.md: CPU compile ~10-60 s).
+Compiles a handful of programs once per module on few envs (docs/simulation.md: CPU compile ~10-60 s).
 """
 
 import os

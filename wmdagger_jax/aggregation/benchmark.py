@@ -2,7 +2,7 @@
 minute on one H100). Weights do not change the compute, so the world model and DINOv2 ViT-S/14 are
 randomly initialised and the demos are random-walk poses with noise images of the config's size.
 
-  python -m wmdagger_jax.aggregation.benchmark --config configs/push.py:gpu --num_clips 1500 [--out t.json]
+  python -m wmdagger_jax.aggregation.benchmark --config push:gpu --num_clips 1500 [--out t.json]
 
 Prints (and writes) JSON: seconds for planning, world-model rollout (first batch = compile, then the
 rest), and embedding + filtering with each encoder (dinov2 ViT-S at 224 px, tokenizer, pixels).
@@ -11,7 +11,6 @@ rest), and embedding + filtering with each encoder (dinov2 ViT-S at 224 px, toke
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import time
 
@@ -19,13 +18,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from wmdagger_jax import configs as wm_configs
+
 
 def load_config(spec: str):
-  path, _, arg = spec.partition(":")
-  mod_spec = importlib.util.spec_from_file_location("bench_config", path)
-  mod = importlib.util.module_from_spec(mod_spec)
-  mod_spec.loader.exec_module(mod)
-  return mod.get_config(arg or None)
+  """The config `spec` names: a packaged NAME[:VARIANT] or FILE.py[:VARIANT] (as --config of train)."""
+  return wm_configs.load(spec)
 
 
 def fake_demos(config, num: int = 20, steps: int = 120, seed: int = 0) -> list[dict]:
@@ -47,7 +45,7 @@ def _block(x):
 
 def main(argv=None) -> dict:
   ap = argparse.ArgumentParser()
-  ap.add_argument("--config", default="configs/push.py:gpu")
+  ap.add_argument("--config", default="push:gpu")
   ap.add_argument("--num_clips", type=int, default=1500)
   ap.add_argument("--out", default="")
   args = ap.parse_args(argv)

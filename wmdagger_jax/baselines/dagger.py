@@ -83,7 +83,7 @@ def make_labelled_rollout(env, policy, *, execute_steps: int, max_steps: int):
 
 
 def relabelled_episodes(env, traj: dict, round_index: int) -> list[dict]:
-  """Episodes (DESIGN.md) of one batch of labelled rollouts (numpy); a rollout whose simulation
+  """Episodes (docs/design.md) of one batch of labelled rollouts (numpy); a rollout whose simulation
   diverged (non-finite pose / gripper / label: measured on pick_place:tiny, 2026-12-13) is left
   out, and collect_round counts it."""
   from wmdagger_jax import geometry

@@ -5,7 +5,7 @@ records are serialized tf.train.Example protos, the same bytes an array_record s
 dataset converts by copying every record out of its TFRecord framing
 (u64 length | u32 masked crc32c(length) | data | u32 masked crc32c(data), little-endian) into an
 `ArrayRecordWriter(path, "group_size:1")` shard of the same name and setting
-`fileFormat: array_record` in dataset_info.json (notes/data_formats.md). The copy is written into
+`fileFormat: array_record` in dataset_info.json (docs/data_formats.md). The copy is written into
 a hidden temporary folder with rlds' completion marker and renamed into place, so
 `rlds.read_episodes(dst, key_map=...)` reads it, verified, like any of our rounds.
 """

@@ -1,6 +1,6 @@
 """UMI (universal manipulation interface) replay buffers -> episodes -> RLDS (extra `umi`).
 
-A UMI `dataset.zarr.zip` is a zarr v2 zip store (notes/data_formats.md):
+A UMI `dataset.zarr.zip` is a zarr v2 zip store (docs/data_formats.md):
   meta/episode_ends             int64 [E]   exclusive end step of each episode
   data/camera{k}_rgb            uint8 [T, H, W, 3]  one frame per chunk, JPEG-XL
   data/robot{k}_eef_pos         f32 [T, 3]  TCP position, metres

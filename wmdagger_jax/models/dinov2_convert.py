@@ -1,6 +1,6 @@
 """Converts a DINOv2 `model.safetensors` file to `models.dinov2.Dinov2`, and torch's bicubic kernel in numpy.
 
-Key layouts accepted (notes/dinov2.md):
+Key layouts accepted (docs/data_formats.md#dinov2-weights):
   - Hugging Face (`facebook/dinov2-small`, `facebook/dinov2-with-registers-small`): `embeddings.*`,
     `encoder.layer.{i}.attention.attention.{query,key,value}`, `layer_scale{1,2}.lambda1`, `layernorm.*`
     (an optional `dinov2.` / `dinov2_with_registers.` prefix is stripped);

@@ -1,6 +1,6 @@
 """Eye-in-hand rendering in JAX: one `mjx.ray` per pixel, Lambert shading, procedural texture.
 
-Runs inside the same jitted program as the physics (notes/mjx.md). Geometry follows OpenCV's camera
+Runs inside the same jitted program as the physics (docs/simulation.md). Geometry follows OpenCV's camera
 convention (x right, y down, z forward) and pixel centres at (u + 0.5, v + 0.5), as
 `wmdagger_jax.geometry.pixel_rays`, so `geometry.action2image` of the sim is exact.
 

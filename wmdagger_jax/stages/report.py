@@ -1,5 +1,5 @@
 """Stage `report`: DIR/report/{report.json, report.md, plots/, videos/} and a copy of report.json and
-report.md at DIR/ (DESIGN.md: `DIR/report.json`).
+report.md at DIR/ (docs/design.md: `DIR/report.json`).
 
 Inputs: evaluate/results.json (per-method success flags), policy/methods.json (training-set facts),
 the `_stage.json` summaries of every completed upstream stage (world-model fidelity, filter
@@ -111,7 +111,7 @@ def build_report(config, workdir, out_dir) -> dict:
 
 
 def copy_to_workdir(rep: dict, workdir) -> None:
-  """DESIGN.md: DIR/report.json and DIR/report.md (its links point into DIR/report/)."""
+  """docs/design.md: DIR/report.json and DIR/report.md (its links point into DIR/report/)."""
   workdir = pathlib.Path(workdir)
   pipeline.write_json_atomic(workdir / "report.json", rep)
   text = (workdir / "report" / "report.md").read_text() if (workdir / "report" / "report.md").exists() else None
