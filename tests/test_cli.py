@@ -176,3 +176,9 @@ def test_entry_points_from_outside_the_repository(tmp_path):
   r = subprocess.run([sys.executable, "-m", "wmdagger_jax.train", "--help"], cwd=tmp_path, env=env,
                      capture_output=True, text=True, timeout=120)
   assert r.returncode == 0 and "pick_place" in r.stdout and r.stderr == ""
+
+
+def test_config_error_keeps_each_problem():
+  assert wm_config.ConfigError("one problem").problems == ["one problem"]
+  e = wm_config.ConfigError(["a.b=1 is invalid", "c.d must be < e.f"])
+  assert e.problems == ["a.b=1 is invalid", "c.d must be < e.f"] and str(e) == "invalid config:\n  a.b=1 is invalid\n  c.d must be < e.f"

@@ -498,8 +498,8 @@ class ConfigError(ValueError):
   """A config value a user set is wrong; the message names every offending field, one a line
   (`problems` holds them: the command line prints them on one line)."""
 
-  def __init__(self, problems: Iterable[str]):
-    self.problems = list(problems)
+  def __init__(self, problems: str | Iterable[str]):
+    self.problems = [problems] if isinstance(problems, str) else list(problems)
     super().__init__("invalid config:\n  " + "\n  ".join(self.problems))
 
 
