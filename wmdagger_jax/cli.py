@@ -33,7 +33,7 @@ METHOD_HELP = {
     "wm_dagger_no_dir": "ablation: deviations drawn without the direction constraint (min angle 0)",
     "wm_dagger_no_play": "ablation: a world model trained without the play data",
     "dmd": "DMD-style baseline: single-frame novel views from one real frame and a relative pose",
-    "dagger_oracle": "DAgger with the scripted expert labelling the policy's states (push, pick_place, insert)",
+    "dagger_oracle": f"DAgger with the scripted expert labelling the policy's states ({', '.join(wm_config.DAGGER_TASKS)})",
     "oracle_wm": "the same recovery clips rendered by the simulator (a perfect world model)",
 }
 OWN_FLAGS = ("--config", "--workdir", "--print_config", "--verbosity", "--help")
