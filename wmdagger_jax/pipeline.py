@@ -5,6 +5,8 @@ A stage is a function `fn(ctx: StageContext) -> dict` registered with `@stage(..
 not exist yet is reported as "not built" (and so is everything downstream of it), never faked.
 
 On disk, for a run directory DIR:
+  DIR/config.json        the resolved config of the last run started here (every key, overrides
+                         applied), written once the run's plan is accepted, before any stage runs.
   DIR/<stage>.partial/   while a stage runs; its files stay there if the run is interrupted, and the
                          stage resumes from them (e.g. training checkpoints) when re-run with the same
                          config. `_started.json` records the fingerprint it was started with.
@@ -47,6 +49,7 @@ from wmdagger_jax.workdir import StageError, WorkdirInUse, link_outputs  # noqa:
 
 MARKER = "_stage.json"
 STARTED = "_started.json"
+CONFIG_JSON = "config.json"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -336,6 +339,8 @@ def run(config, workdir: str | os.PathLike | None = None, *, echo: Callable[[str
   not_built = [n for n, s in plan.items() if s == "not built"]
   if not_built:
     echo(f"stages not built yet (skipped): {', '.join(not_built)}")
+  if is_main and todo:  # the resolved config of this run (a complete, read-only workdir is left as it is)
+    write_json_atomic(workdir / CONFIG_JSON, config.to_dict())
   results = {}
   wandb = (dict(project=config.run.wandb_project, name=config.name, config=config.to_dict())
            if config.run.get("wandb", False) else None)
