@@ -339,7 +339,7 @@ def run(config, workdir: str | os.PathLike | None = None, *, echo: Callable[[str
   not_built = [n for n, s in plan.items() if s == "not built"]
   if not_built:
     echo(f"stages not built yet (skipped): {', '.join(not_built)}")
-  if is_main and todo:  # the resolved config of this run (a complete, read-only workdir is left as it is)
+  if is_main and read_only is None:  # the resolved config of this run (a read-only workdir is left as it is)
     write_json_atomic(workdir / CONFIG_JSON, config.to_dict())
   results = {}
   wandb = (dict(project=config.run.wandb_project, name=config.name, config=config.to_dict())
