@@ -142,7 +142,7 @@ class _GeometricOracle(WorldModel):
     v = jnp.round(latents[..., 0, 0, 0]).astype(jnp.uint8)
     return jnp.broadcast_to(v[..., None, None, None], v.shape + (hh, ww, 3))
 
-  def sample_latents(self, dit_params, context_latents, cond, rng, num_steps, sampler):
+  def sample_latents(self, dit_params, context_latents, cond, rng, num_steps, sampler, guidance=1.0):
     p = self.spec.context_frames
     dx_mm = 1000.0 * cond[:, p:, 0, 0, 0] * self.cond_scale[0]  # [B, q]
     return jnp.broadcast_to((context_latents[:, -1, 0, 0, 0][:, None] + dx_mm)[..., None, None, None],
@@ -185,7 +185,7 @@ def test_device_gathered_batch_gives_the_host_gathered_loss(tiny_wm):
   grid = np.stack([np.arange(i, i + 3) for i in range(20)])  # 20 windows of 3 frames over 22 latents
   win = LatentWindows(r.normal(size=(22, 4, 4, 4)).astype(np.float32), grid, _actions(20, 3), None, np.zeros(20))
   cfg = ml_collections.ConfigDict(dict(timestep_sampling="logit_normal", logit_mean=0.0, logit_std=1.0,
-                                       loss_weighting="none"))
+                                       loss_weighting="none", cond_dropout=0.0))
   cam, he = sp.make_camera(16), jnp.eye(4)
   rows = np.array([3, 17, 0, 9], np.int32)
   batch = {"rows": jnp.asarray(rows), **device_windows(win, parallel.make_mesh())}
