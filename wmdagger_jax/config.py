@@ -33,9 +33,11 @@ DAGGER_TASKS = ("push", "pick_place", "insert")
 # clips and labels as oracle_wm with the simulator's frames through the tokenizer round trip, or with
 # every recovery frame replaced by the real pivot frame I_m.
 DIAGNOSTIC_METHODS = ("oracle_wm_roundtrip", "copy_pivot")
+# In the order of the report's tables (report.MAIN_ORDER, then the ablations in report.ABLATION_ORDER):
+# the order of every task's default eval.methods and of --help.
 METHODS = (
-    "bc", "wm_dagger", "wm_dagger_no_filter", "wm_dagger_no_dir", "wm_dagger_no_play",
-    "dmd", "dagger_oracle", "oracle_wm",
+    "bc", "dmd", "wm_dagger", "wm_dagger_no_play", "wm_dagger_no_filter", "wm_dagger_no_dir",
+    "dagger_oracle", "oracle_wm",
 ) + DIAGNOSTIC_METHODS
 
 
