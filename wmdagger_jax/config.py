@@ -86,7 +86,6 @@ def base_config() -> ml_collections.ConfigDict:
       future_frames=16,          # q: frames the world model predicts per call (2k: the clip in one call)
       action_mode="relative",    # policy actions: "relative" (inv(T_t) @ T_target) or "absolute"
       rotation_repr="6d",        # policy rotation: "6d" or "quat"
-      prefetch=2,                # host-side batches prepared ahead of the device
   ))
   c.tokenizer = ml_collections.ConfigDict(dict(
       downsample=4,              # spatial factor image -> latent grid (4 or 8)
@@ -397,7 +396,6 @@ _RULES: dict[str, Callable[[Any], tuple[bool, str]]] = {
     "data.future_frames": _positive_int,
     "data.action_mode": _one_of("relative", "absolute"),
     "data.rotation_repr": _one_of("6d", "quat"),
-    "data.prefetch": _nonneg_int,
     "tokenizer.downsample": _one_of(4, 8),
     "tokenizer.latent_channels": _positive_int,
     "tokenizer.base_channels": _positive_int,
