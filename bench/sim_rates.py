@@ -15,7 +15,10 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-import wmdagger_jax.sim  # noqa: E402,F401  (XLA:CPU flags)
+from wmdagger_jax import parallel  # noqa: E402  (after the path: the clone's package)
+
+parallel.configure_xla()  # this entry point's one side effect, before JAX starts
+
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 

@@ -13,6 +13,9 @@ multi-process (`multiprocess_env`, in this order):
   JAX_COORDINATOR_ADDRESS alone, or a cluster JAX detects itself (a SLURM job step or an Open MPI
       launch with more than one task): `jax.distributed.initialize()` fills in the rest.
 On one process it does nothing.
+
+`configure_xla()` is the one process-wide side effect of the package: the entry points (train.py,
+sweep.py, the notebooks' first cell, the tests' conftest) call it before JAX starts its backends.
 """
 
 from __future__ import annotations
@@ -51,6 +54,31 @@ def multiprocess_env(env=None) -> dict | None:
     except ValueError:
       pass
   return None
+
+
+CPU_FLAG = "--xla_cpu_multi_thread_eigen=false"
+
+
+def configure_xla() -> bool:
+  """Adds CPU_FLAG to XLA_FLAGS unless WMDAGGER_KEEP_XLA_FLAGS is set or JAX's backends have started
+  (then it is too late); returns whether XLA_FLAGS holds it. CPU only (GPU backends ignore it): a
+  belt for XLA:CPU's Eigen pool beside the real guard against the MJX deadlock, the cap of 8 envs
+  per jitted call (sim.expert.safe_batch). Cost measured 2026-12-13 (jax 0.10.2): none seen; XLA:CPU's
+  thunk runtime runs its own intra-op pool whatever the flag says, and the tiny world model's train
+  step took the same CPU and wall time with and without it."""
+  if os.environ.get("WMDAGGER_KEEP_XLA_FLAGS"):
+    return CPU_FLAG.split("=")[0] in os.environ.get("XLA_FLAGS", "")
+  try:
+    from jax._src import xla_bridge  # private: whether the backends exist yet (no public API says)
+    if getattr(xla_bridge, "_backends", None):
+      return CPU_FLAG.split("=")[0] in os.environ.get("XLA_FLAGS", "")
+  except ImportError:  # the private module moved: assume not started
+    pass
+  flags = os.environ.get("XLA_FLAGS", "")
+  if CPU_FLAG.split("=")[0] not in flags:
+    flags = (flags + " " + CPU_FLAG).strip()
+  os.environ["XLA_FLAGS"] = flags
+  return True
 
 
 def initialize() -> None:

@@ -149,6 +149,8 @@ def main(argv: list[str] | None = None) -> int:
     return 0
   base = sweep.base if not isinstance(sweep.base, str) else load_config_file(sweep.base, sweep.variant)
   workdir = workdir or str(pipeline.default_workdir(base))
+  from wmdagger_jax import parallel  # imports JAX: after the command line is accepted
+  parallel.configure_xla()  # the entry point's one side effect: before JAX starts (parallel.py)
   try:
     out = run_sweep(sweep, workdir)
   except pipeline.StageError as e:

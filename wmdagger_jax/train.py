@@ -40,6 +40,7 @@ def main(argv: list[str] | None = None) -> int:
   logging.set_verbosity(logging.WARNING if args.verbosity is None else args.verbosity)
   from wmdagger_jax import parallel  # multi-host initialisation before any device is touched
   from wmdagger_jax.training import checkpoint, loop
+  parallel.configure_xla()  # the one process-wide side effect, before JAX starts its backends
   try:
     parallel.initialize()
   except ValueError as e:  # an incomplete multi-process environment, named by parallel

@@ -1,45 +1,11 @@
 """MJX simulation: scenes, the env contract (`env`), the JAX renderer (`render`), tasks with scripted
 experts (`tasks`), expert/play rollouts (`expert`, `play`) and closed-loop evaluation (`evaluate`).
 
-CPU note: with jax/jaxlib 0.10.2 on a 2-core machine, jitted MJX rollouts (scan of vmapped
-`mjx.step` + render) deadlocked in XLA:CPU's thread pool at 16+ envs (0 % CPU, all threads parked);
-what avoids it is the cap of 8 envs per jitted call (`expert.safe_batch`), not a flag: with the
-flag below it still deadlocked at 32 and 100 envs. Unless WMDAGGER_KEEP_XLA_FLAGS is set, importing
-this package before JAX has started its backends adds `--xla_cpu_multi_thread_eigen=false` to
-XLA_FLAGS (CPU only; GPU backends ignore it), kept as a belt for the Eigen pool.
-
-Cost, measured here (2026-12-13, jax 0.10.2): none we could see. XLA:CPU's thunk runtime runs its
-own intra-op pool whatever the flag says: a 1024^2 matmul chain and a conv gradient spread their
-CPU time over >= 4 threads with and without the flag, and the tiny world model's train step,
-compiled with and without the option in one process (`compiler_options=`), took the same CPU time
-(2.0 s / step each) and the same wall time (interleaved A/B, 3 rounds, load 5-6). So the flag is
-not why CPU training is slow, and scoping it to the sim's programs (possible:
-`jax.jit(..., compiler_options={"xla_cpu_multi_thread_eigen": False})`) would buy nothing.
-(An earlier `intra_op_parallelism_threads=1` here was not an XLA flag at all: XLA ignores a bare
-token after a `--flag`, and aborts with "Could not open file" when it comes first. Removed.)
+CPU: jitted MJX rollouts deadlock in XLA:CPU's thread pool at 16+ envs per call on a 2-core machine
+(jax 0.10.2); `expert.safe_batch` caps every MJX batch at 8 envs on the CPU backend, which is what
+avoids it. The entry points also set `--xla_cpu_multi_thread_eigen=false` before JAX starts
+(`parallel.configure_xla`), kept as a belt for the Eigen pool; importing this package sets nothing.
 """
-
-import os as _os
-
-
-def _cpu_flags():
-  if _os.environ.get("WMDAGGER_KEEP_XLA_FLAGS"):
-    return
-  try:
-    from jax._src import xla_bridge as _xb
-    if getattr(_xb, "_backends", None):
-      return  # too late: backends already initialised
-  except Exception:  # pragma: no cover - private API moved
-    pass
-  flags = _os.environ.get("XLA_FLAGS", "")
-  f = "--xla_cpu_multi_thread_eigen=false"
-  if f.split("=")[0] not in flags:
-    flags = (flags + " " + f).strip()
-  _os.environ["XLA_FLAGS"] = flags
-
-
-_cpu_flags()
-
 
 # MJX 3.17 prints "Failed to import warp: No module named 'warp'" (and the same for its bundled
 # mujoco_warp) on every import when the optional warp backend is not installed. The project uses

@@ -23,7 +23,6 @@ from typing import Callable
 
 import numpy as np
 
-import wmdagger_jax.sim  # noqa: F401  (XLA:CPU flags against the MJX deadlock: before JAX starts)
 from wmdagger_jax import config as wm_config
 from wmdagger_jax import pipeline, stats
 from wmdagger_jax import policy_training

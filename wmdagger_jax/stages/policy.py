@@ -31,7 +31,6 @@ import json
 import pathlib
 import time
 
-import wmdagger_jax.sim  # noqa: F401  (XLA:CPU flags against the MJX deadlock: before JAX starts)
 from wmdagger_jax import config as wm_config
 from wmdagger_jax import pipeline
 from wmdagger_jax import policy_training
