@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import pathlib
 import sys
 import tempfile
 import time
@@ -23,7 +24,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import numpy as np  # noqa: E402
 
 from wmdagger_jax import config as wm_config  # noqa: E402
-from wmdagger_jax.stages.tokenizer import load_collect_episodes, train_tokenizer  # noqa: E402
+from wmdagger_jax.rundir import RunDir  # noqa: E402
+from wmdagger_jax.training.tokenizer import train_tokenizer  # noqa: E402
 
 
 def main(argv=None):
@@ -32,13 +34,13 @@ def main(argv=None):
   p.add_argument("--out", default=None)
   p.add_argument("--settings", default="0.99:300,0.999:300", help="ema_decay:steps,...")
   a = p.parse_args(argv)
-  frames = np.concatenate([np.asarray(ep["image"]) for ep in load_collect_episodes(a.collect)])
+  episodes = RunDir(pathlib.Path(a.collect).parent).training_episodes(include_play=True)
+  frames = np.concatenate([np.asarray(ep["image"]) for ep in episodes])
   rows = []
   for setting in a.settings.split(","):
     decay, steps = float(setting.split(":")[0]), int(setting.split(":")[1])
     for corrected in (False, True):
-      c = wm_config.get_variant(wm_config.base_config(), "tiny")
-      c.unlock()
+      c = wm_config.base_config(variant="tiny")
       c.tokenizer.update(ema_decay=decay, steps=steps, ema_bias_correction=corrected, checkpoint_every=10 ** 6)
       c.run.progress = False
       wm_config.validate_config(c)

@@ -4,7 +4,8 @@
   python bench/sim.py --task push --envs 64 --steps 20 --no-render      # physics only
 
 One jitted program per (envs, render): reset, then a `lax.scan` of `--steps` control steps (each
-`sim.substeps` physics substeps + one rendered frame) driven by the task's scripted expert; timed
+`sim.substeps` physics substeps + one rendered frame; sim/rollout.py's closed loop) driven by the
+task's scripted expert; timed
 after one warm-up call. Prints one JSON line per setting. Needs only jax + mujoco/mjx (no tfds,
 no ml_collections). On CPU keep --envs <= 256 (docs/simulation.md: larger batches deadlocked on jax 0.10.2).
 """
@@ -19,28 +20,31 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
+from wmdagger_jax import parallel  # noqa: E402  (after the path: the clone's package)
+
+parallel.configure_xla()  # this entry point's one side effect, before JAX starts
+
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
+from wmdagger_jax.sim import env as sim_env  # noqa: E402
+from wmdagger_jax.sim import expert, rollout, tasks  # noqa: E402
+
 
 def bench(task: str, num_envs: int, steps: int, image: int, render: bool, substeps: int) -> dict:
-  from wmdagger_jax.sim import env as sim_env
-  from wmdagger_jax.sim import expert, tasks
   env = sim_env.Env(tasks.get_task(task), image_size=(image, image), render=render, substeps=substeps,
                     max_episode_steps=10 ** 6)
   init, act = expert.expert_controller(env, {"waypoint": 0.01, "timing": 0.1})
 
-  def run(keys):
+  def run(keys):  # the sim's one closed loop (sim/rollout.py) of the batch, one plan of `steps` steps
     s = jax.vmap(env.reset)(keys)
-    c = jax.vmap(init)(keys, s)
 
-    def body(carry, _):
-      s, c = carry
+    def expert_act(s, c, _chunk, _j, _t):
       a, c = jax.vmap(act)(s, c)
-      s = jax.vmap(env.step)(s, a)
-      return (s, c), None
+      return a, c, {}
 
-    (s, c), _ = jax.lax.scan(body, (s, c), None, length=steps)
+    s, c, _ = rollout.closed_loop(jax.vmap(env.step), s, jax.vmap(init)(keys, s), act=expert_act, num_plans=1,
+                                  steps_per_plan=steps)
     img = s.obs["image"].astype(jnp.float32).mean() if render else 0.0
     return s.obs["pose"].sum() + img
 

@@ -22,6 +22,9 @@ parallel.configure_xla()  # this entry point's one side effect, before JAX start
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
+from wmdagger_jax.sim import env as sim_env  # noqa: E402
+from wmdagger_jax.sim import expert, tasks  # noqa: E402
+
 STEPS = {"push": 80, "pick_place": 100, "insert": 130, "fold": 130}
 
 
@@ -33,8 +36,6 @@ def main(argv=None):
   p.add_argument("--image", type=int, default=32)
   p.add_argument("--batch", type=int, default=0, help="envs per call (default: sim.expert.safe_batch)")
   a = p.parse_args(argv)
-  from wmdagger_jax.sim import env as sim_env
-  from wmdagger_jax.sim import expert, tasks
   T = STEPS[a.task]
   B = a.batch or expert.safe_batch(a.n)
   env = sim_env.Env(tasks.get_task(a.task), image_size=(a.image, a.image), max_episode_steps=T)

@@ -8,7 +8,7 @@ variant does not change (collect, tokenizer, ...), then one table of what each v
 A variant is `name:key=value,key=value` (dotted config keys; values parsed as Python literals when they
 parse, else strings); `--set` overrides apply to every variant. Each variant runs in
 WORKDIR/<name>/ up to the last of `--stages` (the stages it needs before them are run or linked from an
-earlier variant with the same fingerprint, `sweep.link_matching_stages`), so a variant is resumable and
+earlier variant with the same fingerprint, `rundir.link_matching_stages`), so a variant is resumable and
 a rerun recomputes nothing. Figures per variant (JSON, one object per variant, rewritten after each):
   world_model: held-out PSNR with the true poses, zero motion and shuffled poses (and their gaps),
                copy-last and the tokenizer ceiling, the flow loss at fixed lambda with true vs zero motion;
@@ -28,7 +28,8 @@ import sys
 import time
 
 from wmdagger_jax import config as wm_config
-from wmdagger_jax import pipeline, sweep
+from wmdagger_jax import configs as wm_configs
+from wmdagger_jax import parallel, pipeline, rundir, sweep
 
 
 def parse_assignments(text: str) -> dict:
@@ -79,8 +80,8 @@ def main(argv=None) -> int:
   ap.add_argument("--reuse", action="append", default=[], help="run directories whose matching stages are linked")
   ap.add_argument("--out", default=None, help="JSON file of the table (default WORKDIR/screen.json)")
   a = ap.parse_args(argv)
-  path, _, arg = a.config.partition(":")
-  base = sweep.load_config_file(path, arg or None)
+  parallel.configure_xla()  # this entry point's one side effect, before JAX starts
+  base = wm_configs.load(a.config)
   common = {}
   for s in a.set:
     common.update(parse_assignments(s))
@@ -94,7 +95,7 @@ def main(argv=None) -> int:
     overrides = {**common, **parse_assignments(text), "run.stages": stages}
     cfg = sweep.with_overrides(base, overrides)
     vdir = workdir / name
-    linked = sweep.link_matching_stages(cfg, sources, vdir)
+    linked = rundir.link_matching_stages(cfg, sources, vdir)
     print(f"[screen {name}] overrides {overrides}; linked: {', '.join(linked) or 'none'}", flush=True)
     t0 = time.time()
     pipeline.run(cfg, vdir, echo=lambda m, n=name: print(f"[{n}] {m}", flush=True))

@@ -1,7 +1,12 @@
-"""The test suite's entry point: the MuJoCo GL backend chosen before anything imports mujoco, and the
-XLA flag that the command line sets (parallel.configure_xla) set here too, before any test starts JAX."""
+"""The test suite's entry point: the helpers of tests/helpers/ importable by name, the MuJoCo GL
+backend chosen before anything imports mujoco, and the XLA flag that the command line sets
+(parallel.configure_xla) set here too, before any test starts JAX."""
 
 import os
+import pathlib
+import sys
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent / "helpers"))
 
 # mujoco reads MUJOCO_GL when it is imported: OSMesa works on this CPU machine (the test of the sim's
 # renderer against MuJoCo's own), unless the caller chose a backend

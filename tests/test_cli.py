@@ -17,6 +17,7 @@ import pytest
 from wmdagger_jax import cli
 from wmdagger_jax import config as wm_config
 from wmdagger_jax import configs as wm_configs
+from wmdagger_jax import methods
 from wmdagger_jax import pipeline, sweep, train
 from wmdagger_jax.configs import push as push_config
 
@@ -89,7 +90,7 @@ def test_bad_user_config_file_is_one_line(capsys, tmp_path):
 def test_help_lists_tasks_variants_stages_methods(capsys):
   rc, out, err = run_cli(capsys, "--help")
   assert rc == 0 and err == ""
-  for word in (*wm_config.TASKS, *wm_config.STAGES, *wm_config.METHODS, *wm_configs.RUN_CONFIGS, "tiny", "gpu"):
+  for word in (*wm_config.TASKS, *wm_config.STAGES, *methods.names(), *wm_configs.RUN_CONFIGS, "tiny", "gpu"):
     assert word in out, word
   assert run_cli(capsys, "--config", "push:huge", "-h")[0] == 0  # help wins over a bad config
 
@@ -139,7 +140,7 @@ def test_packaged_sweeps_resolve_their_base():
       assert sw.to_dict() == short.to_dict()
       got, workdir, want_help = sweep.parse_sweep_args(["--sweep", f"{name}:{variant}", "--workdir", "/tmp/w"])
       assert got.to_dict() == sw.to_dict() and workdir == "/tmp/w" and not want_help
-      base = sweep.load_config_file(sw.base, sw.variant)
+      base = sweep.base_config(sw)
       assert base.to_dict() == wm_configs.load(f"{sw.base}:{variant}").to_dict()
   with pytest.raises(cli.UsageError, match=r"did you mean sweeps/push_demos:tiny\?"):
     sweep.parse_sweep_args(["--sweep", "push_demoz:tiny"])

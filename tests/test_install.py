@@ -57,15 +57,15 @@ def test_declared_extras_and_imports():
 
 
 def test_drop_warp_absent_keeps_everything_else():
-  from wmdagger_jax import sim
+  from wmdagger_jax.sim import mujoco_import
   text = ("Failed to import warp: No module named 'warp'\nsomething else\n"
           "Failed to import mujoco_warp: No module named 'warp'\nFailed to import warp: CUDA driver too old\n")
-  assert sim.drop_warp_absent(text) == "something else\nFailed to import warp: CUDA driver too old\n"
+  assert mujoco_import.drop_warp_absent(text) == "something else\nFailed to import warp: CUDA driver too old\n"
 
 
 @pytest.mark.skipif(importlib.util.find_spec("warp") is not None, reason="warp is installed: mjx prints nothing")
 def test_sim_import_prints_nothing():
-  r = subprocess.run([sys.executable, "-c", "import wmdagger_jax.sim, mujoco.mjx"], cwd=ROOT, capture_output=True,
+  r = subprocess.run([sys.executable, "-c", "import wmdagger_jax.sim.env, mujoco.mjx"], cwd=ROOT, capture_output=True,
                      text=True, timeout=300)
   assert r.returncode == 0 and r.stdout == "", r.stdout + r.stderr
   assert "warp" not in r.stderr

@@ -14,7 +14,7 @@ import pytest
 pytestmark = pytest.mark.slow  # ~1.5 min of two JAX start-ups and compiles; `pytest -m slow`
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-WORKER = ROOT / "tests" / "multihost_worker.py"
+WORKER = ROOT / "tests" / "helpers" / "multihost_worker.py"
 
 
 def _env(**extra):

@@ -260,7 +260,7 @@ for v in d_virtual:
   r = v["meta"]["clip"]
   assert keep[r] and v["source"] == "virtual"
   np.testing.assert_array_equal(v["image"][:k], frames[r, k:])  # the recovery phase
-  np.testing.assert_allclose(v["pose"][k - 1], plan["pivot_action"][r, :7], atol=1e-6)  # back at the pivot
+  np.testing.assert_allclose(v["pose"][k - 1], plan.pivot_action[r, :7], atol=1e-6)  # back at the pivot
 print("CHECK_OK")
 '''
 

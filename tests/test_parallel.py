@@ -1,6 +1,6 @@
 """parallel: which environments start multi-process JAX (JAX's own variables, the launchers', clusters
 JAX detects), and the mesh that jax.make_mesh builds. The 2-process run itself is tests/test_multihost.py
-(slow); the 4-device sharded training step is tests/test_training.py."""
+(slow); the 4-device sharded training step is tests/training/test_training.py."""
 
 import jax
 import pytest

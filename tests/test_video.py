@@ -1,10 +1,12 @@
-"""H.264 mp4 output: the codec read from the file's own header, checked against ffmpeg's and OpenCV's view."""
+"""video.py: H.264 mp4 output (the codec read from the file's own header, checked against ffmpeg's and
+OpenCV's view), GIFs and clips side by side."""
 
 import subprocess
 
 import cv2
 import numpy as np
 import pytest
+from PIL import Image
 
 from wmdagger_jax import video
 
@@ -73,3 +75,30 @@ def test_other_codecs_are_named_and_bad_input_refused(tmp_path):
     video.write_mp4(np.zeros((2, 4, 4), np.uint8), tmp_path / "x.mp4")
   with pytest.raises(FileNotFoundError, match="none.mp4"):
     video.read_mp4(tmp_path / "none.mp4")
+
+
+def test_videos_round_trip(tmp_path):
+  """write_video's mp4 (read back by OpenCV) and GIF (Pillow), and side_by_side's layout."""
+  T = 6
+  frames = np.zeros((T, 32, 48, 3), np.uint8)
+  for t in range(T):
+    frames[t, :, :, 0] = 40 * t  # red ramps up over time
+    frames[t, 8:24, 8:24, 1] = 200
+  both = video.side_by_side(frames, frames[:, :, ::-1])
+  assert both.shape == (T, 32, 98, 3) and (both[:, :, 48:50] == 255).all()
+  mp4, gif = video.write_video(frames, tmp_path / "clip", fps=5)
+  assert video.mp4_codec(mp4) == "avc1"  # H.264 (browsers play it), not MPEG-4 Part 2 ('mp4v')
+  cap = cv2.VideoCapture(str(mp4))
+  got = []
+  while True:
+    ok, f = cap.read()
+    if not ok:
+      break
+    got.append(cv2.cvtColor(f, cv2.COLOR_BGR2RGB))
+  assert len(got) == T
+  # lossy codec: compare the mean red level per frame
+  assert np.allclose([g[..., 0].mean() for g in got], [40 * t for t in range(T)], atol=6)
+  im = Image.open(gif)
+  assert im.n_frames == T
+  with pytest.raises(ValueError, match="uint8"):
+    video.write_video(frames.astype(np.float32), tmp_path / "bad")

@@ -19,14 +19,22 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import nnx
 
-# Mirrors config.base_config()/apply_tiny() (tests/test_world_model.py checks they agree): ml_collections
+from wmdagger_jax import geometry
+from wmdagger_jax.models.dit import DiTSpec, VideoDiT, count_params, flops_per_clip
+from wmdagger_jax.models.tokenizer import LatentStats, TokenizerSpec
+from wmdagger_jax.models.world_model import WorldModel, WorldModelSpec, flow_training_loss
+from wmdagger_jax.training.state import create_train_state, make_optimizer
+from wmdagger_jax.training.steps import make_train_step
+
+# Mirrors config.base_config(variant=...) (tests/models/test_world_model.py checks they agree): ml_collections
 # is not installed on the GPU machine, so the benchmark does not import the config module.
 SIZES = {
     "gpu": dict(image_size=64, downsample=4, latent_channels=8, base_channels=64, patch_size=2, hidden_size=384,
                 depth=8, num_heads=6, mlp_ratio=4.0, context_frames=2, future_frames=16, batch_size=64,
                 sample_batch=256, deviation_steps=8, sample_steps=8, dtype="bfloat16"),
-    # the gpu size before 2026-12-13 (the 2026-12-12 figures of BENCHMARKS.md): 128 px, 512 x 12, patch 2
+    # the gpu size of BENCHMARKS.md's first world-model figures: 128 px, 512 x 12, patch 2
     "gpu128": dict(image_size=128, downsample=8, latent_channels=8, base_channels=64, patch_size=2,
                    hidden_size=512, depth=12, num_heads=8, mlp_ratio=4.0, context_frames=2, future_frames=8,
                    batch_size=64, sample_batch=256, deviation_steps=8, sample_steps=8, dtype="bfloat16"),
@@ -47,7 +55,6 @@ def peak_flops(device) -> float | None:
 
 
 def _camera(size):
-  from wmdagger_jax import geometry
   f = 0.5 * size / np.tan(np.deg2rad(75.0) / 2)
   return geometry.pinhole(np.array([[f, 0, size / 2], [0, f, size / 2], [0, 0, 1]], np.float32), size, size)
 
@@ -63,9 +70,6 @@ def _actions(rng, b, t):
 
 def build(size: str, image_size=None, attention_impl=None, attention="full", cond_injection="concat", dtype=None,
           overrides=None):
-  from wmdagger_jax.models.dit import DiTSpec
-  from wmdagger_jax.models.tokenizer import LatentStats, TokenizerSpec
-  from wmdagger_jax.models.world_model import WorldModel, WorldModelSpec
   s = dict(SIZES[size])
   unknown = set(overrides or {}) - set(s)
   if unknown:
@@ -93,11 +97,6 @@ def _time(fn, n):
 
 
 def bench_train(size, steps=20, **kw) -> dict:
-  from flax import nnx
-  from wmdagger_jax.models.dit import VideoDiT, count_params, flops_per_clip
-  from wmdagger_jax.models.world_model import flow_training_loss
-  from wmdagger_jax.training.state import create_train_state, make_optimizer
-  from wmdagger_jax.training.steps import make_train_step
   s, spec, wm = build(size, **kw)
   b, t = s["batch_size"], spec.dit.num_frames
   cam, he = _camera(spec.image_size[0]), jnp.eye(4)

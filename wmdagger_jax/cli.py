@@ -25,17 +25,8 @@ import ml_collections
 
 from wmdagger_jax import config as wm_config
 from wmdagger_jax import configs as wm_configs
+from wmdagger_jax import methods as methods_registry
 
-METHOD_HELP = {
-    "bc": "behaviour cloning on the demos D only (the paper's Standard BC)",
-    "wm_dagger": "D + the world model's recovery clips kept by the consistency filter (ours)",
-    "wm_dagger_no_filter": "ablation: D + every synthesised recovery clip, no filter",
-    "wm_dagger_no_dir": "ablation: deviations drawn without the direction constraint (min angle 0)",
-    "wm_dagger_no_play": "ablation: a world model trained without the play data",
-    "dmd": "DMD-style baseline: single-frame novel views from one real frame and a relative pose",
-    "dagger_oracle": f"DAgger with the scripted expert labelling the policy's states ({', '.join(wm_config.DAGGER_TASKS)})",
-    "oracle_wm": "the same recovery clips rendered by the simulator (a perfect world model)",
-}
 OWN_FLAGS = ("--config", "--workdir", "--print_config", "--verbosity", "--help")
 
 
@@ -56,7 +47,7 @@ class RunArgs:
 
 def help_text(prog: str = "python -m wmdagger_jax.train") -> str:
   """The --help text: usage, the packaged configs, tasks, variants, stages and methods."""
-  methods = "\n".join(f"  {m:<20} {METHOD_HELP.get(m, '')}" for m in wm_config.METHODS)
+  methods = "\n".join(f"  {m.name:<20} {m.help}" for m in methods_registry.REGISTRY.values())
   return f"""usage: {prog} --config CONFIG[:VARIANT] [--config.KEY=VALUE ...] [--workdir DIR] [--print_config]
 
 Runs the WM-DAgger pipeline's stages in DIR (default runs/<name>_<variant>); a complete stage is

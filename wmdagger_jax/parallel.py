@@ -63,9 +63,7 @@ def configure_xla() -> bool:
   """Adds CPU_FLAG to XLA_FLAGS unless WMDAGGER_KEEP_XLA_FLAGS is set or JAX's backends have started
   (then it is too late); returns whether XLA_FLAGS holds it. CPU only (GPU backends ignore it): a
   belt for XLA:CPU's Eigen pool beside the real guard against the MJX deadlock, the cap of 8 envs
-  per jitted call (sim.expert.safe_batch). Cost measured 2026-12-13 (jax 0.10.2): none seen; XLA:CPU's
-  thunk runtime runs its own intra-op pool whatever the flag says, and the tiny world model's train
-  step took the same CPU and wall time with and without it."""
+  per jitted call (sim.expert.safe_batch); BENCHMARKS.md has its measured cost (none seen)."""
   if os.environ.get("WMDAGGER_KEEP_XLA_FLAGS"):
     return CPU_FLAG.split("=")[0] in os.environ.get("XLA_FLAGS", "")
   try:

@@ -1,8 +1,10 @@
 """The pipeline: named stages run in order, each resumable, each recorded with its config.
 
 A stage is a function `fn(ctx: StageContext) -> dict` registered with `@stage(...)` in the module
-`wmdagger_jax.stages.<name>`. The pipeline imports those modules lazily: a stage whose module does
-not exist yet is reported as "not built" (and so is everything downstream of it), never faked.
+`wmdagger_jax.stages.<name>`. The pipeline imports those modules when it runs (by name: this module
+is imported by the command line, which imports no JAX): a stage whose module does not exist yet is
+reported as "not built" (and so is everything downstream of it), never faked. What each stage
+writes in its directory is named by rundir.py.
 
 On disk, for a run directory DIR:
   DIR/config.json        the resolved config of the last run started here (every key, overrides
@@ -41,6 +43,8 @@ import pathlib
 import sys
 import time
 from typing import Any, Callable, Iterable
+
+from tqdm.auto import tqdm
 
 from wmdagger_jax import config as wm_config
 from wmdagger_jax import metrics as wm_metrics
@@ -90,7 +94,7 @@ def registered_stages() -> dict[str, StageSpec]:
       continue
     module = f"wmdagger_jax.stages.{name}"
     try:
-      importlib.import_module(module)
+      importlib.import_module(module)  # by name: a registry (module docstring)
     except ModuleNotFoundError as e:
       if e.name != module:  # the stage exists but something it imports is missing: a real error
         raise
@@ -117,31 +121,14 @@ class StageContext:
     return d
 
   def progress(self, iterable=None, *, total=None, desc=None, initial=0):
-    from tqdm.auto import tqdm
+    """A tqdm bar on stderr named after the stage (off when not the main process or run.progress=False)."""
     return tqdm(iterable, total=total, desc=f"[{self.name}] {desc}" if desc else f"[{self.name}]",
                 initial=initial, disable=not (self.is_main and self.config.run.progress),
                 dynamic_ncols=True, mininterval=1.0, file=sys.stderr)
 
   def write_json(self, relpath: str, obj) -> pathlib.Path:
-    """Writes JSON atomically (temp file + rename) under out_dir."""
-    return write_json_atomic(self.out_dir / relpath, obj)
-
-
-def write_json_atomic(path: pathlib.Path, obj) -> pathlib.Path:
-  path = pathlib.Path(path)
-  path.parent.mkdir(parents=True, exist_ok=True)
-  tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-  tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=_json_default), encoding="utf-8")
-  os.replace(tmp, path)
-  return path
-
-
-def _json_default(o):
-  if hasattr(o, "tolist"):
-    return o.tolist()
-  if isinstance(o, pathlib.Path):
-    return str(o)
-  raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+    """Writes JSON atomically (workdir.write_json) under out_dir."""
+    return wm_workdir.write_json(self.out_dir / relpath, obj)
 
 
 def _section_values(config, spec: StageSpec) -> dict[str, Any]:
@@ -165,7 +152,7 @@ def fingerprints(config, specs: dict[str, StageSpec]) -> dict[str, str]:
 
 def _fingerprint(name: str, seed, section_values: dict, dep_fps: dict) -> str:
   payload = {"stage": name, "seed": seed, "config": section_values, "deps": dep_fps}
-  blob = json.dumps(payload, sort_keys=True, default=_json_default).encode()
+  blob = json.dumps(payload, sort_keys=True, default=wm_workdir.json_default).encode()
   return hashlib.sha256(blob).hexdigest()[:16]
 
 
@@ -183,7 +170,7 @@ def method_fingerprint(config, stage_name: str, method: str, specs: dict[str, St
 
 def _diff(old: dict, new: dict) -> list[str]:
   """Changed keys between the saved config (read back from JSON: tuples are lists) and the live one."""
-  new = json.loads(json.dumps(new, default=_json_default))  # the same JSON form as the saved side
+  new = json.loads(json.dumps(new, default=wm_workdir.json_default))  # the same JSON form as the saved side
   a, b = wm_config.flatten(old), wm_config.flatten(new)
   return [f"{k}: {a.get(k, '<absent>')!r} -> {b.get(k, '<absent>')!r}"
           for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
@@ -211,7 +198,7 @@ def default_workdir(config) -> pathlib.Path:
 
 def _is_main_process() -> bool:
   try:
-    import jax
+    import jax  # lazy: this module is imported by the command line, which imports no JAX
     return jax.process_index() == 0
   except Exception:  # jax not initialised for multi-process: single process
     return True
@@ -340,7 +327,7 @@ def run(config, workdir: str | os.PathLike | None = None, *, echo: Callable[[str
   if not_built:
     echo(f"stages not built yet (skipped): {', '.join(not_built)}")
   if is_main and read_only is None:  # the resolved config of this run (a read-only workdir is left as it is)
-    write_json_atomic(workdir / CONFIG_JSON, config.to_dict())
+    wm_workdir.write_json(workdir / CONFIG_JSON, config.to_dict())
   results = {}
   wandb = (dict(project=config.run.wandb_project, name=config.name, config=config.to_dict())
            if config.run.get("wandb", False) else None)
@@ -377,7 +364,7 @@ def _run_stage(spec: StageSpec, config, workdir: pathlib.Path, fps: dict, logger
       wm_workdir.remove_tree(partial, STARTED)
     partial.mkdir(parents=True, exist_ok=True)
     if not started.exists():
-      write_json_atomic(started, {"stage": spec.name, "fingerprint": fp,
+      wm_workdir.write_json(started, {"stage": spec.name, "fingerprint": fp,
                                   "started_at": datetime.datetime.now().isoformat(timespec="seconds")})
   # a run killed between writing the completion record and the rename: only the rename is left
   done = wm_workdir.read_record(partial / MARKER, what=f"the completion record of stage {spec.name!r}",
@@ -398,7 +385,7 @@ def _run_stage(spec: StageSpec, config, workdir: pathlib.Path, fps: dict, logger
       raise
     seconds, cpu_seconds = time.time() - t0, time.process_time() - c0
     if is_main:
-      write_json_atomic(partial / MARKER, {
+      wm_workdir.write_json(partial / MARKER, {
           "stage": spec.name, "fingerprint": fp, "config": _section_values(config, spec), "seed": config.seed,
           "deps": list(spec.deps), "dep_fingerprints": {d: fps[d] for d in spec.deps}, "summary": summary,
           "seconds": round(seconds, 2), "finished_at": datetime.datetime.now().isoformat(timespec="seconds")})
@@ -412,4 +399,5 @@ def _run_stage(spec: StageSpec, config, workdir: pathlib.Path, fps: dict, logger
   # CPU seconds of this process (all its threads): on a shared machine the wall time says more about
   # the other jobs than about the stage
   echo(f"[{spec.name}] done in {seconds:.1f}s (cpu {cpu_seconds:.1f}s): "
-       f"{json.dumps(summary, default=_json_default)[:300]}")
+       f"{json.dumps(summary, default=wm_workdir.json_default)[:300]}")
+

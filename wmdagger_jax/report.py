@@ -8,8 +8,9 @@ report.json:
    "sweeps": {"demos" | "samples" | ...: {method: [{"x", "success_rate", "ci95", "n_episodes"}]}},
    "videos": {"rollouts": {method: [relpath]}, "synthesis": [relpath]}}
 
-Plots use matplotlib's Figure (no pyplot); videos are H.264 mp4 (`wmdagger_jax.video`, which browsers,
-Colab and GitHub play) and GIFs (Pillow), both headless.
+`build_report(config, workdir, out_dir)` gathers a run directory's results (rundir.py) into
+report.json's dict; `write_report` renders report.md with its plots (plots.py); the videos are H.264
+mp4 and GIFs (video.py). Rows are labelled and ordered by the methods registry (methods/).
 """
 
 from __future__ import annotations
@@ -17,22 +18,20 @@ from __future__ import annotations
 import json
 import math
 import pathlib
+import shutil
 from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from wmdagger_jax import stats, video
+from wmdagger_jax import methods as methods_registry
+from wmdagger_jax import plots, stats, video, workdir
+from wmdagger_jax.aggregation import synthesis
+from wmdagger_jax.rundir import RunDir
 
-# Row labels and order of the paper's tables.
-LABELS = {"bc": "Standard BC", "dmd": "DMD-style", "wm_dagger": "WM-DAgger (ours)",
-          "wm_dagger_no_play": "w/o Play Data", "wm_dagger_no_filter": "w/o Filter",
-          "wm_dagger_no_dir": "w/o Dir.", "dagger_oracle": "DAgger (oracle expert)",
-          "oracle_wm": "Oracle WM (simulator renders)",
-          "oracle_wm_roundtrip": "Oracle WM through the tokenizer (diagnostic)",
-          "copy_pivot": "Recovery frames = I_m (diagnostic)"}
-MAIN_ORDER = ("bc", "dmd", "wm_dagger", "dagger_oracle", "oracle_wm")
-ABLATION_ORDER = ("wm_dagger", "wm_dagger_no_play", "wm_dagger_no_filter", "wm_dagger_no_dir")
 SWEEP_AXES = {"demos": "Expert demonstrations", "samples": "Synthesised samples"}
+UPSTREAM = ("collect", "tokenizer", "world_model", "synthesize", "filter", "policy")
+FIGURE_SUFFIXES = (".png", ".gif", ".mp4")
+TRAIN_FACTS = ("demos", "virtual", "expert_labels", "steps", "samples", "final_loss", "rounds")
 
 
 def method_entry(successes: Sequence[bool], **extra) -> dict:
@@ -74,7 +73,7 @@ def success_table(methods: dict, order: Iterable[str], title: str) -> list[str]:
     e = methods[m]
     train = e.get("train", {})
     data = ", ".join(f"{k} {v}" for k, v in train.items() if k in ("demos", "virtual", "expert_labels", "rendered"))
-    out.append(f"| {LABELS.get(m, m)} | {_pct(e['success_rate'])} | {_ci(e)} | {e['n_episodes']} | {data} |")
+    out.append(f"| {methods_registry.label(m)} | {_pct(e['success_rate'])} | {_ci(e)} | {e['n_episodes']} | {data} |")
   return out + [""]
 
 
@@ -87,89 +86,8 @@ def sweep_table(axis: str, sweep: dict) -> list[str]:
   for m, pts in sweep.items():
     by_x = {p["x"]: p for p in pts}
     cells = [f"{_pct(by_x[x]['success_rate'])} {_ci(by_x[x])}" if x in by_x else "" for x in xs]
-    out.append(f"| {LABELS.get(m, m)} | " + " | ".join(cells) + " |")
+    out.append(f"| {methods_registry.label(m)} | " + " | ".join(cells) + " |")
   return out + [""]
-
-
-def comparison_rows(methods: dict, order: Iterable[str] = MAIN_ORDER) -> list[str]:
-  """The methods of the main comparison in table order: those of `order` first, then the others."""
-  return [m for m in order if m in methods] + [m for m in methods if m not in order]
-
-
-def comparison_figure(methods: dict, order: Iterable[str] = MAIN_ORDER):
-  """A bar chart of every method's success rate (%) with its Wilson 95% interval as an asymmetric
-  error bar, bars in comparison_rows order, the episode count under each label. Returns the
-  matplotlib Figure (no pyplot: the caller's backend is left alone)."""
-  from matplotlib.figure import Figure
-  rows = comparison_rows(methods, order)
-  y = np.array([100 * methods[m]["success_rate"] for m in rows], float)
-  lo = y - np.array([100 * methods[m]["ci95"][0] for m in rows], float)
-  hi = np.array([100 * methods[m]["ci95"][1] for m in rows], float) - y
-  fig = Figure(figsize=(max(4.0, 1.1 * len(rows) + 1.5), 3.6), dpi=120)
-  ax = fig.subplots()
-  x = np.arange(len(rows))
-  ax.bar(x, y, color=["C2" if m == "wm_dagger" else "C0" for m in rows], width=0.6)
-  ax.errorbar(x, y, yerr=[lo, hi], fmt="none", ecolor="black", capsize=4, lw=1.2)
-  ax.set_xticks(x, [f"{LABELS.get(m, m)}\n(n={methods[m]['n_episodes']})" for m in rows], fontsize=7)
-  ax.set_ylabel("Success rate (%)")
-  ax.set_ylim(0, 105)
-  ax.set_title("Closed-loop success, Wilson 95% intervals", fontsize=9)
-  ax.grid(axis="y", alpha=0.3)
-  fig.tight_layout()
-  return fig
-
-
-def plot_comparison(methods: dict, path, order: Iterable[str] = MAIN_ORDER) -> pathlib.Path:
-  """comparison_figure(methods, order) saved as a PNG at path; returns it."""
-  path = pathlib.Path(path)
-  path.parent.mkdir(parents=True, exist_ok=True)
-  comparison_figure(methods, order).savefig(path)
-  return path
-
-
-def plot_sweep(axis: str, sweep: dict, path) -> pathlib.Path:
-  """Success vs the sweep's x with Wilson 95% intervals as error bars, one line per method."""
-  import matplotlib
-  from matplotlib.figure import Figure  # no pyplot: the caller's (a notebook's) backend is left alone
-  fig = Figure(figsize=(5, 3.5), dpi=120)
-  ax = fig.subplots()
-  for m, pts in sweep.items():
-    pts = sorted(pts, key=lambda p: p["x"])
-    x = np.array([p["x"] for p in pts], float)
-    y = np.array([p["success_rate"] for p in pts]) * 100
-    lo = y - np.array([p["ci95"][0] for p in pts]) * 100
-    hi = np.array([p["ci95"][1] for p in pts]) * 100 - y
-    ax.errorbar(x, y, yerr=[lo, hi], marker="o", capsize=3, label=LABELS.get(m, m))
-  ax.set_xlabel(SWEEP_AXES.get(axis, axis))
-  ax.set_ylabel("Success rate (%)")
-  ax.set_ylim(-2, 102)
-  if axis in ("demos", "samples"):
-    ax.set_xscale("log")
-    ax.set_xticks(sorted({p["x"] for pts in sweep.values() for p in pts}))
-    ax.get_xaxis().set_major_formatter(matplotlib.ticker.ScalarFormatter())
-  ax.grid(alpha=0.3)
-  ax.legend(fontsize=8)
-  fig.tight_layout()
-  path = pathlib.Path(path)
-  path.parent.mkdir(parents=True, exist_ok=True)
-  fig.savefig(path)
-  return path
-
-
-def plot_fidelity(ax, sources: dict) -> None:
-  """PSNR and SSIM per frame index j, one curve per source ({name: fidelity dict}), on two axes; the
-  recovery phase (the frames D_virtual keeps) shaded."""
-  for name, fid in sources.items():
-    j = np.arange(1, len(fid["psnr_per_frame"]) + 1)
-    nan = lambda v: np.asarray([np.nan if x is None else x for x in v], float)  # noqa: E731  (None: not made)
-    ax[0].plot(j, nan(fid["psnr_per_frame"]), "o-", ms=3, label=name)
-    ax[1].plot(j, nan(fid["ssim_per_frame"]), "o-", ms=3, label=name)
-  n = max(len(f["psnr_per_frame"]) for f in sources.values())
-  for a in ax:
-    a.axvspan(n // 2 + 0.5, n + 0.5, color="0.9", zorder=0)
-  ax[0].set(xlabel="frame index j (shaded: recovery)", ylabel="PSNR vs simulator (dB)")
-  ax[1].set(xlabel="frame index j", ylabel="SSIM vs simulator")
-  ax[0].legend(fontsize=7)
 
 
 FIDELITY_LABELS = {"world_model": "EAC-WM (ours)", "copy_pivot": "copy of I_m (no generation)",
@@ -182,9 +100,9 @@ def fidelity_section(fidelity: dict, out_dir) -> list[str]:
   sources = (fidelity or {}).get("sources") or {}
   if not sources:
     return []
-  from matplotlib.figure import Figure
+  from matplotlib.figure import Figure  # lazy: matplotlib's import is slow
   fig = Figure(figsize=(9, 3.2), dpi=110)
-  plot_fidelity(fig.subplots(1, 2), {FIDELITY_LABELS.get(k, k): v for k, v in sources.items()})
+  plots.plot_fidelity(fig.subplots(1, 2), {FIDELITY_LABELS.get(k, k): v for k, v in sources.items()})
   fig.tight_layout()
   rel = pathlib.Path("plots") / "fidelity.png"
   (out_dir / rel).parent.mkdir(parents=True, exist_ok=True)
@@ -233,20 +151,22 @@ def render_markdown(report: dict, out_dir) -> str:
   if n:
     lines += [f"Closed-loop evaluation in the simulator: {n} episodes per method from the same fixed initial "
               "states (eval.seed); success rates with Wilson 95% intervals.", ""]
-  lines += success_table(methods, MAIN_ORDER, "Success rates")
+  main = methods_registry.in_table("main")
+  lines += success_table(methods, main, "Success rates")
   if methods:
     rel = pathlib.Path("plots") / "success_rates.png"
-    plot_comparison(methods, out_dir / rel)
+    plots.plot_comparison(methods, out_dir / rel, main, methods_registry.label)
     lines += [f"![success rates with 95% intervals]({rel.as_posix()})", ""]
-  if any(m in methods for m in ABLATION_ORDER[1:]):
-    lines += success_table(methods, ABLATION_ORDER, "Ablations")
+  ablation = methods_registry.in_table("ablation")
+  if any(m in methods and methods_registry.REGISTRY[m].table == "ablation" for m in ablation):
+    lines += success_table(methods, ablation, "Ablations")
   for axis, sweep in (report.get("sweeps") or {}).items():
     if not sweep:
       continue
     lines += sweep_table(axis, sweep)
     if all(isinstance(p["x"], (int, float)) for pts in sweep.values() for p in pts):
       rel = pathlib.Path("plots") / f"success_vs_{axis}.png"
-      plot_sweep(axis, sweep, out_dir / rel)
+      plots.plot_sweep(axis, sweep, out_dir / rel, xlabel=SWEEP_AXES.get(axis, axis), label=methods_registry.label)
       lines += [f"![success vs {axis}]({rel.as_posix()})", ""]
   lines += fidelity_section(report.get("fidelity"), out_dir)
   stages = report.get("stages") or {}
@@ -260,7 +180,7 @@ def render_markdown(report: dict, out_dir) -> str:
   if videos.get("rollouts") or videos.get("synthesis") or videos.get("figures"):
     lines += ["## Videos and figures", ""]
     for m, paths in (videos.get("rollouts") or {}).items():
-      lines.append(f"- {LABELS.get(m, m)} closed-loop rollouts: " + link(paths))
+      lines.append(f"- {methods_registry.label(m)} closed-loop rollouts: " + link(paths))
     if videos.get("synthesis"):
       lines.append("- synthesised clips (left: world model; right: the simulator's frames for the same actions): "
                    + link(videos["synthesis"]))
@@ -275,56 +195,125 @@ def write_report(report: dict, out_dir) -> tuple[pathlib.Path, pathlib.Path]:
   out_dir = pathlib.Path(out_dir)
   out_dir.mkdir(parents=True, exist_ok=True)
   validate_report(report)
-  js = out_dir / "report.json"
-  js.write_text(json.dumps(report, indent=1, sort_keys=True, default=lambda o: o.tolist()))
-  md = out_dir / "report.md"
-  md.write_text(render_markdown(report, out_dir))
+  js = workdir.write_json(out_dir / "report.json", report, indent=1)
+  md = workdir.write_text(out_dir / "report.md", render_markdown(report, out_dir))
   return js, md
 
 
 # ----------------------------------------------------------------------------------------------------
-# Videos
+# Building report.json from a run directory
 
 
-def write_video(frames, path, fps: int = 10, scale: int = 1) -> list[pathlib.Path]:
-  """frames uint8 [T, H, W, 3] (RGB) -> path.mp4 (H.264, yuv420p) and path.gif (Pillow); returns both.
-  scale: integer upscaling (pixel repetition) of small simulator frames."""
-  from PIL import Image
-  frames = np.asarray(frames)
-  if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
-    raise ValueError(f"write_video expects uint8 frames [T, H, W, 3], got {frames.dtype} {frames.shape}")
-  if scale > 1:
-    frames = frames.repeat(scale, axis=1).repeat(scale, axis=2)
-  path = pathlib.Path(path).with_suffix("")
-  path.parent.mkdir(parents=True, exist_ok=True)
-  mp4, gif = path.with_suffix(".mp4"), path.with_suffix(".gif")
-  imgs = [Image.fromarray(f) for f in frames]
-  imgs[0].save(gif, save_all=True, append_images=imgs[1:], duration=int(1000 / fps), loop=0)
-  try:
-    video.write_mp4(frames, mp4, fps=fps)
-  except ImportError as e:  # an environment without imageio-ffmpeg (a declared dependency): GIF only
-    _warn_once(f"{e}; writing GIFs only")
-    return [gif]
-  return [mp4, gif]
+def load_sweeps(root) -> dict:
+  """{axis: {method: [{"x", "success_rate", "ci95", "n_episodes"}]}} from
+  DIR/sweeps/<axis>/<x>/report.json (x a number, or a name for categorical sweeps)."""
+  out = {}
+  root = pathlib.Path(root) / "sweeps"
+  if not root.exists():
+    return out
+  for axis_dir in sorted(p for p in root.iterdir() if p.is_dir()):
+    sweep: dict[str, list] = {}
+    for cell in sorted(p for p in axis_dir.iterdir() if (p / "report.json").exists()):
+      try:
+        x = float(cell.name)
+        x = int(x) if x.is_integer() else x
+      except ValueError:
+        x = cell.name  # a categorical sweep (e.g. tasks): table only, no plot
+      rep = json.loads((cell / "report.json").read_text())
+      for m, e in rep.get("methods", {}).items():
+        sweep.setdefault(m, []).append({"x": x, **{k: e[k] for k in ("success_rate", "ci95", "n_episodes")}})
+    if sweep:
+      out[axis_dir.name] = sweep
+  return out
 
 
-_WARNED: set = set()
+def synthesis_videos(root, out_dir, num: int, log_clip=None) -> list[str]:
+  """The first `num` synthesised clips Î_1..Î_2k beside the simulator's frames for the same actions
+  (when the synthesize stage stored them), as out_dir/videos/synthesis_<i>.{mp4,gif}; each clip is
+  also passed to log_clip(i, frames) when given (TensorBoard / W&B images)."""
+  shard = pathlib.Path(root) / "synthesize" / synthesis.SHARDS_DIR / "shard_00000.npz"
+  if num <= 0 or not shard.exists():
+    return []
+  with np.load(shard) as z:
+    frames = z["frames"][:num]
+    truth = z["true_frames"][:num] if "true_frames" in z.files else None
+  out = []
+  for i in range(len(frames)):
+    clip = frames[i] if truth is None else video.side_by_side(frames[i], truth[i])
+    if log_clip is not None:
+      log_clip(i, clip)
+    for f in video.write_video(clip, out_dir / "videos" / f"synthesis_{i}", fps=4, scale=2):
+      out.append(f"videos/{f.name}")
+  return out
 
 
-def _warn_once(msg: str) -> None:
-  if msg not in _WARNED:
-    _WARNED.add(msg)
-    print(f"warning: {msg}")
+def load_fidelity(run: RunDir) -> dict:
+  """{"sources": {name: fidelity}}: the filter stage's per-frame fidelity of every frame source against
+  the simulator (filter/filter.json) and the DMD-style generator's when they exist; {} otherwise."""
+  sources = {}
+  path = run.root / "filter" / "filter.json"
+  if path.exists():
+    fid = json.loads(path.read_text()).get("ground_truth", {}).get("fidelity", {})
+    sources.update(fid.get("sources") or ({"world_model": fid} if fid else {}))
+  dmd = run.dmd_fidelity()
+  if dmd is not None:
+    sources["dmd"] = dmd
+  return {"sources": sources} if sources else {}
 
 
-def side_by_side(*clips, gap: int = 2):
-  """Clips uint8 [T, H, W, 3] (same T, H) -> one clip with the frames side by side, white gaps."""
-  clips = [np.asarray(c) for c in clips]
-  T, H = clips[0].shape[:2]
-  sep = np.full((T, H, gap, 3), 255, np.uint8)
-  parts = []
-  for i, c in enumerate(clips):
-    if c.shape[:2] != (T, H):
-      raise ValueError(f"clip {i} has shape {c.shape}, expected [T={T}, H={H}, ...]")
-    parts += ([sep] if i else []) + [c]
-  return np.concatenate(parts, axis=2)
+def _copy_media(run: RunDir, out_dir: pathlib.Path) -> dict:
+  """The rollout videos (evaluate/videos) and the stages' figures, copied under out_dir."""
+  media = {"rollouts": {}, "figures": []}
+  vid_src = run.root / "evaluate" / "videos"
+  if vid_src.exists():
+    for f in sorted(vid_src.iterdir()):
+      if f.suffix in (".mp4", ".gif") and not f.name.startswith("synthesis_"):
+        dst = out_dir / "videos" / f.name
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(f, dst)
+        media["rollouts"].setdefault(f.stem.rsplit("_", 1)[0], []).append(f"videos/{f.name}")
+  for stage in ("collect", "world_model", "synthesize", "filter"):
+    src = run.root / stage
+    if not src.exists():
+      continue
+    for f in sorted(p for p in src.rglob("*") if p.suffix in FIGURE_SUFFIXES and p.is_file()):
+      rel = pathlib.Path("figures") / stage / f.relative_to(src)
+      (out_dir / rel).parent.mkdir(parents=True, exist_ok=True)
+      shutil.copy2(f, out_dir / rel)
+      media["figures"].append(rel.as_posix())
+  return media
+
+
+def build_report(config, root, out_dir, log_clip=None) -> dict:
+  """The report.json dict of the run directory `root` (videos/figures copied under out_dir);
+  log_clip(i, frames) receives each synthesised-vs-true clip."""
+  run, out_dir = RunDir(root), pathlib.Path(out_dir)
+  results, train = run.results(), run.policy_facts()
+  methods = {}
+  for m, r in results["methods"].items():
+    keep = {k: v for k, v in train.get(m, {}).items() if k in TRAIN_FACTS}
+    methods[m] = method_entry(r["success"], train=keep, mean_length=sum(r["length"]) / max(len(r["length"]), 1))
+  stages = {s: run.summary(s) for s in UPSTREAM}
+  stages = {s: v for s, v in stages.items() if v}
+  stages.pop("policy", None)  # per-method facts are in the method rows
+  media = _copy_media(run, out_dir)
+  videos = {"rollouts": media["rollouts"], "synthesis": [], "figures": media["figures"]}
+  videos["synthesis"] += synthesis_videos(run.root, out_dir, config.eval.num_videos, log_clip=log_clip)
+  return {"task": config.sim.task, "variant": config.variant, "name": config.name,
+          "num_episodes": results.get("num_episodes"), "eval_seed": results.get("seed"),
+          "methods": methods, "stages": stages, "fidelity": load_fidelity(run), "sweeps": load_sweeps(run.root),
+          "videos": videos}
+
+
+def copy_to_workdir(rep: dict, root, md_dir=None) -> None:
+  """DIR/report.json and DIR/report.md (docs/design.md), the latter (md_dir/report.md, default
+  DIR/report/) with its links pointing into DIR/report/."""
+  root = pathlib.Path(root)
+  workdir.write_json(root / "report.json", rep)
+  md = pathlib.Path(md_dir if md_dir is not None else root / "report") / "report.md"
+  if not md.exists():
+    return
+  text = md.read_text()
+  for sub in ("plots/", "videos/", "figures/"):
+    text = text.replace(f"]({sub}", f"](report/{sub}")
+  workdir.write_text(root / "report.md", text)

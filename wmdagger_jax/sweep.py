@@ -17,21 +17,20 @@ from __future__ import annotations
 
 import pathlib
 import sys
-from typing import Iterable
-
 from wmdagger_jax import cli
 from wmdagger_jax import config as wm_config
 from wmdagger_jax import configs as wm_configs
-from wmdagger_jax import pipeline
+from wmdagger_jax import parallel, pipeline, rundir
+from wmdagger_jax import report as wm_report
 
-STAGES_TO_SHARE = wm_config.STAGES
 
-
-def load_config_file(path: str, arg: str | None = None):
-  """get_config(arg) of a config file or a packaged config name ("push"), as `--config path:arg` does;
-  configs.ConfigFileError (one line) if there is none or it fails."""
-  file, _ = wm_configs.resolve(path)
-  return wm_configs.load_file(file, arg, label=f"sweep base {path}:{arg or ''}")
+def base_config(sweep):
+  """The run config a sweep's cells start from: `sweep.base`, a config (kept as it is) or the name or
+  file of one, loaded with `sweep.variant`; configs.ConfigFileError (one line) if that fails."""
+  if not isinstance(sweep.base, str):
+    return sweep.base
+  spec = f"{sweep.base}:{sweep.variant or ''}"
+  return wm_configs.load(spec, label=f"sweep base {spec}")
 
 
 def with_overrides(config, overrides: dict):
@@ -51,27 +50,6 @@ def with_overrides(config, overrides: dict):
   return cfg
 
 
-def link_matching_stages(config, sources: Iterable[pathlib.Path], dest: pathlib.Path,
-                         stages: Iterable[str] = STAGES_TO_SHARE, specs=None) -> list[str]:
-  """Links into `dest` every completed stage dir of `sources` whose fingerprint equals the one
-  `config` gives it (so pipeline.run skips it); returns the linked stage names. Never replaces
-  anything in dest. specs: the stage registry (default pipeline.registered_stages())."""
-  dest.mkdir(parents=True, exist_ok=True)
-  fps = pipeline.fingerprints(config, pipeline.registered_stages() if specs is None else specs)
-  linked = []
-  for stage in stages:
-    link = dest / stage
-    if link.exists() or link.is_symlink() or stage not in fps:
-      continue
-    for src in sources:
-      status = pipeline.stage_status(src, stage)
-      if status is not None and status["fingerprint"] == fps[stage]:
-        link.symlink_to((pathlib.Path(src) / stage).resolve(), target_is_directory=True)
-        linked.append(stage)
-        break
-  return linked
-
-
 def cell_dir(workdir, axis: str, value) -> pathlib.Path:
   return pathlib.Path(workdir) / "sweeps" / axis / str(value)
 
@@ -79,23 +57,21 @@ def cell_dir(workdir, axis: str, value) -> pathlib.Path:
 def run_sweep(sweep, workdir, *, echo=print, specs=None) -> dict:
   """Runs every cell of `sweep` (see the module docstring); returns {value: pipeline results}."""
   workdir = pathlib.Path(workdir)
-  base = sweep.base if not isinstance(sweep.base, str) else load_config_file(sweep.base, sweep.variant)
+  base = base_config(sweep)
   overrides = wm_config.flatten(sweep.overrides) if "overrides" in sweep else {}
   results, sources = {}, [workdir]
   for value in sweep.points:
     cfg = with_overrides(base, {**overrides, sweep.key: value})
     d = cell_dir(workdir, sweep.axis, value)
-    linked = link_matching_stages(cfg, sources, d, specs=specs)
+    linked = rundir.link_matching_stages(cfg, sources, d, specs=specs)
     echo(f"[sweep {sweep.axis}={value}] shared stages: {', '.join(linked) or 'none'}")
     results[value] = pipeline.run(cfg, d, specs=specs, echo=lambda m, v=value: echo(f"[{sweep.axis}={v}] {m}"))
     sources.append(d)
   if (workdir / "evaluate" / pipeline.MARKER).exists():
-    from wmdagger_jax import report as wm_report
-    from wmdagger_jax.stages import report as report_stage
     base_cfg = with_overrides(base, overrides)
-    rep = report_stage.build_report(base_cfg, workdir, workdir / "report")
+    rep = wm_report.build_report(base_cfg, workdir, workdir / "report")
     wm_report.write_report(rep, workdir / "report")
-    report_stage.copy_to_workdir(rep, workdir)
+    wm_report.copy_to_workdir(rep, workdir)
   return results
 
 
@@ -124,7 +100,7 @@ def parse_sweep_args(args: list[str]):
     for key in ("base", "variant", "axis", "key", "points"):
       if key not in sweep:
         raise cli.UsageError(f"--sweep {spec}: the sweep has no {key!r} (expected base, variant, axis, key, points)")
-    base = sweep.base if not isinstance(sweep.base, str) else load_config_file(sweep.base, sweep.variant)
+    base = base_config(sweep)
     wm_config.validate_config(with_overrides(base, wm_config.flatten(sweep.get("overrides", {}))))
   except wm_configs.ConfigFileError as e:
     raise cli.UsageError(str(e)) from None
@@ -147,9 +123,8 @@ def main(argv: list[str] | None = None) -> int:
   if want_help:
     print(__doc__.strip() + f"\n\nPackaged sweeps: {', '.join(wm_configs.SWEEPS)}")
     return 0
-  base = sweep.base if not isinstance(sweep.base, str) else load_config_file(sweep.base, sweep.variant)
+  base = base_config(sweep)
   workdir = workdir or str(pipeline.default_workdir(base))
-  from wmdagger_jax import parallel  # imports JAX: after the command line is accepted
   parallel.configure_xla()  # the entry point's one side effect: before JAX starts (parallel.py)
   try:
     out = run_sweep(sweep, workdir)

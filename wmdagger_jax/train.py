@@ -2,7 +2,9 @@
 
 Intentionally thin: arguments -> config (`cli.parse_run_args`) -> pipeline.run(config, workdir).
 Everything else is in libraries that tests and notebooks import. `--help` lists the packaged configs,
-tasks, variants, stages and methods.
+tasks, variants, stages and methods. The process-wide XLA flag (parallel.configure_xla) is set here,
+once the command line is accepted and before JAX starts; JAX itself is imported only then, so that a
+wrong command line fails in about a second.
 
 Exit status: 0 done (or --help, --print_config); 2 a command-line, config or run-directory error,
 printed as `error: ...` on stderr before any device work (one line for config errors); 128 + the
@@ -38,8 +40,8 @@ def main(argv: list[str] | None = None) -> int:
     return 0
   # orbax/absl INFO lines would bury the progress bars
   logging.set_verbosity(logging.WARNING if args.verbosity is None else args.verbosity)
-  from wmdagger_jax import parallel  # multi-host initialisation before any device is touched
-  from wmdagger_jax.training import checkpoint, loop
+  from wmdagger_jax import parallel  # lazy: JAX, which the command line's errors (above) must not wait for
+  from wmdagger_jax.training import checkpoint, loop  # lazy: the same
   parallel.configure_xla()  # the one process-wide side effect, before JAX starts its backends
   try:
     parallel.initialize()

@@ -1,4 +1,5 @@
-"""H.264 mp4 files that browsers, Colab and GitHub play, written and read through imageio-ffmpeg.
+"""Frames to files: H.264 mp4 that browsers, Colab and GitHub play (imageio-ffmpeg), GIFs (Pillow),
+PNG grids (OpenCV); `write_video` writes a clip as both mp4 and GIF.
 
 imageio-ffmpeg ships a static ffmpeg (with libx264, libsvtav1 and libdav1d), so nothing has to be
 installed on the system. Two encodings:
@@ -19,6 +20,7 @@ import pathlib
 import struct
 
 import numpy as np
+from PIL import Image
 
 # Boxes that hold other boxes on the path moov/trak/mdia/minf/stbl/stsd (ISO/IEC 14496-12).
 _CONTAINERS = {b"moov", b"trak", b"mdia", b"minf", b"stbl"}
@@ -128,3 +130,58 @@ def mp4_codec(path) -> str:
   if codec is None:
     raise ValueError(f"{path}: no video sample entry (moov/.../stsd) found")
   return codec
+
+
+# ----------------------------------------------------------------------------------------------------
+# GIF + mp4 clips and PNG grids
+
+
+def write_video(frames, path, fps: int = 10, scale: int = 1) -> list[pathlib.Path]:
+  """frames uint8 [T, H, W, 3] (RGB) -> path.mp4 (H.264, yuv420p) and path.gif (Pillow); returns both.
+  scale: integer upscaling (pixel repetition) of small simulator frames."""
+  frames = np.asarray(frames)
+  if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
+    raise ValueError(f"write_video expects uint8 frames [T, H, W, 3], got {frames.dtype} {frames.shape}")
+  if scale > 1:
+    frames = frames.repeat(scale, axis=1).repeat(scale, axis=2)
+  path = pathlib.Path(path).with_suffix("")
+  path.parent.mkdir(parents=True, exist_ok=True)
+  mp4, gif = path.with_suffix(".mp4"), path.with_suffix(".gif")
+  imgs = [Image.fromarray(f) for f in frames]
+  imgs[0].save(gif, save_all=True, append_images=imgs[1:], duration=int(1000 / fps), loop=0)
+  try:
+    write_mp4(frames, mp4, fps=fps)
+  except ImportError as e:  # an environment without imageio-ffmpeg (a declared dependency): GIF only
+    _warn_once(f"{e}; writing GIFs only")
+    return [gif]
+  return [mp4, gif]
+
+
+_WARNED: set = set()
+
+
+def _warn_once(msg: str) -> None:
+  if msg not in _WARNED:
+    _WARNED.add(msg)
+    print(f"warning: {msg}")
+
+
+def side_by_side(*clips, gap: int = 2):
+  """Clips uint8 [T, H, W, 3] (same T, H) -> one clip with the frames side by side, white gaps."""
+  clips = [np.asarray(c) for c in clips]
+  T, H = clips[0].shape[:2]
+  sep = np.full((T, H, gap, 3), 255, np.uint8)
+  parts = []
+  for i, c in enumerate(clips):
+    if c.shape[:2] != (T, H):
+      raise ValueError(f"clip {i} has shape {c.shape}, expected [T={T}, H={H}, ...]")
+    parts += ([sep] if i else []) + [c]
+  return np.concatenate(parts, axis=2)
+
+
+def write_png(path, rows: list[np.ndarray]) -> None:
+  """rows: list of uint8 [N, H, W, 3] of equal shape -> one grid PNG (a row per entry)."""
+  import cv2  # lazy: OpenCV's import is slow and only the PNG grids need it
+  grid = np.concatenate([np.concatenate(list(r), axis=1) for r in rows], axis=0)
+  pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
+  cv2.imwrite(str(path), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR))

@@ -22,6 +22,11 @@ file and the way out. Removal: `remove_tree` deletes a directory the pipeline wr
 file last (a crash mid-removal leaves a directory that is still recognisably the pipeline's) and
 unlinks, never follows, a symlinked stage (sweeps link stages of other run directories).
 `link_outputs` takes a method's outputs from a stage's last complete run by hard links.
+
+Writes: `write_atomic` is the one way the package writes a file or directory of a run in place
+(built under a temporary name beside it, then renamed over it: a reader sees the old version or
+the new one, never half of one); `write_json`, `write_text` and `write_npz` are its common cases.
+(The RLDS writers of `data/` keep their own protocol: hidden `.tmp-*` rounds, fsync, a marker.)
 """
 
 from __future__ import annotations
@@ -37,7 +42,9 @@ import sys
 import threading
 import time
 import uuid
-from typing import Iterable
+from typing import Any, Callable, Iterable
+
+import numpy as np
 
 LOCK_FILE = "_lock.json"
 HEARTBEAT_S = 30.0
@@ -292,15 +299,8 @@ def link_outputs(src_root: pathlib.Path, dst_root: pathlib.Path, relpaths: Itera
     src, dst = pathlib.Path(src_root) / rel, pathlib.Path(dst_root) / rel
     if dst.exists() or not src.exists():
       continue
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(f".{dst.name}.link{os.getpid()}")
-    if tmp.exists():
-      shutil.rmtree(tmp) if tmp.is_dir() else tmp.unlink()
-    if src.is_dir():
-      shutil.copytree(src, tmp, copy_function=_link_or_copy, symlinks=True)
-    else:
-      _link_or_copy(src, tmp)
-    os.replace(tmp, dst)
+    write_atomic(dst, lambda tmp: (shutil.copytree(src, tmp, copy_function=_link_or_copy, symlinks=True)
+                                   if src.is_dir() else _link_or_copy(src, tmp)))
 
 
 def _link_or_copy(src, dst) -> None:
@@ -308,3 +308,55 @@ def _link_or_copy(src, dst) -> None:
     os.link(src, dst)
   except OSError:
     shutil.copy2(src, dst)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Atomic writes
+
+
+def write_atomic(path, build: Callable[[pathlib.Path], Any]) -> pathlib.Path:
+  """`build(tmp)` makes a file or directory at `tmp` (a hidden name beside `path`, removed first if a
+  killed writer left it), which is then renamed over `path` (os.replace: atomic on POSIX); returns
+  `path`. Parent directories are created."""
+  path = pathlib.Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+  if tmp.is_dir() and not tmp.is_symlink():
+    shutil.rmtree(tmp)
+  elif tmp.exists() or tmp.is_symlink():
+    tmp.unlink()
+  build(tmp)
+  os.replace(tmp, path)
+  return path
+
+
+def json_default(o):
+  """json.dumps' `default` of the package: arrays as lists, paths as strings."""
+  if hasattr(o, "tolist"):
+    return o.tolist()
+  if isinstance(o, pathlib.Path):
+    return str(o)
+  raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def to_json(obj, *, indent: int = 2) -> str:
+  """JSON text with sorted keys; numpy/JAX arrays as lists, paths as strings."""
+  return json.dumps(obj, indent=indent, sort_keys=True, default=json_default)
+
+
+def write_json(path, obj, *, indent: int = 2) -> pathlib.Path:
+  """`to_json(obj)` written atomically (UTF-8)."""
+  return write_text(path, to_json(obj, indent=indent))
+
+
+def write_text(path, text: str) -> pathlib.Path:
+  """`text` written atomically (UTF-8)."""
+  return write_atomic(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+
+
+def write_npz(path, **arrays) -> pathlib.Path:
+  """An uncompressed npz of `arrays` written atomically: a file on disk is always complete."""
+  def build(tmp):
+    with open(tmp, "wb") as f:
+      np.savez(f, **arrays)
+  return write_atomic(path, build)

@@ -1,5 +1,7 @@
 """Corrective action synthesis: direction sampling vs rejection sampling, recovery paths by hand."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -161,14 +163,14 @@ def test_synthesize_plan_shapes_and_constraint():
     eps.append({"pose": np.concatenate([pos, q], -1), "gripper": np.ones(t, np.float32), "action": act})
   plan = corrective.synthesize_plan(jax.random.key(10), eps, 300, 4, min_angle_deg=120.0, context=2,
                                     horizon=3)
-  assert plan["actions"].shape == (300, 8, 8)
+  assert plan.actions.shape == (300, 8, 8)
   for i in range(300):
-    e, m = plan["episode"][i], plan["pivot"][i]
+    e, m = plan.episode[i], plan.pivot[i]
     assert 1 <= m <= len(eps[e]["action"]) - 4
     motion = eps[e]["action"][m + 1, :3] - eps[e]["pose"][m, :3]
-    assert _angles_deg(plan["direction"][i][None], motion[None])[0] >= 120.0 - 1e-3
-    np.testing.assert_array_equal(plan["actions"][i, -1, :7], eps[e]["pose"][m])
-  assert plan["step_length"] == pytest.approx(corrective.mean_step_length(eps))
+    assert _angles_deg(plan.direction[i][None], motion[None])[0] >= 120.0 - 1e-3
+    np.testing.assert_array_equal(plan.actions[i, -1, :7], eps[e]["pose"][m])
+  assert plan.step_length == pytest.approx(corrective.mean_step_length(eps))
 
 
 def test_mixed_deviation_sizes():
@@ -183,17 +185,17 @@ def test_mixed_deviation_sizes():
   eps = [{"pose": np.concatenate([pos, q], -1), "gripper": np.ones(t, np.float32), "action": act}]
   kw = dict(min_angle_deg=120.0, context=2, horizon=3, step_length=0.01)
   paper = corrective.synthesize_plan(jax.random.key(3), eps, 400, 4, **kw)
-  np.testing.assert_allclose(paper["deviation_scale"], 1.0)
+  np.testing.assert_allclose(paper.deviation_scale, 1.0)
   mixed = corrective.synthesize_plan(jax.random.key(3), eps, 400, 4, scale_min=0.25, **kw)
-  np.testing.assert_array_equal(mixed["pivot"], paper["pivot"])  # the same pivots, other sizes
-  reach = np.linalg.norm(mixed["actions"][:, 3, :3] - mixed["pivot_action"][:, :3], axis=-1)  # a'_k
-  np.testing.assert_allclose(reach, 4 * 0.01 * mixed["deviation_scale"], rtol=1e-4)
-  assert stats.kstest((mixed["deviation_scale"] - 0.25) / 0.75, "uniform").pvalue > 0.01
+  np.testing.assert_array_equal(mixed.pivot, paper.pivot)  # the same pivots, other sizes
+  reach = np.linalg.norm(mixed.actions[:, 3, :3] - mixed.pivot_action[:, :3], axis=-1)  # a'_k
+  np.testing.assert_allclose(reach, 4 * 0.01 * mixed.deviation_scale, rtol=1e-4)
+  assert stats.kstest((mixed.deviation_scale - 0.25) / 0.75, "uniform").pvalue > 0.01
   box = (np.array([-1, -1, 0.09], np.float32), np.array([1, 1, 1], np.float32))  # floor 1 cm under the start
   boxed = corrective.synthesize_plan(jax.random.key(3), eps, 400, 4, scale_min=0.25, workspace=box, **kw)
-  floor = np.minimum(0.09, boxed["pivot_action"][:, 2:3])  # the box widened to hold each pivot
-  assert np.all(boxed["actions"][..., 2] >= floor - 1e-6)
-  assert np.all(boxed["step_scale"] <= boxed["deviation_scale"] + 1e-6)
+  floor = np.minimum(0.09, boxed.pivot_action[:, 2:3])  # the box widened to hold each pivot
+  assert np.all(boxed.actions[..., 2] >= floor - 1e-6)
+  assert np.all(boxed.step_scale <= boxed.deviation_scale + 1e-6)
   with pytest.raises(ValueError, match="deviation_scale_min"):
     corrective.synthesize_plan(jax.random.key(3), eps, 4, 4, scale_min=0.0, **kw)
 
@@ -246,10 +248,35 @@ def test_synthesize_plan_keeps_every_action_in_the_workspace():
   box = ((-0.5, -0.5, 0.008), (0.5, 0.5, 0.45))
   plan = corrective.synthesize_plan(jax.random.key(1), eps, 500, 4, min_angle_deg=120.0, context=2, horizon=3,
                                     step_length=0.01, workspace=box)
-  a = plan["actions"][..., :3]
+  a = plan.actions[..., :3]
   assert (a >= np.array(box[0]) - 1e-6).all() and (a <= np.array(box[1]) + 1e-6).all()
   for i in range(500):
-    np.testing.assert_array_equal(plan["actions"][i, -1, :7], eps[0]["pose"][plan["pivot"][i]])
+    np.testing.assert_array_equal(plan.actions[i, -1, :7], eps[0]["pose"][plan.pivot[i]])
   free = corrective.synthesize_plan(jax.random.key(1), eps, 500, 4, min_angle_deg=120.0, context=2, horizon=3,
                                     step_length=0.01)
-  assert (free["actions"][..., 2] < box[0][2]).any()  # the box mattered
+  assert (free.actions[..., 2] < box[0][2]).any()  # the box mattered
+
+
+def test_plan_round_trips_and_plans_of_older_runs_load(tmp_path):
+  """corrective.Plan: plan.npz holds one array per field; a plan saved before rotation_axis,
+  deviation_scale, step_scale and min_angle_deg existed loads with their neutral values."""
+  rng = np.random.default_rng(0)
+  pos = np.cumsum(rng.normal(scale=0.01, size=(20, 3)), 0).astype(np.float32)
+  q = np.tile([1, 0, 0, 0], (20, 1)).astype(np.float32)
+  act = np.concatenate([np.roll(pos, -1, 0), q, np.ones((20, 1))], -1).astype(np.float32)
+  eps = [{"pose": np.concatenate([pos, q], -1), "gripper": np.ones(20, np.float32), "action": act}]
+  plan = corrective.synthesize_plan(jax.random.key(2), eps, 7, 3, min_angle_deg=90.0, context=2, horizon=3)
+  assert isinstance(plan, corrective.Plan) and len(plan) == 7 and plan.deviation_steps == 3
+  back = corrective.Plan.load(plan.save(tmp_path / "plan.npz"))
+  for f in dataclasses.fields(corrective.Plan):
+    np.testing.assert_array_equal(getattr(back, f.name), getattr(plan, f.name))
+  old = {k: getattr(plan, k) for k in ("episode", "pivot", "direction", "next_motion", "pivot_action", "actions",
+                                       "step_length")}
+  np.savez(tmp_path / "old.npz", **old)
+  legacy = corrective.Plan.load(tmp_path / "old.npz")
+  np.testing.assert_array_equal(legacy.actions, plan.actions)
+  assert (legacy.step_scale == 1).all() and (legacy.deviation_scale == 1).all() and (legacy.rotation_axis == 0).all()
+  assert np.isnan(legacy.min_angle_deg)
+  np.savez(tmp_path / "bad.npz", pivot=plan.pivot)
+  with pytest.raises(ValueError, match="not a synthesis plan"):
+    corrective.Plan.load(tmp_path / "bad.npz")

@@ -88,8 +88,7 @@ def test_tokenizer_encoder_flattens_world_model_latents():
   from wmdagger_jax import config as wm_config
   from wmdagger_jax.models import tokenizer as tok
   from wmdagger_jax.models import world_model as wm_lib
-  c = wm_config.base_config()
-  wm_config.apply_tiny(c)
+  c = wm_config.base_config(variant="tiny")
   spec = wm_lib.WorldModelSpec.from_config(c, image_size=(16, 16))
   wm = wm_lib.WorldModel(spec, tok.LatentStats.identity(spec.tokenizer.latent_channels), np.ones(7))
   from flax import nnx
@@ -116,18 +115,19 @@ def test_non_finite_similarities_are_refused():
     filtering.filter_clips(np.array([0.1, np.nan, 0.5, np.inf]), "mean")
 
 
-def test_filter_stage_stops_on_nan_similarities_and_on_too_few_kept(tmp_path, monkeypatch):
-  """The stage, on a synthetic run (6 clips): a NaN similarity, or a filter keeping fewer clips than
+def test_filter_stops_on_nan_similarities_and_on_too_few_kept(tmp_path, monkeypatch):
+  """The filter (aggregation/virtual.py run_filter), on a synthetic run (6 clips): a NaN similarity, or a filter keeping fewer clips than
   filter.min_kept_fraction, stops it naming the counts instead of producing a WM-DAgger equal to BC."""
-  from test_policy import make_synthetic_run, tiny_config
+  from policy_cases import make_synthetic_run, tiny_config
+
   from wmdagger_jax import pipeline
-  from wmdagger_jax.stages import filter as filter_stage
+  from wmdagger_jax.aggregation import virtual
   demos = make_synthetic_run(tmp_path, markers=False)[0]
   cfg = tiny_config()
   cfg.filter.update(encoder="pixels", candidates="pixels", divergence="absolute")
   cfg.synthesis.update(continuation_steps=3, shard_size=64)
   real_encoder = filtering.pixels_encoder
-  run = lambda name: filter_stage.run_filter(cfg, demos, tmp_path / "synthesize", tmp_path / name, None)
+  run = lambda name: virtual.run_filter(cfg, demos, tmp_path / "synthesize", tmp_path / name, None)
 
   def poisoned(x, enc=real_encoder()):
     out = np.array(enc.embed(x))

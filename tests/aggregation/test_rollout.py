@@ -1,21 +1,24 @@
-"""Rollout alignment, D_virtual labels by hand, and the synthesize -> filter stages end to end on the
-ray-cast plane scene (tests/synthetic_plane.py), where the exact renderer is both an oracle world model
-and the ground-truth simulator."""
+"""Rollout alignment, D_virtual labels by hand, and synthesis -> filter (aggregation/synthesis.py,
+virtual.py) end to end on the ray-cast plane scene (tests/helpers/synthetic_plane.py), where the exact
+renderer is both an oracle world model and the ground-truth simulator."""
 
-import pathlib
-import sys
+import json
 
 import jax
+import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import pytest
+import synthetic_plane as sp  # tests/helpers/ (tests/conftest.py puts it on the path)
 
 from wmdagger_jax import config as wm_config
-from wmdagger_jax.aggregation import rollout
+from wmdagger_jax import geometry
+from wmdagger_jax.aggregation import fidelity, rollout, synthesis, virtual
+from wmdagger_jax.aggregation.corrective import Plan
 from wmdagger_jax.data import episodes as ep_lib
-
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
-import synthetic_plane as sp  # noqa: E402
+from wmdagger_jax.data import rlds
+from wmdagger_jax.models import tokenizer as tok
+from wmdagger_jax.models import world_model as wm_lib
 
 SIZE = 32
 
@@ -28,7 +31,6 @@ def _hand_episode(T=8):
   act[:, 0], act[:, 3], act[:, 7] = np.arange(T) + 0.5, 1.0, 1.0
   img = np.broadcast_to(np.arange(T, dtype=np.uint8)[:, None, None, None], (T, 16, 16, 3)).copy()
   cam = sp.make_camera(16)
-  from wmdagger_jax import geometry
   return {"image": img, "pose": pose, "gripper": np.ones(T, np.float32), "action": act, "task": "t",
           "source": "expert", "camera": geometry.camera_to_dict(cam), "hand_eye": np.eye(4, dtype=np.float32)}
 
@@ -37,36 +39,38 @@ def _hand_plan(m=3, k=2):
   syn = np.zeros((1, 2 * k, 8), np.float32)
   syn[0, :, 1] = 100 + np.arange(1, 2 * k + 1)  # a'_j identified by y = 100 + j
   syn[0, :, 3], syn[0, :, 7] = 1.0, 1.0
-  return {"episode": np.array([0]), "pivot": np.array([m]), "actions": syn, "direction": np.ones((1, 3)) / 3 ** .5,
-          "next_motion": np.ones((1, 3)), "step_length": np.float32(0.01)}
+  return Plan(episode=np.array([0]), pivot=np.array([m]), actions=syn, direction=np.ones((1, 3)) / 3 ** .5,
+              next_motion=np.ones((1, 3)), pivot_action=np.zeros((1, 8), np.float32),
+              rotation_axis=np.zeros((1, 3), np.float32), step_scale=np.ones(1, np.float32),
+              deviation_scale=np.ones(1, np.float32), step_length=np.float32(0.01), min_angle_deg=np.float32(120))
 
 
 def test_rollout_inputs_by_hand():
   ep, plan = _hand_episode(), _hand_plan(m=3, k=2)
-  acts = rollout.rollout_actions([ep], plan, [0], context=2)  # condition_source="pose"
+  acts = rollout.rollout_actions([ep], plan.episode, plan.pivot, plan.actions, context=2)  # condition_source="pose"
   assert acts.shape == (1, 2 + 4, 8)
   # context frames I_2, I_3 with their own poses (x 2, 3; the anchor is the pivot pose x 3), then
   # Î_1 .. Î_4 at a'_1 .. a'_4 (y 101 .. 104).
   np.testing.assert_array_equal(acts[0, :, 0], [2, 3, 0, 0, 0, 0])
   np.testing.assert_array_equal(acts[0, :, 1], [0, 0, 101, 102, 103, 104])
   np.testing.assert_array_equal(acts[0, :2, 7], [1, 1])  # the context frames' observed gripper
-  old = rollout.rollout_actions([ep], plan, [0], context=2, condition_source="action")
+  old = rollout.rollout_actions([ep], plan.episode, plan.pivot, plan.actions, context=2, condition_source="action")
   # frame i paired with action[i]: a_2 (x 2.5) and a'_1 (the action after I_3 = I_m); then
   # a'_2 .. a'_4 for Î_1 .. Î_3 and a_m (x 3.5) after Î_4, which is back at the pivot.
   np.testing.assert_array_equal(old[0, :, 0], [2.5, 0, 0, 0, 0, 3.5])
   np.testing.assert_array_equal(old[0, :, 1], [0, 101, 102, 103, 104, 0])
   with pytest.raises(ValueError, match="condition_source"):
-    rollout.rollout_actions([ep], plan, [0], context=2, condition_source="next")
-  ctx = rollout.context_frames([ep], plan, [0], context=2)
+    rollout.rollout_actions([ep], plan.episode, plan.pivot, plan.actions, context=2, condition_source="next")
+  ctx = rollout.context_frames([ep], plan.episode, plan.pivot, context=2)
   np.testing.assert_array_equal(ctx[0, :, 0, 0, 0], [2, 3])
-  np.testing.assert_array_equal(rollout.real_frames([ep], plan)[0, 0, 0, 0], 3)
+  np.testing.assert_array_equal(rollout.real_frames([ep], plan.episode, plan.pivot)[0, 0, 0, 0], 3)
 
 
 @pytest.mark.parametrize("m,continuation,expected_len", [(3, 3, 2 + 3), (5, 3, 2 + 2), (3, 0, 2)])
 def test_virtual_episode_labels_by_hand(m, continuation, expected_len):
   ep, plan = _hand_episode(T=8), _hand_plan(m=m, k=2)
   frames = np.broadcast_to((200 + np.arange(1, 5, dtype=np.uint8))[:, None, None, None], (4, 16, 16, 3))
-  v = rollout.virtual_episode(ep, plan, 0, frames, continuation=continuation, similarity=0.7, encoder="pixels")
+  v = virtual.virtual_episode(ep, plan, 0, frames, continuation=continuation, similarity=0.7, encoder="pixels")
   ep_lib.validate_episode(v)
   assert len(v["image"]) == expected_len
   c = expected_len - 2  # continuation clipped to the episode end (T - 1 - m)
@@ -124,8 +128,7 @@ def plane_demos():
 
 
 def _config(tmp_threshold="mean"):
-  c = wm_config.base_config()
-  wm_config.apply_tiny(c)
+  c = wm_config.base_config(variant="tiny")
   c.data.context_frames = 2
   c.synthesis.update(num_samples=24, deviation_steps=3, batch_size=4, shard_size=10, continuation_steps=15,
                      workspace="none")  # the plane scene is not a sim task
@@ -134,41 +137,36 @@ def _config(tmp_threshold="mean"):
   return c
 
 
-def test_synthesize_and_filter_stages_on_plane(plane_demos, tmp_path):
-  from wmdagger_jax.data import rlds
-  from wmdagger_jax.stages import filter as filter_stage
-  from wmdagger_jax.stages import synthesize as synth_stage
+def test_synthesize_and_filter_on_plane(plane_demos, tmp_path):
   cfg = _config()
   cam = sp.make_camera(SIZE)
   he = np.eye(4, dtype=np.float32)
   world = PlaneWorld(2, corrupt_every=3)
   synth_dir, filt_dir = tmp_path / "synthesize", tmp_path / "filter"
   replay = _plane_replay(cam, he, sp.make_texture(0))
-  info = synth_stage.synthesize(cfg, plane_demos, synth_dir, world_model=(world, {}, cam, he), replay=replay)
+  info = synthesis.synthesize(cfg, plane_demos, synth_dir, world_model=(world, {}, cam, he), replay=replay)
   assert info["num_shards"] == 3 and info["shards_computed_now"] == 3 and info["ground_truth"]
   assert world.calls == 3 + 3 + 1  # ceil(10/4) + ceil(10/4) + ceil(4/4) batched calls
   # A restarted run skips complete shards.
   (synth_dir / "shards" / "shard_00001.npz").unlink()
-  info = synth_stage.synthesize(cfg, plane_demos, synth_dir, world_model=(world, {}, cam, he), replay=replay)
+  info = synthesis.synthesize(cfg, plane_demos, synth_dir, world_model=(world, {}, cam, he), replay=replay)
   assert info["shards_computed_now"] == 1
   shards = rollout.read_shards(synth_dir / "shards", 3)
   assert shards["frames"].shape == (24, 6, SIZE, SIZE, 3)
-  with np.load(synth_dir / "plan.npz") as z:
-    plan = {k: z[k] for k in z.files}
-  real = rollout.real_frames(plane_demos, plan)
+  plan = Plan.load(synth_dir / "plan.npz")
+  real = rollout.real_frames(plane_demos, plan.episode, plan.pivot)
   # Corrupted by PlaneWorld: batch-local indices 0 and 3 of each 4-clip batch (10-clip shards). With an oracle world model the terminal frame is exactly the real frame I_m (back at pose m) ...
   rows_ok = [i for i in range(24) if (i % 10) % 4 % 3 != 0]
   np.testing.assert_array_equal(shards["frames"][rows_ok, -1], real[rows_ok])
   np.testing.assert_array_equal(shards["frames"][rows_ok], shards["true_frames"][rows_ok])
 
   filt_dir.mkdir()
-  summary = filter_stage.run_filter(cfg, plane_demos, synth_dir, filt_dir, wm_bundle=None)
+  summary = virtual.run_filter(cfg, plane_demos, synth_dir, filt_dir, wm_bundle=None)
   assert summary["encoder"] == "pixels"
   corrupted = np.array([(i % 10) % 4 % 3 == 0 for i in range(24)])
   z = np.load(filt_dir / "filter.npz")
   np.testing.assert_array_equal(z["keep"], ~corrupted)  # the mean threshold removes exactly the noise
   assert summary["precision"] == 1.0 and summary["recall"] == 1.0
-  import json
   rep = json.loads((filt_dir / "filter.json").read_text())
   fid = rep["ground_truth"]["fidelity"]
   assert len(fid["psnr_per_frame"]) == 6 and fid["psnr_per_frame"][0] == pytest.approx(100.0)
@@ -184,9 +182,9 @@ def test_synthesize_and_filter_stages_on_plane(plane_demos, tmp_path):
   assert src["copy_pivot"]["recovery_psnr_mean"] == pytest.approx(ref[:, 3:].mean())
   assert rep["ground_truth"]["candidates"]["pixels"]["auroc_good"] == pytest.approx(1.0)
   assert (filt_dir / "figures" / "fidelity.png").exists()
-  virtual = rlds.read_episodes(str(filt_dir / "d_virtual"))
-  assert len(virtual) == int((~corrupted).sum()) == summary["num_virtual_episodes"]
-  for v in virtual:
+  d_virtual = rlds.read_episodes(str(filt_dir / "d_virtual"))
+  assert len(d_virtual) == int((~corrupted).sum()) == summary["num_virtual_episodes"]
+  for v in d_virtual:
     ep_lib.validate_episode(v)
     assert v["source"] == "virtual" and v["meta"]["encoder"] == "pixels"
     e, m = v["meta"]["source_episode"], v["meta"]["pivot"]
@@ -200,12 +198,7 @@ def test_synthesize_and_filter_stages_on_plane(plane_demos, tmp_path):
 @pytest.mark.slow
 def test_batched_rollout_with_the_real_world_model():
   """The real WorldModel (random weights): autoregressive 2k > q, padded last batch, one compilation."""
-  from flax import nnx
-
-  from wmdagger_jax.models import tokenizer as tok
-  from wmdagger_jax.models import world_model as wm_lib
-  c = wm_config.base_config()
-  wm_config.apply_tiny(c)
+  c = wm_config.base_config(variant="tiny")
   c.world_model.update(hidden_size=32, depth=1, num_heads=2)
   c.tokenizer.update(base_channels=8)
   spec = wm_lib.WorldModelSpec.from_config(c, image_size=(16, 16))
@@ -219,17 +212,14 @@ def test_batched_rollout_with_the_real_world_model():
   out = roll(ctx, acts, jax.random.key(1))
   assert out.shape == (3, 2 * k, 16, 16, 3) and out.dtype == np.uint8
   assert wm._rollout._cache_size() == 1
-  del nnx
 
 
 def test_auto_divergence_threshold_is_the_tokenizer_ceiling_minus_the_margin():
   """filter.divergence="auto": a stand-in tokenizer whose reconstruction is off by 8 grey levels
   everywhere has PSNR 20 log10(255 / 8) = 30.07 dB, so the threshold is 30.07 - 6 dB."""
-  import jax.numpy as jnp
-
-  from wmdagger_jax.stages import filter as filter_stage
-
   class Off8:
+    reconstruct = wm_lib.WorldModel.reconstruct  # decode(encode(x)) of the two below
+
     def encode(self, params, x):
       return jnp.asarray(x, jnp.float32)
 
@@ -238,7 +228,7 @@ def test_auto_divergence_threshold_is_the_tokenizer_ceiling_minus_the_margin():
 
   f = ml_collections.ConfigDict({"divergence": "auto", "divergence_margin_db": 6.0, "divergence_psnr": 22.0})
   frames = np.random.default_rng(0).integers(0, 240, (5, 8, 8, 3)).astype(np.uint8)
-  thr, ceiling = filter_stage.divergence_threshold(f, frames, lambda: (Off8(), {"tokenizer": None}), batch=2)
+  thr, ceiling = fidelity.divergence_threshold(f, frames, lambda: (Off8(), {"tokenizer": None}), batch=2)
   assert ceiling == pytest.approx(20 * np.log10(255 / 8), abs=1e-6) and thr == pytest.approx(ceiling - 6.0)
   f.divergence = "absolute"
-  assert filter_stage.divergence_threshold(f, frames, None) == (22.0, None)
+  assert fidelity.divergence_threshold(f, frames, None) == (22.0, None)

@@ -111,3 +111,23 @@ def test_lazy_gather_arrays():
   for b in take(it, 5):
     np.testing.assert_array_equal(b["w"], flat[b["g"]])
   it.close()
+
+
+def test_draws_are_the_seeded_integers_split_over_hosts():
+  """sampling="draws" (the tokenizer's and world model's): global batch k is
+  default_rng([seed, *stream, k]).integers(0, N, B), with replacement and no epochs; host i of P
+  takes its contiguous slice; fewer rows than a batch is fine."""
+  data = arrays(5)
+  it = BatchIterator(data, 8, seed=3, prefetch=0, sampling="draws", stream=(1,))
+  for k in (0, 1, 7):
+    rows = np.random.default_rng([3, 1, k]).integers(0, 5, 8)
+    np.testing.assert_array_equal(it.batch(k)["x"], rows * 10)
+  plain = BatchIterator(data, 8, seed=3, prefetch=0, sampling="draws")
+  np.testing.assert_array_equal(plain.global_indices(2), np.random.default_rng([3, 2]).integers(0, 5, 8))
+  halves = [BatchIterator(data, 8, seed=3, prefetch=0, sampling="draws", stream=(1,), process_index=i,
+                          process_count=2).batch(4)["x"] for i in range(2)]
+  np.testing.assert_array_equal(np.concatenate(halves), it.batch(4)["x"])
+  with pytest.raises(ValueError, match="no epochs"):
+    BatchIterator(data, 8, seed=3, sampling="draws", num_epochs=1)
+  with pytest.raises(ValueError, match="sampling"):
+    BatchIterator(data, 8, seed=3, sampling="bootstrap")

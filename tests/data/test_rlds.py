@@ -142,7 +142,7 @@ def test_killed_writer_is_never_read_as_complete(tmp_path, eps, kill_at):
   root = str(tmp_path / "ds")
   rlds.write_episodes(root, eps)
   before = tree_hashes(os.path.join(root, "round_000"))
-  script = KILL_SCRIPT.format(tests=os.path.dirname(__file__), kill_at=kill_at, root=root)
+  script = KILL_SCRIPT.format(tests=os.path.join(os.path.dirname(__file__), "..", "helpers"), kill_at=kill_at, root=root)
   proc = subprocess.run([sys.executable, "-c", script], capture_output=True, timeout=120)
   assert proc.returncode == -9, proc.stderr.decode()[-2000:]
   leftovers = [n for n in os.listdir(root) if n.startswith(".tmp-")]

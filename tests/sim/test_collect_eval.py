@@ -1,14 +1,21 @@
-"""The evaluation harness (fast) and the collect stage end to end (slow)."""
+"""The evaluation harness (sim/evaluate.py) and the collection of play data (sim/collect.py)."""
 
-import json
+import types
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import nnx
 
+from wmdagger_jax import config as wm_config
+from wmdagger_jax import geometry
+from wmdagger_jax.data import windows
+from wmdagger_jax.models.policy import PolicySpec
+from wmdagger_jax.sim import collect, expert, tasks
 from wmdagger_jax.sim import env as sim_env
 from wmdagger_jax.sim import evaluate as sim_eval
-from wmdagger_jax.sim import tasks
+from wmdagger_jax.training import policy as policy_training
 
 
 def hold_policy(horizon):
@@ -28,7 +35,6 @@ def test_evaluate_hold_policy_fails_with_fixed_initial_states():
   np.testing.assert_array_equal(out["length"], [6, 6, 6])
   assert out["videos"].shape == (1, 7, 16, 16, 3)
   # the same seed gives the same initial states whatever the batching (episode i <- (seed, i))
-  import jax
   keys = sim_eval.episode_keys(5, 3)
   s = jax.jit(jax.vmap(env.reset))(keys)
   np.testing.assert_array_equal(np.asarray(s.obs["image"][0]), out["videos"][0, 0])
@@ -36,52 +42,17 @@ def test_evaluate_hold_policy_fails_with_fixed_initial_states():
   assert np.abs(out["videos"][0, -1].astype(int) - out["videos"][0, 0].astype(int)).mean() < 8
 
 
-@pytest.mark.slow
-def test_collect_stage_writes_demos_play_and_video(tmp_path):
-  from wmdagger_jax import pipeline
-  from wmdagger_jax.data import episodes, rlds
-  import importlib.util
-  spec = importlib.util.spec_from_file_location("push_cfg", "configs/push.py")
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
-  c = mod.get_config("tiny")
-  c.sim.image_size = (32, 32)
-  c.sim.num_envs = 4
-  c.data.num_demos = 2
-  c.data.play_steps = 40
-  c.data.play_episode_steps = 20
-  c.run.stages = "collect"
-  pipeline.run(c, tmp_path)
-  out = tmp_path / "collect"
-  demos = rlds.read_episodes(str(out / "demos"))
-  play = rlds.read_episodes(str(out / "play"))
-  assert len(demos) == 2 and len(play) == 2
-  for ep in demos + play:
-    episodes.validate_episode(ep)
-  assert all(ep["source"] == "expert" and ep["meta"]["success"] for ep in demos)
-  assert all(len(ep["action"]) == 20 and ep["source"] == "play" for ep in play)
-  assert "qpos" in demos[0]["sim_state"] and demos[0]["sim_state"]["qpos"].shape[0] == len(demos[0]["action"])
-  summary = json.loads((out / "collect.json").read_text())
-  assert summary["num_demos"] == 2 and summary["expert_success_rate"] > 0.5
-  assert (out / "videos" / "demo_0.gif").exists()
-  # play moves the gripper around: its poses span several centimetres
-  assert np.ptp(play[0]["pose"][:, :3], axis=0).max() > 0.03
-
-
 def _constant_policy(step_x: float):
-  """A policy_training.Policy whose network outputs 0 (zero weights), so its chunk is the action mean:
+  """A training.policy.Policy whose network outputs 0 (zero weights), so its chunk is the action mean:
   the relative target `step_x` metres along the TCP's x axis, rotation unchanged, gripper closed."""
-  import jax
-  from wmdagger_jax import policy_training
-  from wmdagger_jax.data import windows
-  spec = dict(image_size=[16, 16], horizon=4, action_dim=windows.action_dim("6d"), encoder_channels=[4, 8],
-              hidden_size=16, head="mse", use_proprio=False)
-  graphdef, params = __import__("flax").nnx.split(policy_training.build_model(spec))
+  spec = PolicySpec(image_size=(16, 16), horizon=4, action_dim=windows.action_dim("6d"), encoder_channels=(4, 8),
+                    hidden_size=16, head="mse", use_proprio=False)
+  graphdef, params = nnx.split(policy_training.build_model(spec))
   params = jax.tree.map(jnp.zeros_like, params)
   mean = np.concatenate([[step_x, 0.0, 0.0], windows.encode_rotation(np.eye(3), "6d"), [0.0]])
   stats = {"action": {"mean": mean.tolist(), "std": [1e-3] * len(mean)},
            "proprio": {"mean": [0.0] * len(mean), "std": [1.0] * len(mean)}}
-  meta = {"model": spec, "action_mode": "relative", "rotation_repr": "6d", "execute_steps": 3, "flow_steps": 1,
+  meta = {"model": spec.to_dict(), "action_mode": "relative", "rotation_repr": "6d", "execute_steps": 3, "flow_steps": 1,
           "stats": stats}
   return policy_training.Policy(graphdef, params, meta)
 
@@ -106,14 +77,6 @@ def test_policies_of_one_architecture_share_one_compiled_rollout():
 def test_collect_play_replaces_diverged_episodes(monkeypatch):
   """A play episode whose simulation went non-finite is dropped and replaced from fresh keys; the
   count is returned; too many stop the stage with a message naming the task."""
-  import types
-
-  import jax
-
-  from wmdagger_jax import config as wm_config
-  from wmdagger_jax import geometry
-  from wmdagger_jax.sim import expert
-  from wmdagger_jax.stages import collect
   T, calls = 5, []
 
   def fake_rollout_fn(env, controller, num_steps, nan_in=(1,)):

@@ -133,7 +133,7 @@ def test_synthesis_workspace_is_the_envs_box(env):
   """synthesis.workspace = "sim" gives the box the env clips commands to, without building an env:
   push's default box, and fold's with the floor at its min_z (2 mm)."""
   from wmdagger_jax import config as wm_config
-  from wmdagger_jax.stages import synthesize
+  from wmdagger_jax.aggregation import synthesis as synthesize
   cfg = wm_config.base_config()
   sim_demos = [{"sim_state": {"t": np.zeros(1)}}]
   np.testing.assert_array_equal(np.asarray(synthesize.plan_workspace(cfg, sim_demos)), env.workspace)

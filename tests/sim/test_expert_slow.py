@@ -29,7 +29,7 @@ def _built(name):
     return False
 
 
-TASKS = [t for t in os.environ.get("WMDAGGER_SIM_TASKS", ",".join(tasks.TASK_MODULES)).split(",") if _built(t)]
+TASKS = [t for t in os.environ.get("WMDAGGER_SIM_TASKS", ",".join(tasks.TASKS)).split(",") if _built(t)]
 STEPS = {"push": 80, "pick_place": 100, "insert": 130, "fold": 130}
 
 

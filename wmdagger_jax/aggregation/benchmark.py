@@ -17,13 +17,14 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import nnx
 
 from wmdagger_jax import configs as wm_configs
-
-
-def load_config(spec: str):
-  """The config `spec` names: a packaged NAME[:VARIANT] or FILE.py[:VARIANT] (as --config of train)."""
-  return wm_configs.load(spec)
+from wmdagger_jax import geometry
+from wmdagger_jax.aggregation import corrective, filtering, rollout
+from wmdagger_jax.models import dinov2
+from wmdagger_jax.models import tokenizer as tok
+from wmdagger_jax.models import world_model as wm_lib
 
 
 def fake_demos(config, num: int = 20, steps: int = 120, seed: int = 0) -> list[dict]:
@@ -49,15 +50,7 @@ def main(argv=None) -> dict:
   ap.add_argument("--num_clips", type=int, default=1500)
   ap.add_argument("--out", default="")
   args = ap.parse_args(argv)
-  from flax import nnx
-
-  from wmdagger_jax import geometry
-  from wmdagger_jax.aggregation import corrective, filtering, rollout
-  from wmdagger_jax.models import dinov2
-  from wmdagger_jax.models import tokenizer as tok
-  from wmdagger_jax.models import world_model as wm_lib
-
-  config = load_config(args.config)
+  config = wm_configs.load(args.config)
   s, p = config.synthesis, config.data.context_frames
   h, w = config.sim.image_size
   res = {"device": str(jax.devices()[0].device_kind), "num_devices": jax.device_count(), "num_clips": args.num_clips,
@@ -77,9 +70,8 @@ def main(argv=None) -> dict:
   roll = rollout.BatchedRollout(wm, params, geometry.pinhole(K, h, w), np.eye(4, dtype=np.float32),
                                 batch_size=s.batch_size, num_steps=config.world_model.sample_steps,
                                 sampler=config.world_model.sampler)
-  rows = np.arange(args.num_clips)
-  ctx = rollout.context_frames(demos, plan, rows, p)
-  acts = rollout.rollout_actions(demos, plan, rows, p, spec.condition_source)
+  ctx = rollout.context_frames(demos, plan.episode, plan.pivot, p)
+  acts = rollout.rollout_actions(demos, plan.episode, plan.pivot, plan.actions, p, spec.condition_source)
   t0 = time.time()
   roll(ctx[:s.batch_size], acts[:s.batch_size], jax.random.key(2))
   res["wm_first_batch_incl_compile_s"] = round(time.time() - t0, 2)
@@ -88,7 +80,7 @@ def main(argv=None) -> dict:
   res["wm_rollout_s"] = round(time.time() - t0, 2)
   res["wm_clips_per_s"] = round(args.num_clips / res["wm_rollout_s"], 1)
 
-  terminal, real = frames[:, -1], rollout.real_frames(demos, plan)
+  terminal, real = frames[:, -1], rollout.real_frames(demos, plan.episode, plan.pivot)
   make = lambda: dinov2.Dinov2(dinov2.Dinov2Config(), rngs=nnx.Rngs(0))  # noqa: E731
   gdef = nnx.graphdef(nnx.eval_shape(make))
   dstate = jax.jit(lambda: nnx.state(make()))()

@@ -28,15 +28,77 @@ Everything here is pure jnp and vmaps; `synthesize_plan` draws the whole plan of
 
 from __future__ import annotations
 
+import dataclasses
+import pathlib
 from typing import Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wmdagger_jax import geometry
+from wmdagger_jax import geometry, workdir
 
 _EPS = 1e-9
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+  """The N synthesised clips of a synthesis (synthesize/plan.npz), row r = clip r:
+
+    episode [N] int32        index of the clip's expert episode (in the expert demos' order)
+    pivot [N] int32          the step m the clip deviates from
+    direction [N, 3]         unit deviation direction v_d (world frame)
+    next_motion [N, 3]       the expert's next motion at m, metres
+    pivot_action [N, 8]      the pose at m as an action [t, q wxyz, g]
+    actions [N, 2k, 8]       a'_1 .. a'_2k (k deviation steps, then k recovery steps)
+    rotation_axis [N, 3]     unit axis of the optional rotational deviation
+    deviation_scale [N]      the step scale drawn in [synthesis.deviation_scale_min, 1]
+    step_scale [N]           deviation_scale, times < 1 where the workspace forced a shorter clip
+    step_length []           metres per synthesised action (the mean expert step)
+    min_angle_deg []         the direction constraint the plan was drawn with
+  """
+
+  episode: np.ndarray
+  pivot: np.ndarray
+  direction: np.ndarray
+  next_motion: np.ndarray
+  pivot_action: np.ndarray
+  actions: np.ndarray
+  rotation_axis: np.ndarray
+  step_scale: np.ndarray
+  deviation_scale: np.ndarray
+  step_length: np.ndarray
+  min_angle_deg: np.ndarray
+
+  def __len__(self) -> int:
+    return len(self.pivot)
+
+  @property
+  def deviation_steps(self) -> int:
+    """k: the deviation (and recovery) steps of every clip."""
+    return self.actions.shape[1] // 2
+
+  def save(self, path) -> pathlib.Path:
+    """plan.npz (atomic), one array per field."""
+    return workdir.write_npz(path, **{f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
+
+  @classmethod
+  def load(cls, path) -> "Plan":
+    """A saved plan. Plans saved before a field existed get its neutral value: rotation_axis zeros
+    (no rotational deviation was drawn), step_scale and deviation_scale ones (every clip the full k
+    steps), min_angle_deg NaN (not recorded)."""
+    with np.load(path) as z:
+      d = {k: z[k] for k in z.files}
+    n = len(d["pivot"])
+    d.setdefault("rotation_axis", np.zeros((n, 3), np.float32))
+    d.setdefault("deviation_scale", np.ones(n, np.float32))
+    d.setdefault("step_scale", np.asarray(d["deviation_scale"], np.float32))
+    d.setdefault("min_angle_deg", np.float32(np.nan))
+    names = {f.name for f in dataclasses.fields(cls)}
+    missing = names - set(d)
+    if missing:
+      raise ValueError(f"{path} is not a synthesis plan: it lacks {sorted(missing)}")
+    return cls(**{k: v for k, v in d.items() if k in names})
 
 
 def _orthonormal_frame(u: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -205,18 +267,14 @@ def pivot_actions(episodes: Sequence[dict], episode_idx, pivot) -> np.ndarray:
 
 def synthesize_plan(rng: jax.Array, episodes: Sequence[dict], n: int, k: int, *, min_angle_deg: float,
                     context: int, horizon: int, step_length: float | None = None,
-                    rotation_deg: float = 0.0, workspace=None, scale_min: float = 1.0) -> dict[str, np.ndarray]:
-  """The plan of n synthesised clips over the expert `episodes`.
+                    rotation_deg: float = 0.0, workspace=None, scale_min: float = 1.0) -> Plan:
+  """The Plan of n synthesised clips over the expert `episodes`.
 
   context / horizon: see `sample_pivots` (horizon >= 1 steps must follow m). step_length: metres per
   action, default `mean_step_length(episodes)`. workspace: None or (lo [3], hi [3]) metres, the box
   every deviation stays in (module docstring). scale_min: each clip's steps are step_length times a
   scale drawn uniform in [scale_min, 1] (1, the paper: every clip deviates k full steps, k * s away;
-  below 1, a mix of deviation sizes, denser near the expert's path). Returns numpy arrays:
-    episode [n] int32, pivot [n] int32, direction [n, 3] unit, next_motion [n, 3] metres,
-    pivot_action [n, 8], actions [n, 2k, 8] (a'_{1:2k}), rotation_axis [n, 3],
-    deviation_scale [n] (the scale drawn), step_scale [n] (deviation_scale, times < 1 where the box forced
-    a shorter deviation), step_length [] metres, min_angle_deg [].
+  below 1, a mix of deviation sizes, denser near the expert's path). Fields: `Plan`.
   """
   if n < 1:
     raise ValueError(f"synthesis.num_samples must be >= 1, got {n}")
@@ -246,7 +304,7 @@ def synthesize_plan(rng: jax.Array, episodes: Sequence[dict], n: int, k: int, *,
   build = jax.vmap(lambda p, d, s, ax: recovery_actions(p, d, s * step_length, k, rotation_axis=ax,
                                                         rotation_deg=rotation_deg))
   actions = build(pivots, direction, scale, rot_axis)
-  return dict(episode=np.asarray(ep), pivot=np.asarray(pv), direction=np.asarray(direction),
+  return Plan(episode=np.asarray(ep), pivot=np.asarray(pv), direction=np.asarray(direction),
               next_motion=motion, pivot_action=np.asarray(pivots), actions=np.asarray(actions),
               rotation_axis=np.asarray(rot_axis), step_scale=np.asarray(scale, np.float32),
               deviation_scale=np.asarray(size, np.float32),

@@ -16,10 +16,8 @@ Encoders (`filter.encoder`): "dinov2" (CLS token of DINOv2 ViT-S/14, the paper's
 "auto" picks "dinov2" when `filter.dinov2_weights` is set, else `filter.fallback`. The chosen name is
 recorded in every output. A randomly initialised DINOv2 is not offered as a fallback unless measured
 to help: the filter stage measures it ("dinov2_random" in `filter.candidates`) against the simulator's
-ground truth beside the fallbacks (precision/recall, AUROC, Spearman of similarity vs terminal PSNR).
-Measured so far (push:tiny, 128 clips, a world model of 60 steps whose every terminal frame diverges,
-PSNR ~12.5 dB vs truth): Spearman(similarity, true terminal PSNR) pixels 0.97, tokenizer 0.84, so
-the ranking signal is there for both; the choice of default fallback awaits a trained world model.
+ground truth beside the fallbacks (precision/recall, AUROC, Spearman of similarity vs terminal PSNR;
+aggregation/fidelity.py); what they measured so far is in BENCHMARKS.md.
 """
 
 from __future__ import annotations
@@ -30,6 +28,9 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import nnx
+
+from wmdagger_jax.models import dinov2, dinov2_convert
 
 ENCODERS = ("dinov2", "tokenizer", "pixels")
 THRESHOLDS = ("mean", "quantile", "fixed", "none")
@@ -128,10 +129,7 @@ def tokenizer_encoder(world_model, vae_params) -> Encoder:
 
 
 def dinov2_encoder(weights_path, image_size: int = 224) -> Encoder:
-  from flax import nnx
-
-  from wmdagger_jax.models import dinov2
-  model = dinov2.load(weights_path, image_size=image_size)
+  model = dinov2_convert.load_model(weights_path, image_size=image_size)
   graphdef, state = nnx.split(model)
   fn = jax.jit(dinov2.embed_fn, static_argnums=0)
   return Encoder("dinov2", lambda images: fn(graphdef, state, jnp.asarray(images)))

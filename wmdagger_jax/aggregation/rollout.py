@@ -1,4 +1,4 @@
-"""Batched world-model rollout of corrective plans, sim ground truth, shards, and D_virtual clips.
+"""Batched world-model rollout of corrective plans, the simulator's ground truth, and the shards.
 
 Alignment (docs/design.md: action[t] is the target commanded after observation t). The synthesised
 trajectory is
@@ -13,35 +13,34 @@ condition_source = "action" (frame i paired with action[i], one step ahead of it
 are the actions row above: a_{m-p+1} .. a_{m-1}, a'_1, a'_2 .. a'_2k, a_m. With 2k > q the model rolls
 out autoregressively (`WorldModel.rollout`).
 
-D_virtual keeps the recovery phase only (`virtual_episode`): frames Î_{k+1} .. Î_2k labelled a'_{k+2} ..
-a'_2k, a_m, followed by the expert's next `continuation` frames I_{m+1} .. with their actions, so a
-policy chunk of horizon H <= continuation + 1 starting inside the recovery holds real labels only.
-`meta.num_recovery_frames` = k says where the recovery ends.
+The clips' frames are read per (episode, pivot) pair: `episode` and `pivot` are int arrays [n]
+(a Plan's `episode[rows]`, `pivot[rows]`), the synthesised actions [n, 2k, 8] (its `actions[rows]`).
+D_virtual, made of the recovery phases, is aggregation/virtual.py.
 """
 
 from __future__ import annotations
 
-import os
 import pathlib
 from typing import Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 
-from wmdagger_jax import parallel
+from wmdagger_jax import parallel, workdir
+from wmdagger_jax.models.world_model import CONDITION_SOURCES, frame_actions
 
 
-def rollout_actions(episodes: Sequence[dict], plan: dict, rows, context: int,
+def rollout_actions(episodes: Sequence[dict], episode, pivot, actions, context: int,
                     condition_source: str = "pose") -> np.ndarray:
-  """[n, p + 2k, 8] per-frame world-model vectors for plan rows (see the module docstring)."""
-  from wmdagger_jax.models.world_model import CONDITION_SOURCES, frame_actions
+  """[n, p + 2k, 8] per-frame world-model vectors of the clips at (episode [n], pivot [n]) with the
+  synthesised actions [n, 2k, 8] (see the module docstring)."""
   if condition_source not in CONDITION_SOURCES:
     raise ValueError(f"condition_source={condition_source!r}; expected one of {CONDITION_SOURCES}")
   out = []
-  for r in np.asarray(rows):
-    ep, m = episodes[plan["episode"][r]], int(plan["pivot"][r])
-    syn = plan["actions"][r]
+  for e, m, syn in zip(np.asarray(episode), np.asarray(pivot), np.asarray(actions)):
+    ep, m = episodes[e], int(m)
     if condition_source == "pose":  # the context frames' own vectors, then Î_1..Î_2k at a'_1..a'_2k
       sl = slice(m - context + 1, m + 1)
       out.append(np.concatenate([frame_actions(ep["pose"][sl], ep["gripper"][sl], None, "pose"), syn], axis=0))
@@ -51,17 +50,15 @@ def rollout_actions(episodes: Sequence[dict], plan: dict, rows, context: int,
   return np.stack(out).astype(np.float32)
 
 
-def context_frames(episodes: Sequence[dict], plan: dict, rows, context: int) -> np.ndarray:
-  """uint8 [n, p, H, W, 3]: I_{m-p+1} .. I_m for plan rows."""
-  return np.stack([np.asarray(episodes[plan["episode"][r]]["image"][int(plan["pivot"][r]) - context + 1:
-                                                                    int(plan["pivot"][r]) + 1])
-                   for r in np.asarray(rows)])
+def context_frames(episodes: Sequence[dict], episode, pivot, context: int) -> np.ndarray:
+  """uint8 [n, p, H, W, 3]: I_{m-p+1} .. I_m of each (episode, pivot m)."""
+  return np.stack([np.asarray(episodes[e]["image"][int(m) - context + 1:int(m) + 1])
+                   for e, m in zip(np.asarray(episode), np.asarray(pivot))])
 
 
-def real_frames(episodes: Sequence[dict], plan: dict, rows=None) -> np.ndarray:
-  """uint8 [n, H, W, 3]: the real frame I_m of each plan row (the filter's reference)."""
-  rows = np.arange(len(plan["pivot"])) if rows is None else np.asarray(rows)
-  return np.stack([np.asarray(episodes[plan["episode"][r]]["image"][int(plan["pivot"][r])]) for r in rows])
+def real_frames(episodes: Sequence[dict], episode, pivot) -> np.ndarray:
+  """uint8 [n, H, W, 3]: the real frame I_m of each (episode, pivot m) (the filter's reference)."""
+  return np.stack([np.asarray(episodes[e]["image"][int(m)]) for e, m in zip(np.asarray(episode), np.asarray(pivot))])
 
 
 class BatchedRollout:
@@ -103,7 +100,6 @@ class BatchedRollout:
     out = []
     for frames, keep in pending:
       if nproc > 1:
-        from jax.experimental import multihost_utils
         frames = multihost_utils.process_allgather(frames, tiled=True)
       out.append(np.asarray(jax.device_get(frames))[:keep])
     return np.concatenate(out)
@@ -116,12 +112,12 @@ def has_sim_state(episodes: Sequence[dict]) -> bool:
   return all("sim_state" in ep and ep["sim_state"] for ep in episodes)
 
 
-def sim_states_at(episodes: Sequence[dict], plan: dict, rows) -> dict:
-  """{name: [n, ...]} the saved simulator state at each row's pivot m."""
-  rows = np.asarray(rows)
-  keys = episodes[plan["episode"][rows[0]]]["sim_state"].keys()
-  return {k: np.stack([np.asarray(episodes[plan["episode"][r]]["sim_state"][k][int(plan["pivot"][r])])
-                       for r in rows]) for k in keys}
+def sim_states_at(episodes: Sequence[dict], episode, pivot) -> dict:
+  """{name: [n, ...]} the saved simulator state of each (episode, pivot m) at step m."""
+  episode, pivot = np.asarray(episode), np.asarray(pivot)
+  keys = episodes[episode[0]]["sim_state"].keys()
+  return {k: np.stack([np.asarray(episodes[e]["sim_state"][k][int(m)]) for e, m in zip(episode, pivot)])
+          for k in keys}
 
 
 def make_replay(env, batch_size: int):
@@ -158,12 +154,9 @@ def shard_path(root, index: int) -> pathlib.Path:
 
 
 def write_shard(path, **arrays) -> None:
-  """Atomic npz write (temp file + rename): a shard on disk is always complete."""
-  path = pathlib.Path(path)
-  path.parent.mkdir(parents=True, exist_ok=True)
-  tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.npz")
-  np.savez(tmp, **arrays)
-  os.replace(tmp, path)
+  """One shard (atomic: a shard on disk is always complete): rows [S], frames [S, 2k, H, W, 3] uint8,
+  and true_frames (same shape) when the simulator replayed the clips."""
+  workdir.write_npz(path, **arrays)
 
 
 def read_shards(root, num_shards: int) -> dict[str, np.ndarray]:
@@ -176,27 +169,3 @@ def read_shards(root, num_shards: int) -> dict[str, np.ndarray]:
     with np.load(p) as z:
       parts.append({k: z[k] for k in z.files})
   return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-
-
-# ------------------------------------------------------------------------------------------ D_virtual
-
-
-def virtual_episode(expert: dict, plan: dict, row: int, frames: np.ndarray, *, continuation: int,
-                    similarity: float, encoder: str) -> dict:
-  """The D_virtual episode of one kept clip (module docstring). frames: uint8 [2k, H, W, 3] = Î_{1..2k}."""
-  k = frames.shape[0] // 2
-  m = int(plan["pivot"][row])
-  syn = np.asarray(plan["actions"][row], np.float32)  # a'_{1..2k}
-  c = max(0, min(continuation, len(expert["action"]) - 1 - m))
-  img = np.concatenate([frames[k:], np.asarray(expert["image"][m + 1:m + 1 + c])])
-  pose = np.concatenate([syn[k:, :7], np.asarray(expert["pose"][m + 1:m + 1 + c], np.float32)])
-  grip = np.concatenate([syn[k:, 7], np.asarray(expert["gripper"][m + 1:m + 1 + c], np.float32)])
-  act = np.concatenate([syn[k + 1:], np.asarray(expert["action"][m:m + 1 + c], np.float32)])
-  meta = {"source_episode": int(plan["episode"][row]), "pivot": m, "clip": int(row),
-          "direction": [float(x) for x in plan["direction"][row]],
-          "next_motion": [float(x) for x in plan["next_motion"][row]],
-          "similarity": float(similarity), "encoder": encoder, "num_recovery_frames": int(k),
-          "step_length": float(plan["step_length"])}
-  return {"image": img.astype(np.uint8), "pose": pose, "gripper": grip, "action": act,
-          "task": expert["task"], "source": "virtual", "camera": expert["camera"],
-          "hand_eye": np.asarray(expert["hand_eye"], np.float32), "meta": meta}

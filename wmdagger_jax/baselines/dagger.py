@@ -18,11 +18,18 @@ from __future__ import annotations
 import pathlib
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
+from wmdagger_jax import geometry
+from wmdagger_jax.data import episodes as wm_episodes
+from wmdagger_jax.methods import dagger_oracle
+from wmdagger_jax.sim import env as sim_env
+from wmdagger_jax.sim import expert as sim_expert
+from wmdagger_jax.sim import rollout as sim_rollout
+from wmdagger_jax.training import policy as policy_lib
+
 TAIL = 3
-ROUNDS_DIR = "dagger_rounds"  # policy/<ROUNDS_DIR>/round_<r>/: the intermediate policies
+ROUNDS_DIR = dagger_oracle.ROUNDS_DIR  # policy/<ROUNDS_DIR>/round_<r>/: the intermediate policies
 
 
 def expert_label_fn(task):
@@ -32,12 +39,13 @@ def expert_label_fn(task):
   push; pick_place / insert: approach, descend, close, lift, carry, ..., open) offers
   `expert_phase(env, state, es)`, the phase that fits the state alone; the labeller sets it before
   every label, so the label is what the expert would do from here rather than from where its own
-  plan stalled or moved on. Measured (tests/test_baselines.py, slow): on push, with the
+  plan stalled or moved on. Measured (tests/baselines/test_dagger.py, slow): on push, with the
   history-tracked phase a labeller beside a noisy expert stayed in its approach phase while the arm
   was pushing; with the inferred phase it agrees with the actor's. On pick_place and insert the
   inferred phase also goes back to the approach when the object leaves the fingers, where the
   history-tracked expert carries nothing to the goal. A task without `expert_phase` (fold: its arc
-  is a history of its own) keeps the history-tracked phase; config.DAGGER_TASKS refuses it."""
+  is a history of its own) keeps the history-tracked phase; the method refuses such a task
+  (`sim.tasks.TaskInfo.state_labeller`)."""
   phase_of = getattr(task, "expert_phase", None)
   if phase_of is None:
     return task.expert_act
@@ -51,7 +59,8 @@ def make_labelled_rollout(env, policy, *, execute_steps: int, max_steps: int):
   """jit(fn(keys [B], rng) -> {"image" [B, T, H, W, 3], "pose" [B, T, 7], "gripper" [B, T], "label"
   [B, T, 8] (the expert's action at each visited state), "success" bool [B, T] (after step t)}).
 
-  The policy's chunk is re-planned every `execute_steps` steps, as in evaluation."""
+  `sim.rollout.closed_loop` of the batch: the policy's chunk is re-planned every `execute_steps`
+  steps, as in evaluation, and the expert labels every state before the policy's action is applied."""
   n_plans = -(-max_steps // execute_steps)
   no_noise = {"waypoint": 0.0, "timing": 0.0}
   label_fn = expert_label_fn(env.task)
@@ -60,35 +69,28 @@ def make_labelled_rollout(env, policy, *, execute_steps: int, max_steps: int):
     s = jax.vmap(env.reset)(keys)
     es = jax.vmap(lambda k, st: env.task.expert_init(env, k, st, no_noise))(keys, s)
 
-    def plan(carry, i):
-      s, es = carry
-      chunk = policy(s.obs["image"], s.obs["pose"], gripper=s.obs["gripper"], rng=jax.random.fold_in(rng, i))
+    def plan(s, es, i):
+      return policy(s.obs["image"], s.obs["pose"], gripper=s.obs["gripper"], rng=jax.random.fold_in(rng, i)), es
 
-      def act(carry, j):
-        s, es = carry
-        label, es = jax.vmap(lambda st, e: label_fn(env, st, e))(s, es)
-        rec = {"image": s.obs["image"], "pose": s.obs["pose"], "gripper": s.obs["gripper"], "label": label}
-        s = jax.vmap(env.step)(s, chunk[:, j])
-        rec["success"] = s.info["success"]
-        return (s, es), rec
+    def act(s, es, chunk, j, t):
+      label, es = jax.vmap(lambda st, e: label_fn(env, st, e))(s, es)
+      rec = {"image": s.obs["image"], "pose": s.obs["pose"], "gripper": s.obs["gripper"], "label": label}
+      return chunk[:, j], es, rec
 
-      return jax.lax.scan(act, (s, es), jnp.arange(execute_steps))
+    def after(s, new, es, t):
+      return new, es, {"success": new.info["success"]}
 
-    _, recs = jax.lax.scan(plan, (s, es), jnp.arange(n_plans))
-    # [n_plans, execute_steps, B, ...] -> [B, T, ...]
-    return jax.tree.map(lambda x: x.reshape((n_plans * execute_steps,) + x.shape[2:])[:max_steps].swapaxes(0, 1),
-                        recs)
+    _, _, recs = sim_rollout.closed_loop(jax.vmap(env.step), s, es, plan=plan, act=act, after=after,
+                                         num_plans=n_plans, steps_per_plan=execute_steps)
+    return sim_rollout.time_major_to_batch(recs, max_steps)
 
   return jax.jit(run)
 
 
 def relabelled_episodes(env, traj: dict, round_index: int) -> list[dict]:
   """Episodes (docs/design.md) of one batch of labelled rollouts (numpy); a rollout whose simulation
-  diverged (non-finite pose / gripper / label: measured on pick_place:tiny, 2026-12-13) is left
-  out, and collect_round counts it."""
-  from wmdagger_jax import geometry
-  from wmdagger_jax.data import episodes as wm_episodes
-  from wmdagger_jax.sim import expert as sim_expert
+  diverged (non-finite pose / gripper / label; BENCHMARKS.md) is left out, and collect_round
+  counts it."""
   cam = geometry.camera_to_dict(env.camera)
   fs = sim_expert.first_success(traj["success"])
   T = traj["label"].shape[1]
@@ -110,7 +112,6 @@ def relabelled_episodes(env, traj: dict, round_index: int) -> list[dict]:
 def collect_round(env, policy, config, round_index: int) -> list[dict]:
   """policy.dagger_episodes relabelled rollouts of `policy` (seeds disjoint from the evaluation's),
   less those whose simulation diverged."""
-  from wmdagger_jax.sim import expert as sim_expert
   pc, e = config.policy, config.eval
   n = pc.dagger_episodes
   bs = sim_expert.safe_batch(min(e.batch_size, n))  # CPU: <= 8 envs per call (XLA:CPU deadlock)
@@ -125,23 +126,24 @@ def collect_round(env, policy, config, round_index: int) -> list[dict]:
   return out
 
 
-def training_set(ctx, demos: list[dict]) -> tuple[list[dict], dict]:
-  """D_agg after policy.dagger_rounds rounds (the stage trains the final dagger_oracle policy on it)."""
-  from wmdagger_jax import policy_training
-  from wmdagger_jax.sim.env import make_env
-  config = ctx.config
+def training_set(inputs) -> tuple[list[dict], dict]:
+  """D_agg after policy.dagger_rounds rounds (the policy stage trains the final dagger_oracle policy
+  on it); inputs: methods.Inputs. Round r's policy goes to out_dir/dagger_rounds/round_<r>/ (round
+  0 is the bc policy when the stage trained it already)."""
+  config, out_dir = inputs.config, pathlib.Path(inputs.out_dir)
+  demos = inputs.demos
   rounds = config.policy.dagger_rounds
-  root = pathlib.Path(ctx.out_dir) / ROUNDS_DIR
-  env = make_env(config.sim, render=True)
+  root = out_dir / ROUNDS_DIR
+  env = sim_env.make_env(config.sim, render=True)
   data, labels, per_round = list(demos), 0, []
   for r in range(rounds):
-    pdir = ctx.out_dir / "bc" if r == 0 and (ctx.out_dir / "bc" / policy_training.META_FILE).exists() \
-        else root / f"round_{r}"
-    if not (pdir / policy_training.META_FILE).exists():
-      policy_training.train_policy(data, pdir, config, seed=config.seed,
-                                   log=lambda s, v, r=r: ctx.log.write(f"policy.dagger_round{r}", s, v),
-                                   progress=ctx.progress)
-    policy = policy_training.load_policy(pdir)
+    bc = out_dir / "bc"
+    pdir = bc if r == 0 and (bc / policy_lib.META_FILE).exists() else root / f"round_{r}"
+    if not (pdir / policy_lib.META_FILE).exists():
+      policy_lib.train_policy(data, pdir, config, seed=config.seed,
+                              log=lambda s, v, r=r: inputs.log(f"policy.dagger_round{r}", s, v),
+                              progress=inputs.progress)
+    policy = policy_lib.load_policy(pdir)
     new = collect_round(env, policy, config, r + 1)
     n_labels = int(sum(len(ep["action"]) for ep in new))
     labels += n_labels
@@ -149,5 +151,4 @@ def training_set(ctx, demos: list[dict]) -> tuple[list[dict], dict]:
                       "diverged": config.policy.dagger_episodes - len(new),
                       "policy_success_rate": float(np.mean([ep["meta"]["policy_success"] for ep in new]))})
     data += new
-  return data, {"demos": len(demos), "virtual": 0, "expert_labels": labels, "rounds": rounds,
-                "per_round": per_round}
+  return data, inputs.facts(expert_labels=labels, rounds=rounds, per_round=per_round)

@@ -18,7 +18,8 @@ relative camera pose, then labels it with an action back toward the expert traje
 
 Outputs (policy/dmd_generator/): the generator's world_model.json, params/, checkpoints/, samples/, and
 fidelity.json: PSNR / SSIM of its recovery frames against the simulator's for the same plans (only
-frames k+1..2k are generated: the deviation entries are null), as the filter stage scores the world model.
+frames k+1..2k are generated: the deviation entries are null), as the filter stage scores the world model
+(aggregation/fidelity.py's recovery_fidelity).
 """
 
 from __future__ import annotations
@@ -28,10 +29,12 @@ import pathlib
 import jax
 import numpy as np
 
-from wmdagger_jax import pipeline
+from wmdagger_jax import rundir, workdir
+from wmdagger_jax.aggregation import fidelity, virtual
+from wmdagger_jax.training import world_model as world_model_lib
 
-GENERATOR_DIR = "dmd_generator"
-FIDELITY_FILE = "fidelity.json"  # its recovery frames against the simulator (when the shards hold the truth)
+GENERATOR_DIR = rundir.DMD_GENERATOR_DIR
+FIDELITY_FILE = rundir.DMD_FIDELITY_FILE  # its recovery frames against the simulator (when the shards hold the truth)
 
 
 def generator_config(config):
@@ -65,33 +68,32 @@ def pose_pair_episodes(episodes, max_stride: int) -> list[dict]:
   return out
 
 
-def train_generator(ctx, episodes) -> pathlib.Path:
-  """Trains (or resumes) the generator into policy/dmd_generator; returns that dir."""
-  from wmdagger_jax.stages.world_model import train_world_model
-  out = pathlib.Path(ctx.out_dir) / GENERATOR_DIR
-  if not (out / "world_model.json").exists():
+def train_generator(inputs, episodes) -> pathlib.Path:
+  """Trains (or resumes) the generator into the policy stage's dmd_generator/; returns that dir."""
+  out = pathlib.Path(inputs.out_dir) / GENERATOR_DIR
+  if not (out / world_model_lib.META_FILE).exists():
     out.mkdir(parents=True, exist_ok=True)
-    cfg = generator_config(ctx.config)
+    cfg = generator_config(inputs.config)
     pairs = pose_pair_episodes(episodes, cfg.synthesis.deviation_steps)
-    train_world_model(cfg, pairs, ctx.input_dir("tokenizer"), out,
-                      log=lambda stage, s, m: ctx.log.write("policy.dmd_generator", s, m), progress=ctx.progress)
+    world_model_lib.train_world_model(cfg, pairs, inputs.run.stage_dir("tokenizer"), out, progress=inputs.progress,
+                                      log=lambda step, values: inputs.log("policy.dmd_generator", step, values))
   return out
 
 
 def generate_recovery_frames(wm, params, camera, hand_eye, demos, plan, *, batch_size: int, num_steps: int,
                              sampler: str, seed: int) -> np.ndarray:
-  """uint8 [N, 2k, H, W, 3]: frames[:, k:] are Î_{k+1..2k}, each generated from I_m alone (frames[:, :k]
-  repeat I_m: virtual_episode never uses them)."""
-  n, two_k = plan["actions"].shape[:2]
+  """uint8 [N, 2k, H, W, 3] for the corrective.Plan `plan`: frames[:, k:] are Î_{k+1..2k}, each
+  generated from I_m alone (frames[:, :k] repeat I_m: virtual_episode never uses them)."""
+  n, two_k = plan.actions.shape[:2]
   k = two_k // 2
-  src_img = np.stack([np.asarray(demos[plan["episode"][r]]["image"][plan["pivot"][r]]) for r in range(n)])
-  src_pose = np.stack([np.concatenate([demos[plan["episode"][r]]["pose"][plan["pivot"][r]],
-                                       [demos[plan["episode"][r]]["gripper"][plan["pivot"][r]]]])
+  src_img = np.stack([np.asarray(demos[plan.episode[r]]["image"][plan.pivot[r]]) for r in range(n)])
+  src_pose = np.stack([np.concatenate([demos[plan.episode[r]]["pose"][plan.pivot[r]],
+                                       [demos[plan.episode[r]]["gripper"][plan.pivot[r]]]])
                        for r in range(n)]).astype(np.float32)
   rows = np.repeat(np.arange(n), k)
   js = np.tile(np.arange(k, two_k), n)
   ctx_frames = src_img[rows][:, None]                                    # [M, 1, H, W, 3]
-  acts = np.stack([src_pose[rows], plan["actions"][rows, js]], 1).astype(np.float32)  # [M, 2, 8]
+  acts = np.stack([src_pose[rows], plan.actions[rows, js]], 1).astype(np.float32)  # [M, 2, 8]
   out = np.empty((len(rows),) + src_img.shape[1:], np.uint8)
   bs = min(batch_size, len(rows))
   for i in range(0, len(rows), bs):
@@ -107,43 +109,21 @@ def generate_recovery_frames(wm, params, camera, hand_eye, demos, plan, *, batch
   return frames
 
 
-def recovery_fidelity(frames, true_frames) -> dict:
-  """PSNR / SSIM per frame index of the generated recovery frames frames[:, k:] against the simulator's
-  true_frames [N, 2k, H, W, 3], in the filter stage's `fidelity` layout (the deviation entries None:
-  DMD generates no deviation frames)."""
-  from wmdagger_jax.aggregation import rollout
-  from wmdagger_jax.models.world_model import ssim
-  k = frames.shape[1] // 2
-  ps = rollout.psnr(frames[:, k:], true_frames[:, k:])  # [N, k]
-  ss = [float(ssim(jax.numpy.asarray(frames[:, j], np.float32) / 255.0,
-                   jax.numpy.asarray(true_frames[:, j], np.float32) / 255.0)) for j in range(k, 2 * k)]
-  return {"psnr_per_frame": [None] * k + ps.mean(0).round(3).tolist(),
-          "ssim_per_frame": [None] * k + np.round(ss, 4).tolist(), "terminal_psnr_mean": float(ps[:, -1].mean()),
-          "recovery_psnr_mean": float(ps.mean()), "recovery_ssim_mean": float(np.mean(ss))}
-
-
-def training_set(ctx, demos: list[dict]) -> tuple[list[dict], dict]:
-  """D ∪ the DMD-style virtual episodes of every plan row."""
-  from wmdagger_jax.aggregation import rollout
-  from wmdagger_jax.stages.tokenizer import load_collect_episodes
-  from wmdagger_jax.stages.world_model import load_world_model
-  config = ctx.config
-  gen_eps = load_collect_episodes(ctx.input_dir("collect"), include_play=config.world_model.use_play_data)
-  gdir = train_generator(ctx, gen_eps)
-  wm, params, camera, hand_eye = load_world_model(gdir, ctx.input_dir("tokenizer"))
-  synth = ctx.input_dir("synthesize")
-  with np.load(synth / "plan.npz") as z:
-    plan = {k: z[k] for k in z.files}
+def training_set(inputs) -> tuple[list[dict], dict]:
+  """D ∪ the DMD-style virtual episodes of every plan row (inputs: methods.Inputs)."""
+  config, run, demos = inputs.config, inputs.run, inputs.demos
+  gdir = train_generator(inputs, run.training_episodes(include_play=config.world_model.use_play_data))
+  wm, params, camera, hand_eye = world_model_lib.load_world_model(gdir, run.stage_dir("tokenizer"))
+  plan = run.plan()
   frames = generate_recovery_frames(wm, params, camera, hand_eye, demos, plan,
                                     batch_size=config.synthesis.batch_size,
                                     num_steps=config.world_model.sample_steps, sampler=config.world_model.sampler,
                                     seed=config.seed + 17)
-  shards = rollout.read_shards(synth / "shards", -(-len(frames) // config.synthesis.shard_size))
+  shards = run.shards(config.synthesis.shard_size)
   if "true_frames" in shards:
-    pipeline.write_json_atomic(gdir / FIDELITY_FILE, recovery_fidelity(frames, shards["true_frames"]))
-  virtual = [rollout.virtual_episode(demos[plan["episode"][r]], plan, r, frames[r],
-                                     continuation=config.synthesis.continuation_steps, similarity=0.0,
-                                     encoder="none (dmd: unfiltered)") for r in range(len(frames))]
-  for ep in virtual:
+    workdir.write_json(gdir / FIDELITY_FILE, fidelity.recovery_fidelity(frames, shards["true_frames"]))
+  eps = virtual.virtual_episodes(demos, plan, frames, continuation=config.synthesis.continuation_steps,
+                                 similarity=0.0, encoder="none (dmd: unfiltered)")
+  for ep in eps:
     ep["meta"]["generator"] = "dmd_single_frame"
-  return demos + virtual, {"demos": len(demos), "virtual": len(virtual)}
+  return list(demos) + eps, inputs.facts(eps)

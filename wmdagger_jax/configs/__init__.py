@@ -87,10 +87,12 @@ def load_file(path: str | pathlib.Path, arg: str | None = None, *, label: str | 
   return config
 
 
-def load(spec: str, *, sweep: bool = False):
-  """The config (or sweep) that `spec` ("push:tiny", "configs/push.py:gpu", ...) names."""
+def load(spec: str, *, sweep: bool = False, label: str | None = None):
+  """The config (or sweep) that `spec` ("push:tiny", "configs/push.py:gpu", ...) names: the one
+  config-file loader of the command line, the sweeps, the notebooks and the benchmarks.
+  ConfigFileError (one line, starting with `label`, default the flag and spec) when it fails."""
   path, arg = resolve(spec, sweep=sweep)
-  return load_file(path, arg, label=f"--{'sweep' if sweep else 'config'} {spec}")
+  return load_file(path, arg, label=label or f"--{'sweep' if sweep else 'config'} {spec}")
 
 
 def _one_line(e: BaseException, path: pathlib.Path) -> str:

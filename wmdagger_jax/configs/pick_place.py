@@ -6,19 +6,13 @@
   # one H100:
   python -m wmdagger_jax.train --config pick_place:gpu --workdir runs/pick_place_gpu
 
-Any key can be overridden: --config.data.num_demos=5 --config.run.stages=collect,tokenizer
+The task's own values (its episode length, ...) are the task's (sim/tasks/__init__.py) and the
+methods default to every method the task supports. Any key can be overridden:
+--config.data.num_demos=5 --config.run.stages=collect,tokenizer
 """
 
 from wmdagger_jax import config as wm_config
 
 
 def get_config(arg=None):
-  c = wm_config.base_config()
-  c.name = "pick_place"
-  c.sim.task = "pick_place"
-  c.eval.methods = wm_config.default_methods(c.sim.task)  # every method: config.DAGGER_TASKS
-  c.sim.max_episode_steps = 150
-  c = wm_config.get_variant(c, arg)
-  if c.variant == "tiny":
-    c.sim.max_episode_steps = 110
-  return c
+  return wm_config.base_config("pick_place", wm_config.parse_variant(arg))

@@ -5,14 +5,13 @@
   # one H100 (the main comparison of RESULTS.md):
   python -m wmdagger_jax.train --config push:gpu --workdir runs/push_gpu
 
-Any key can be overridden: --config.data.num_demos=5 --config.run.stages=collect,tokenizer
+The task's own values (its episode length, ...) are the task's (sim/tasks/__init__.py) and the
+methods default to every method the task supports. Any key can be overridden:
+--config.data.num_demos=5 --config.run.stages=collect,tokenizer
 """
 
 from wmdagger_jax import config as wm_config
 
 
 def get_config(arg=None):
-  c = wm_config.base_config()
-  c.name = "push"
-  c.sim.task = "push"
-  return wm_config.get_variant(c, arg)
+  return wm_config.base_config("push", wm_config.parse_variant(arg))

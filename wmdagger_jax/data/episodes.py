@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from wmdagger_jax import geometry
+
 SOURCES = ("expert", "play", "virtual")
 REQUIRED = ("image", "pose", "gripper", "action", "task", "source", "camera", "hand_eye")
 OPTIONAL = ("sim_state", "meta", "reward")
@@ -166,7 +168,6 @@ def validate_episode(ep: Episode, *, name: str | None = None, min_length: int | 
 
 
 def _check_camera(name, cam, height, width) -> None:
-  from wmdagger_jax import geometry
   if not isinstance(cam, dict):
     _fail(name, "camera", f"expected geometry.camera_to_dict(...), got {type(cam).__name__}")
   try:

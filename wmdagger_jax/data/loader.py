@@ -1,8 +1,13 @@
-"""Host-side batching: shuffled, deterministic, resumable, sharded per host, prefetched.
+"""Host-side batching: shuffled, deterministic, resumable, sharded per host, prefetched. The one batch
+source of every training (training/trainer.py).
 
-Global step k belongs to epoch e = k // steps_per_epoch; epoch e's order is
-`np.random.default_rng([seed, e]).permutation(N)` (identity without shuffle) and global batch k
-holds rows order[j*B : (j+1)*B], j = k % steps_per_epoch. Host i of P takes the contiguous slice
+Two samplings of the rows of global batch k:
+  "epochs" (default): k belongs to epoch e = k // steps_per_epoch; epoch e's order is
+      `np.random.default_rng([seed, e]).permutation(N)` (identity without shuffle) and global batch k
+      holds rows order[j*B : (j+1)*B], j = k % steps_per_epoch (the policy's);
+  "draws": B rows drawn uniformly with replacement, `np.random.default_rng([seed, *stream,
+      k]).integers(0, N, B)`, no epochs (the tokenizer's, stream (); the world model's, stream (1,)).
+Host i of P takes the contiguous slice
 [i*B/P, (i+1)*B/P) of every global batch, which is what `jax.make_array_from_process_local_data`
 (parallel.shard_batch) expects. Because a batch is a pure function of (seed, step), resuming
 from a checkpoint at step k is `BatchIterator(..., start_step=k)`: no state to save.
@@ -30,11 +35,13 @@ class BatchIterator:
   batch_size: the GLOBAL batch size (divisible by process_count).
   num_epochs: None = forever; else stops after that many epochs.
   drop_remainder=False (one process only) yields a last smaller batch per epoch.
+  sampling: "epochs" or "draws" (module docstring); stream: the draws' extra seed words.
   """
 
   def __init__(self, arrays: dict[str, Any], batch_size: int, *, seed: int, shuffle: bool = True,
                drop_remainder: bool = True, process_index: int = 0, process_count: int = 1,
-               prefetch: int = 2, start_step: int = 0, num_epochs: int | None = None):
+               prefetch: int = 2, start_step: int = 0, num_epochs: int | None = None,
+               sampling: str = "epochs", stream: tuple[int, ...] = ()):
     if not arrays:
       raise ValueError("arrays must hold at least one array")
     sizes = {k: len(v) for k, v in arrays.items()}
@@ -48,15 +55,20 @@ class BatchIterator:
       raise ValueError(f"process_index must be in [0, {process_count}), got {process_index}")
     if not drop_remainder and process_count > 1:
       raise ValueError("drop_remainder=False needs process_count == 1 (hosts must get equal shards)")
-    if drop_remainder and self.n < batch_size:
+    if sampling not in ("epochs", "draws"):
+      raise ValueError(f"sampling={sampling!r}; expected 'epochs' or 'draws'")
+    if sampling == "draws" and (num_epochs is not None or not drop_remainder):
+      raise ValueError("sampling='draws' has no epochs: num_epochs must be None and drop_remainder True")
+    if sampling == "epochs" and drop_remainder and self.n < batch_size:
       raise ValueError(f"{self.n} samples cannot fill one batch of {batch_size} (drop_remainder=True)")
     if prefetch < 0 or start_step < 0:
       raise ValueError(f"prefetch and start_step must be >= 0, got {prefetch}, {start_step}")
     self.arrays, self.batch_size, self.seed, self.shuffle = arrays, batch_size, seed, shuffle
     self.drop_remainder, self.num_epochs = drop_remainder, num_epochs
+    self.sampling, self.stream = sampling, tuple(int(x) for x in stream)
     self.process_index, self.process_count = process_index, process_count
     self.local_batch = batch_size // process_count
-    self.steps_per_epoch = self.n // batch_size if drop_remainder else -(-self.n // batch_size)
+    self.steps_per_epoch = max(1, self.n // batch_size) if drop_remainder else -(-self.n // batch_size)
     self.step = start_step  # the global step of the next batch yielded
     self.prefetch = prefetch
     self._queue: queue.Queue | None = None
@@ -75,10 +87,16 @@ class BatchIterator:
       return np.arange(self.n)
     return np.random.default_rng([self.seed, epoch]).permutation(self.n)
 
-  def indices(self, step: int) -> np.ndarray:
-    """Rows of this host's shard of global batch `step`."""
+  def global_indices(self, step: int) -> np.ndarray:
+    """Rows of global batch `step`  # [batch_size] (fewer in a last batch without drop_remainder)"""
+    if self.sampling == "draws":
+      return np.random.default_rng([self.seed, *self.stream, step]).integers(0, self.n, self.batch_size)
     epoch, j = divmod(step, self.steps_per_epoch)
-    rows = self.order(epoch)[j * self.batch_size:(j + 1) * self.batch_size]
+    return self.order(epoch)[j * self.batch_size:(j + 1) * self.batch_size]
+
+  def indices(self, step: int) -> np.ndarray:
+    """Rows of this host's shard of global batch `step`  # [batch_size // process_count]"""
+    rows = self.global_indices(step)
     per = len(rows) // self.process_count if self.drop_remainder else len(rows)
     return rows[self.process_index * per:(self.process_index + 1) * per]
 

@@ -35,6 +35,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from wmdagger_jax import geometry
+from wmdagger_jax.data import rlds
 from wmdagger_jax.data.episodes import Episode, validate_episode
 
 # EE(TCP)-from-camera of UMI's gripper: scripts_slam_pipeline/06_generate_dataset_plan.py puts the
@@ -262,5 +263,4 @@ def read_umi(zip_path: str, intrinsics: dict | str | None, **kw: Any) -> list[Ep
 def import_umi(zip_path: str, intrinsics: dict | str | None, out_path: str, **kw: Any) -> str:
   """iter_umi(zip_path, intrinsics, **kw) streamed into a new RLDS dataset at out_path (one episode in
   memory at a time); returns the round dir."""
-  from wmdagger_jax.data import rlds
   return rlds.write_episodes(out_path, iter_umi(zip_path, intrinsics, **kw))

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wmdagger_jax import geometry
+from wmdagger_jax import geometry, workdir
 from wmdagger_jax.data.episodes import Episode
 
 ACTION_MODES = ("relative", "absolute")
@@ -246,10 +246,7 @@ def save_stats(path: str, stats: dict) -> None:
     if isinstance(v, dict):
       return {k: enc(u) for k, u in v.items()}
     return np.asarray(v).tolist() if isinstance(v, (np.ndarray, np.generic, jax.Array)) else v
-  tmp = f"{path}.tmp-{os.getpid()}"
-  with open(tmp, "w") as f:
-    json.dump(enc(stats), f, indent=1, sort_keys=True)
-  os.replace(tmp, path)
+  workdir.write_json(path, enc(stats), indent=1)
 
 
 def load_stats(path: str) -> dict:

@@ -3,7 +3,7 @@
 The network follows `transformers`' `Dinov2Model` / `Dinov2WithRegistersModel` exactly (pre-norm blocks,
 LayerScale, exact GELU, LayerNorm eps 1e-6, qkv bias), so a user's `facebook/dinov2-small` (or
 `facebook/dinov2-with-registers-small`) `model.safetensors` converts one to one
-(`models/dinov2_convert.py`; verified against transformers' torch model in tests/test_dinov2.py).
+(`models/dinov2_convert.py`; verified against transformers' torch model in tests/models/test_dinov2.py).
 Position embeddings are stored for ONE input resolution (default 224 px = a 16x16 grid), resized from
 the checkpoint's 37x37 grid at conversion time with torch's bicubic kernel, as transformers does at run
 time. Token order: [cls, registers (no position embedding), patches].
@@ -144,9 +144,3 @@ def num_params(model: Dinov2) -> int:
   n = sum(int(x.size) for x in leaves)
   return n + model.cfg.hidden_size  # + mask_token
 
-
-def load(path, *, image_size: int = 224, register_variant: bool | None = None) -> Dinov2:
-  """A Dinov2 with the weights of a `model.safetensors` file (HF or torch-hub key layout), position
-  embeddings resized for `image_size`. Errors name the missing file, key or wrong shape."""
-  from wmdagger_jax.models import dinov2_convert
-  return dinov2_convert.load_model(path, image_size=image_size, register_variant=register_variant)

@@ -62,6 +62,14 @@ class DiTSpec:
     if self.hidden_size % self.num_heads or self.hidden_size % 4:
       raise ValueError(f"world_model.hidden_size={self.hidden_size} must be divisible by num_heads and by 4")
 
+  def to_dict(self) -> dict:
+    """JSON-able fields (latent_hw as a list); `from_dict` inverts it."""
+    return {**dataclasses.asdict(self), "latent_hw": list(self.latent_hw)}
+
+  @classmethod
+  def from_dict(cls, d: dict) -> "DiTSpec":
+    return cls(**{**d, "latent_hw": tuple(d["latent_hw"])})
+
   @property
   def grid(self) -> tuple[int, int]:
     return self.latent_hw[0] // self.patch_size, self.latent_hw[1] // self.patch_size

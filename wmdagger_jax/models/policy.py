@@ -23,6 +23,8 @@ Everything below the module is a pure function of (module, arrays), to be used f
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 from flax import nnx
@@ -31,6 +33,33 @@ from wmdagger_jax import flow as wm_flow
 from wmdagger_jax.models import layers
 
 HEADS = ("mse", "flow")
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicySpec:
+  """PolicyNet's hyper-parameters: images (H, W) pixels, `horizon` actions of `action_dim` per chunk,
+  the conv encoder's widths, the MLP width, the head ("mse" or "flow"), proprioception on/off."""
+
+  image_size: tuple
+  horizon: int
+  action_dim: int
+  encoder_channels: tuple = (32, 64, 128, 256)
+  hidden_size: int = 512
+  head: str = "mse"
+  use_proprio: bool = False
+
+  def to_dict(self) -> dict:
+    """JSON-able fields (policy.json's "model"; tuples as lists); `from_dict` inverts it."""
+    return {**dataclasses.asdict(self), "image_size": list(self.image_size),
+            "encoder_channels": list(self.encoder_channels)}
+
+  @classmethod
+  def from_dict(cls, d: dict) -> "PolicySpec":
+    return cls(**{**d, "image_size": tuple(d["image_size"]), "encoder_channels": tuple(d["encoder_channels"])})
+
+  def kwargs(self) -> dict:
+    """PolicyNet's keyword arguments (without rngs)."""
+    return dataclasses.asdict(self)
 
 
 class PolicyNet(nnx.Module):

@@ -26,6 +26,8 @@ from wmdagger_jax.models.layers import ResBlock, _groups
 
 @dataclasses.dataclass(frozen=True)
 class TokenizerSpec:
+  """The VAE's hyper-parameters: downsample f (image -> latent grid), latent channels C, base width."""
+
   downsample: int = 4
   latent_channels: int = 4
   base_channels: int = 32
@@ -35,6 +37,14 @@ class TokenizerSpec:
   def from_config(cls, cfg, dtype: str = "float32") -> "TokenizerSpec":
     return cls(downsample=int(cfg.downsample), latent_channels=int(cfg.latent_channels),
                base_channels=int(cfg.base_channels), dtype=dtype)
+
+  def to_dict(self) -> dict:
+    """JSON-able fields (tokenizer.json's "spec"); `from_dict` inverts it."""
+    return dataclasses.asdict(self)
+
+  @classmethod
+  def from_dict(cls, d: dict) -> "TokenizerSpec":
+    return cls(**d)
 
   def levels(self) -> int:
     n = int(round(math.log2(self.downsample)))

@@ -49,6 +49,9 @@ COND_CHANNELS = 7
 
 @dataclasses.dataclass(frozen=True)
 class WorldModelSpec:
+  """The world model's hyper-parameters: p context and q predicted frames a call, image size (H, W)
+  pixels, the tokenizer's and the DiT's specs, and the condition's encoding (module docstring)."""
+
   context_frames: int
   future_frames: int
   image_size: tuple
@@ -58,6 +61,19 @@ class WorldModelSpec:
   condition_frame: str = "world"
   condition_source: str = "pose"
   ray_shift: str = "unit"
+
+  def to_dict(self) -> dict:
+    """JSON-able fields (world_model.json's "spec"); `from_dict` inverts it."""
+    return {**dataclasses.asdict(self), "image_size": list(self.image_size), "tokenizer": self.tokenizer.to_dict(),
+            "dit": self.dit.to_dict()}
+
+  @classmethod
+  def from_dict(cls, d: dict) -> "WorldModelSpec":
+    """From `to_dict`'s output; world models saved before condition_source / ray_shift existed paired
+    frame i with action[i] and normalised the ray shift (the paper's)."""
+    d = {"condition_source": "action", "ray_shift": "unit", **d}
+    return cls(**{**d, "image_size": tuple(d["image_size"]), "tokenizer": TokenizerSpec.from_dict(d["tokenizer"]),
+                  "dit": DiTSpec.from_dict(d["dit"])})
 
   @property
   def latent_hw(self) -> tuple[int, int]:
@@ -177,6 +193,13 @@ class WorldModel:
     fn = lambda x: self.latent_stats.normalize(vae.encode(to_pixels(x))[0])
     z = _chunked(fn, frames_u8.reshape((-1,) + frames_u8.shape[-3:]), chunk)
     return z.reshape(lead + z.shape[1:])
+
+  def reconstruct(self, params, frames_u8, batch: int = 256) -> np.ndarray:
+    """The tokenizer's round trip decode(encode(x)) of uint8 frames [N, H, W, 3] (same shape), `batch`
+    frames a call: the ceiling any world-model prediction in this latent space can reach.
+    params: {"tokenizer": ...} (the dit entry is not read)."""
+    fn = jax.jit(lambda x: self.decode(params["tokenizer"], self.encode(params["tokenizer"], x)))
+    return np.concatenate([np.asarray(fn(frames_u8[i:i + batch])) for i in range(0, len(frames_u8), batch)])
 
   def decode(self, vae_params, latents, chunk: int = 512):
     """Normalised latents [..., h, w, C] -> uint8 [..., H, W, 3], `chunk` frames at a time (bounds the

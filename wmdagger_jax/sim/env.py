@@ -25,10 +25,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from mujoco import mjx
 
 from wmdagger_jax import geometry
 from wmdagger_jax.sim import render as sim_render
+from wmdagger_jax.sim import tasks as sim_tasks
+from wmdagger_jax.sim.mujoco_import import mjx
 
 FINGER_RANGE = 0.04  # metres of travel per finger (fully open)
 SIM_STATE_KEYS = ("qpos", "qvel", "mocap_pos", "mocap_quat", "ctrl", "qacc_warmstart", "time")
@@ -290,10 +291,9 @@ def workspace_box(task, workspace=WORKSPACE) -> np.ndarray:
 
 def make_task(config_sim, task_name: str | None = None):
   """The `Task` of the `sim` config section (config_sim.task unless task_name; pick_place's objects)."""
-  from wmdagger_jax.sim import tasks
   name = task_name or config_sim.task
   task_kw = {"objects": config_sim.objects} if name == "pick_place" and "objects" in config_sim else {}
-  return tasks.get_task(name, **task_kw)
+  return sim_tasks.get_task(name, **task_kw)
 
 
 def make_env(config_sim, task_name: str | None = None, **overrides) -> Env:

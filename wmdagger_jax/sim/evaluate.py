@@ -5,7 +5,7 @@
 `fold_in(PRNGKey(seed), i)` alone, so every method meets the same initial states whatever the batch
 size. With several devices the batch is sharded over the `data` mesh axis (batch_size must divide).
 Each re-planning step calls `policy_fn(image uint8 [B, H, W, 3], pose f32 [B, 7], gripper=f32 [B],
-rng=key) -> absolute action chunk [B, horizon, 8]` (e.g. `policy_training.Policy`) and executes the
+rng=key) -> absolute action chunk [B, horizon, 8]` (e.g. `training.policy.Policy`) and executes the
 first `execute_steps` actions. An env stops moving once it succeeded (its state is frozen).
 """
 
@@ -18,15 +18,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from wmdagger_jax import parallel
+from wmdagger_jax.sim import env as sim_env
+from wmdagger_jax.sim import expert as sim_expert
+from wmdagger_jax.sim import rollout as sim_rollout
+from wmdagger_jax.sim import tasks as sim_tasks
 
 
 def _make_env(task_or_config, **env_kwargs):
-  from wmdagger_jax.sim import env as sim_env
   if isinstance(task_or_config, sim_env.Env):
     return task_or_config
   if isinstance(task_or_config, str):
-    from wmdagger_jax.sim import tasks
-    return sim_env.Env(tasks.get_task(task_or_config), **env_kwargs)
+    return sim_env.Env(sim_tasks.get_task(task_or_config), **env_kwargs)
   return sim_env.make_env(task_or_config, **env_kwargs)
 
 
@@ -53,31 +55,30 @@ def _program(env, apply_fn, *, execute_steps: int, max_steps: int | None, video_
     B = keys.shape[0]
     V = B if video_envs is None else min(int(video_envs), B)
 
-    def plan(carry, i):
-      s, first = carry
+    def plan(s, first, i):
       chunk = apply_fn(variables, s.obs["image"], s.obs["pose"], gripper=s.obs["gripper"],
                        rng=jax.random.fold_in(rng, i))
       chunk = jnp.asarray(chunk, jnp.float32)
       if chunk.ndim != 3 or chunk.shape[-1] != 8 or chunk.shape[1] < execute_steps:
         raise ValueError(f"policy_fn must return [B, horizon >= {execute_steps}, 8], got {chunk.shape}")
+      return chunk, first
 
-      def act(carry, j):
-        s, first = carry
-        t = i * execute_steps + j
-        new = jax.vmap(env.step)(s, chunk[:, j])
-        frozen = s.info["success"] | (t >= max_steps)
-        s = jax.tree.map(lambda a, b: jnp.where(frozen.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), s, new)
-        first = jnp.where((first < 0) & s.info["success"] & ~frozen, t + 1, first)
-        return (s, first), (s.obs["image"][:V] if V else None)
+    def act(s, first, chunk, j, t):
+      return chunk[:, j], first, {}
 
-      (s, first), frames = jax.lax.scan(act, (s, first), jnp.arange(execute_steps))
-      return (s, first), frames
+    def after(s, new, first, t):  # an env stops moving once it succeeded (or ran out of steps)
+      frozen = s.info["success"] | (t >= max_steps)
+      s = jax.tree.map(lambda a, b: jnp.where(frozen.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), s, new)
+      first = jnp.where((first < 0) & s.info["success"] & ~frozen, t + 1, first)
+      return s, first, ({"frames": s.obs["image"][:V]} if V else {})
 
     img0 = s.obs["image"][:V]
     first0 = jnp.where(s.info["success"], 0, -1).astype(jnp.int32)
-    (s, first), frames = jax.lax.scan(plan, (s, first0), jnp.arange(n_plans))
+    s, first, recs = sim_rollout.closed_loop(jax.vmap(env.step), s, first0, plan=plan, act=act, after=after,
+                                             num_plans=n_plans, steps_per_plan=execute_steps)
     out = {"success": first >= 0, "length": jnp.where(first >= 0, first, max_steps)}
     if V:
+      frames = recs["frames"]
       v = frames.reshape((n_plans * execute_steps, V) + frames.shape[3:])[:max_steps]
       out["video"] = jnp.concatenate([img0[None], v], 0).swapaxes(0, 1)
     return out
@@ -90,7 +91,7 @@ _PROGRAMS: dict = {}  # (env, policy signature, execute_steps, max_steps, video_
 
 def _policy_program(env, policy_fn, execute_steps, max_steps, video_envs):
   """(program, variables): one compiled rollout per env and policy structure. A policy with
-  `signature`, `variables` and `apply` (policy_training.Policy) reuses the program of an earlier call
+  `signature`, `variables` and `apply` (training.policy.Policy) reuses the program of an earlier call
   with the same env object and signature (e.g. the next method of the evaluate stage); any other
   callable gets its own program with no variables."""
   if all(hasattr(policy_fn, a) for a in ("signature", "variables", "apply")):
@@ -127,8 +128,7 @@ def evaluate(policy_fn, task, num_episodes: int = 32, seed: int = 0, *, batch_si
     raise ValueError("evaluate needs an env that renders images (render=True)")
   mesh = parallel.make_mesh()
   if mesh.size == 1:
-    from wmdagger_jax.sim import expert
-    batch_size = expert.safe_batch(min(batch_size, num_episodes))  # CPU: <= 8 (XLA:CPU deadlock)
+    batch_size = sim_expert.safe_batch(min(batch_size, num_episodes))  # CPU: <= 8 (XLA:CPU deadlock)
   parallel.check_divisible(batch_size, mesh, "eval batch_size")
   video_envs = min(int(num_videos), batch_size)
   fn, variables = _policy_program(env, policy_fn, int(execute_steps), max_steps, video_envs)

@@ -16,15 +16,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from wmdagger_jax import geometry
+from wmdagger_jax.sim import rollout as sim_rollout
 
 CPU_MAX_BATCH = 8  # see safe_batch
 
 
 def safe_batch(n: int) -> int:
-  """Envs per jitted call: n, but at most CPU_MAX_BATCH on the CPU backend. Measured here (jax
-  0.10.2, 2 cores): scans of vmapped MJX steps + render deadlocked in XLA:CPU's thread pool at 16,
-  100 and 512 envs (0 % CPU, threads parked; the XLA_FLAGS of sim/__init__.py did not prevent it
-  at 100), while 4 and 8 envs always finished. GPU backends are not capped."""
+  """Envs per jitted call: n, but at most CPU_MAX_BATCH on the CPU backend, where larger scans of
+  vmapped MJX steps + render deadlocked XLA:CPU's thread pool (BENCHMARKS.md). GPU backends are not
+  capped."""
   return min(n, CPU_MAX_BATCH) if jax.default_backend() == "cpu" else n
 
 
@@ -52,7 +53,8 @@ def _sim_state_f32(env, state) -> dict:
 
 
 def rollout_fn(env, controller, num_steps: int, *, perturb: float = 0.0) -> Callable:
-  """jit(fn(rngs [B], arg) -> trajectory); `controller(arg) -> (init, act)` (one env, e.g.
+  """jit(fn(rngs [B], arg) -> trajectory): `sim.rollout.closed_loop` of one env (one plan of
+  num_steps steps: the controller decides every step), vmapped over the envs; `controller(arg) -> (init, act)` (one env, e.g.
   `lambda _: expert_controller(env, noise)` or `replay_controller`).
 
   The returned function takes per-env keys [B] and an optional per-env controller argument tree
@@ -61,30 +63,27 @@ def rollout_fn(env, controller, num_steps: int, *, perturb: float = 0.0) -> Call
   "sim_state" {name: [B, T, ...]}}. perturb > 0 moves the task objects by that many metres after
   reset (`task.perturb`), to test open-loop replay under small deviations.
   """
-  make = controller
-
   def one(rng, arg):
     k_reset, k_ctrl, k_pert = jax.random.split(rng, 3)
     s = env.reset(k_reset)
     if perturb > 0:
       d = env.task.perturb(env, k_pert, s.data, s.info["task"], perturb)
       s = env.state_from_sim(dict(env.sim_state(s.replace(data=d)), step=jnp.zeros(())))
-    init, act = make(arg)
-    c = init(k_ctrl, s)
+    init, act = controller(arg)
 
-    def body(carry, _):
-      s, c = carry
+    def record_act(s, c, _chunk, _j, _t):
       a, c = act(s, c)
-      rec = {"pose": s.obs["pose"], "gripper": s.obs["gripper"], "action": a,
-             "sim_state": _sim_state_f32(env, s)}
+      rec = {"pose": s.obs["pose"], "gripper": s.obs["gripper"], "action": a, "sim_state": _sim_state_f32(env, s)}
       if env.do_render:
         rec["image"] = s.obs["image"]
-      s = env.step(s, a)
-      rec["success"] = s.info["success"]
-      return (s, c), rec
+      return a, c, rec
 
-    _, traj = jax.lax.scan(body, (s, c), None, length=num_steps)
-    return traj
+    def after(s, new, c, t):
+      return new, c, {"success": new.info["success"]}
+
+    _, _, recs = sim_rollout.closed_loop(env.step, s, init(k_ctrl, s), act=record_act, after=after, num_plans=1,
+                                         steps_per_plan=num_steps)
+    return jax.tree.map(lambda x: x[0], recs)  # one plan: [1, T, ...] -> [T, ...]
 
   return jax.jit(jax.vmap(one))
 
@@ -117,7 +116,6 @@ def to_episodes(env, traj: dict, *, source: str, tail: int = 3, only_success: bo
                 meta: dict | None = None) -> list[dict]:
   """Episodes (docs/design.md) from a numpy trajectory batch. Expert episodes end `tail` steps after the
   first success (action t = step t's target); play episodes keep all steps."""
-  from wmdagger_jax import geometry
   cam = geometry.camera_to_dict(env.camera)
   B, T = traj["action"].shape[:2]
   fs = first_success(traj["success"])

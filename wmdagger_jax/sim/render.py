@@ -19,7 +19,8 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+
+from wmdagger_jax.sim.mujoco_import import mjx
 
 FAR = 10.0  # metres reported as depth where a ray hits nothing
 BACKGROUND = (0.55, 0.62, 0.72)

@@ -1,6 +1,6 @@
 """Stage `evaluate`: closed-loop success of every trained policy in the simulator.
 
-Each method's policy (policy/<method>/, `policy_training.load_policy`) acts in `eval.num_episodes`
+Each method's policy (policy/<method>/, `training.policy.load_policy`) acts in `eval.num_episodes`
 episodes of the task, stepped `eval.batch_size` at a time by the sim's vectorised harness
 (`wmdagger_jax.sim.evaluate.evaluate`: the policy inside the jitted rollout, each chunk's first
 `policy.execute_steps` actions executed, then re-planning). The initial states come from `eval.seed`
@@ -24,9 +24,10 @@ from typing import Callable
 import numpy as np
 
 from wmdagger_jax import config as wm_config
-from wmdagger_jax import pipeline, stats
-from wmdagger_jax import policy_training
-from wmdagger_jax import report as wm_report
+from wmdagger_jax import pipeline, rundir, stats, video, workdir
+from wmdagger_jax.sim import env as sim_env
+from wmdagger_jax.sim import evaluate as sim_evaluate
+from wmdagger_jax.training import policy as policy_lib
 
 
 def sim_harness(config, progress=None) -> Callable:
@@ -37,8 +38,6 @@ def sim_harness(config, progress=None) -> Callable:
   compiled closed-loop rollout (`sim.evaluate` caches it per env and policy signature): one MJX
   compile for the whole stage instead of two per method. progress: an optional tqdm-like
   `progress(iterable, total=, desc=)` for a bar over each method's batches."""
-  from wmdagger_jax.sim import env as sim_env
-  from wmdagger_jax.sim import evaluate as sim_evaluate  # the sim issue's closed-loop harness
   env = sim_env.make_env(config.sim, render=True)
 
   def harness(policy, *, num_episodes, seed, batch_size, num_videos):
@@ -69,21 +68,22 @@ def evaluate_methods(config, policy_dir, out_dir, harness: Callable, *, methods=
   results = {}
   it = progress(methods, total=len(methods), desc="methods") if progress is not None else methods
   for m in it:
-    done = out_dir / "methods" / f"{m}.json"
+    done = out_dir / rundir.EVAL_METHODS_DIR / f"{m}.json"
     key = reuse_key(m) if reuse_key is not None else None
-    prev = reuse_dir / "methods" / f"{m}.json" if reuse_dir is not None else None
+    prev = reuse_dir / rundir.EVAL_METHODS_DIR / f"{m}.json" if reuse_dir is not None else None
     if not done.exists() and key is not None and prev is not None and prev.exists() \
         and json.loads(prev.read_text()).get("reuse_key") == key:  # same policy, same episodes: reuse
-      clips = [c.name for c in (reuse_dir / "videos").glob(f"{m}_*") if re.fullmatch(rf"{re.escape(m)}_\d+", c.stem)]
-      pipeline.link_outputs(reuse_dir, out_dir, [*(f"videos/{c}" for c in clips), f"methods/{m}.json"])
+      clips = [c.name for c in (reuse_dir / rundir.VIDEOS).glob(f"{m}_*") if re.fullmatch(rf"{re.escape(m)}_\d+", c.stem)]
+      pipeline.link_outputs(reuse_dir, out_dir, [*(f"{rundir.VIDEOS}/{c}" for c in clips),
+                                                 f"{rundir.EVAL_METHODS_DIR}/{m}.json"])
     if done.exists():
       results[m] = {k: v for k, v in json.loads(done.read_text()).items() if k != "reuse_key"}
       continue
-    if not (policy_dir / m / policy_training.META_FILE).exists():
+    if not (policy_dir / m / policy_lib.META_FILE).exists():
       raise FileNotFoundError(f"no trained policy for method {m!r} in {policy_dir / m}: the policy stage "
                               f"trains the methods of eval.methods (re-run it with run.overwrite=True if "
                               f"eval.methods changed)")
-    policy = policy_training.load_policy(policy_dir / m)
+    policy = policy_lib.load_policy(policy_dir / m)
     out = harness(policy, num_episodes=e.num_episodes, seed=e.seed, batch_size=e.batch_size,
                   num_videos=e.num_videos)
     success, length = np.asarray(out["success"], bool), np.asarray(out["length"], np.int64)
@@ -92,16 +92,16 @@ def evaluate_methods(config, policy_dir, out_dir, harness: Callable, *, methods=
                        f"for method {m!r}, expected [{e.num_episodes}] each")
     videos = out.get("videos")
     for i, clip in enumerate([] if videos is None else videos):
-      wm_report.write_video(np.asarray(clip, np.uint8), out_dir / "videos" / f"{m}_{i}", scale=2)
+      video.write_video(np.asarray(clip, np.uint8), out_dir / rundir.VIDEOS / f"{m}_{i}", scale=2)
       if log_clip is not None:
         log_clip(m, i, np.asarray(clip, np.uint8))
     results[m] = {"success": success.tolist(), "length": length.tolist()}
-    pipeline.write_json_atomic(done, {**results[m], **({"reuse_key": key} if key is not None else {})})
+    workdir.write_json(done, {**results[m], **({"reuse_key": key} if key is not None else {})})
     if log is not None:
       s = stats.success_summary(success)
       log(m, {"success_rate": s["success_rate"], "ci_low": s["ci95"][0], "ci_high": s["ci95"][1]})
   full = {"num_episodes": e.num_episodes, "seed": e.seed, "methods": results}
-  pipeline.write_json_atomic(out_dir / "results.json", full)
+  workdir.write_json(out_dir / rundir.RESULTS_JSON, full)
   return full
 
 

@@ -10,16 +10,11 @@ from wmdagger_jax import config as wm_config
 
 
 def get_config(arg=None):
-  c = wm_config.base_config()
+  variant = wm_config.parse_variant(arg)
+  c = wm_config.base_config("push", variant)
   c.name = "push_ablations"
-  c.sim.task = "push"
-  variant = (arg or "gpu").strip()
-  if variant not in ("tiny", "gpu"):
-    raise ValueError(f"unknown config variant {variant!r}; expected 'tiny' or 'gpu'")
-  if variant == "tiny":
-    wm_config.apply_tiny(c)
   c.eval.methods = ("bc,wm_dagger,wm_dagger_no_filter,wm_dagger_no_dir,wm_dagger_no_play,oracle_wm"
                     + (",dmd,dagger_oracle" if variant == "gpu" else ""))
   if variant == "gpu":
     c.data.num_demos = 20
-  return wm_config.get_variant(c, "gpu") if variant == "gpu" else (c.lock() or c)
+  return c

@@ -8,9 +8,11 @@ Each cell re-runs the whole pipeline (the k-shot world model sees only those k d
 
 import ml_collections
 
+from wmdagger_jax import config as wm_config
+
 
 def get_config(arg=None):
-  variant = (arg or "gpu").strip()
+  variant = wm_config.parse_variant(arg)
   c = ml_collections.ConfigDict()
   c.base = "push"  # a packaged config (wmdagger_jax/configs/push.py) or a file path
   c.variant = variant

@@ -5,9 +5,11 @@
 
 import ml_collections
 
+from wmdagger_jax import config as wm_config
+
 
 def get_config(arg=None):
-  variant = (arg or "gpu").strip()
+  variant = wm_config.parse_variant(arg)
   c = ml_collections.ConfigDict()
   c.base = "push"  # a packaged config (wmdagger_jax/configs/push.py) or a file path
   c.variant = variant

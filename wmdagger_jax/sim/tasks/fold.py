@@ -12,16 +12,14 @@ initial states: 100/100 (tests/sim/test_expert_slow.py), success after 59 steps 
 
 from __future__ import annotations
 
-import os
-
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 
 from wmdagger_jax.sim import env as sim_env
+from wmdagger_jax.sim.tasks.base import Task
 
-SCENE = os.path.join(os.path.dirname(__file__), "..", "scenes", "fold.xml")
 N = 6
 SEG_HALF = np.array([0.02, 0.03, 0.0035], np.float32)
 THETA_MAX = 0.8 * np.pi
@@ -33,20 +31,16 @@ def _yaw(q):
   return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
-class FoldTask:
+class FoldTask(Task):
   name = "fold"
   min_z = 0.002  # the env's lowest TCP height: the fingers must straddle the 7 mm strip
   play_box = ((-0.18, -0.16, 0.006), (0.22, 0.16, 0.14))
-
-  def xml(self) -> str:
-    with open(SCENE) as f:
-      return f.read()
 
   def setup(self, env):
     mj = env.mj_model
     self.seg_body = np.array([mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, f"seg{i}") for i in range(N)])
     self.seg_geom = np.array([mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_GEOM, f"seg{i}") for i in range(N)])
-    self.root_qadr = int(mj.jnt_qposadr[mj.body_jntadr[self.seg_body[0]]])
+    self.root_qadr = self.joint_qpos_adr(env, self.seg_body[0])
 
   def randomize(self, env, rng, d):
     k = jax.random.split(rng, 4)
@@ -57,11 +51,7 @@ class FoldTask:
     qpos = qpos.at[a + 3:a + 7].set(jnp.stack([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)]))
     qpos = qpos.at[env.finger_qadr].set(sim_env.FINGER_RANGE)
     d = d.replace(qpos=qpos, qvel=jnp.zeros_like(d.qvel))
-    hand = jnp.asarray(env.home_pos) + jax.random.uniform(k[2], (3,), minval=-0.03, maxval=0.03)
-    hyaw = jax.random.uniform(k[3], (), minval=-0.4, maxval=0.4)
-    d = d.replace(mocap_pos=d.mocap_pos.at[env.hand_mocap].set(hand),
-                  mocap_quat=d.mocap_quat.at[env.hand_mocap].set(sim_env.yaw_down_quat(hyaw)),
-                  ctrl=d.ctrl.at[:2].set(sim_env.FINGER_RANGE))
+    d = self.place_hand(env, d, k[2], k[3], sim_env.FINGER_RANGE)
     return d, {"yaw": yaw}
 
   def segment_centres(self, env, d):

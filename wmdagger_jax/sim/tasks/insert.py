@@ -10,16 +10,13 @@ the plate (not the hand) over the gap and lowers it, then opens.
 
 from __future__ import annotations
 
-import os
-
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 
 from wmdagger_jax.sim import env as sim_env
+from wmdagger_jax.sim.tasks.base import Task
 
-SCENE = os.path.join(os.path.dirname(__file__), "..", "scenes", "insert.xml")
 PLATE_HALF = np.array([0.035, 0.006, 0.03], np.float32)
 BASE_TOP = 0.008
 GRASP_ABOVE = 0.015      # TCP above the plate centre when grasping, metres
@@ -36,19 +33,14 @@ def _wrap(a):
   return jnp.mod(a + np.pi, 2 * np.pi) - np.pi
 
 
-class InsertTask:
+class InsertTask(Task):
   name = "insert"
   play_box = ((-0.18, -0.16, 0.02), (0.2, 0.16, 0.14))
 
-  def xml(self) -> str:
-    with open(SCENE) as f:
-      return f.read()
-
   def setup(self, env):
-    mj = env.mj_model
-    self.plate_body = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, "plate")
-    self.plate_qadr = int(mj.jnt_qposadr[mj.body_jntadr[self.plate_body]])
-    self.slot_mocap = int(mj.body_mocapid[mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, "slot")])
+    self.plate_body = self.body_id(env, "plate")
+    self.plate_qadr = self.joint_qpos_adr(env, self.plate_body)
+    self.slot_mocap = self.mocap_id(env, "slot")
 
   def randomize(self, env, rng, d):
     k = jax.random.split(rng, 6)
@@ -64,11 +56,7 @@ class InsertTask:
     squat = jnp.stack([jnp.cos(syaw / 2), 0.0, 0.0, jnp.sin(syaw / 2)])
     d = d.replace(mocap_pos=d.mocap_pos.at[self.slot_mocap].set(jnp.concatenate([sxy, jnp.zeros(1)])),
                   mocap_quat=d.mocap_quat.at[self.slot_mocap].set(squat))
-    hand = jnp.asarray(env.home_pos) + jax.random.uniform(k[4], (3,), minval=-0.03, maxval=0.03)
-    hyaw = jax.random.uniform(k[5], (), minval=-0.4, maxval=0.4)
-    d = d.replace(mocap_pos=d.mocap_pos.at[env.hand_mocap].set(hand),
-                  mocap_quat=d.mocap_quat.at[env.hand_mocap].set(sim_env.yaw_down_quat(hyaw)),
-                  ctrl=d.ctrl.at[:2].set(sim_env.FINGER_RANGE))
+    d = self.place_hand(env, d, k[4], k[5], sim_env.FINGER_RANGE)
     return d, {"slot": jnp.concatenate([sxy, syaw[None]])}
 
   def object_pos(self, env, d):

@@ -12,16 +12,14 @@ shot out of the closing fingers).
 
 from __future__ import annotations
 
-import os
-
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 
 from wmdagger_jax.sim import env as sim_env
+from wmdagger_jax.sim.tasks.base import Task
 
-SCENE = os.path.join(os.path.dirname(__file__), "..", "scenes", "pick_place.xml")
 NAMES = ("cube", "bar", "capsule", "sphere", "flat_box")
 SEEN, UNSEEN = (0, 1, 2), (3, 4)
 REST_Z = np.array([0.02, 0.02, 0.016, 0.02, 0.015], np.float32)     # centre height at rest, metres
@@ -30,7 +28,7 @@ BIN_HALF = 0.055
 LIFT_Z, CARRY_Z = 0.11, 0.11
 
 
-class PickPlaceTask:
+class PickPlaceTask(Task):
   name = "pick_place"
   play_box = ((-0.18, -0.16, 0.012), (0.2, 0.16, 0.14))
 
@@ -40,17 +38,13 @@ class PickPlaceTask:
       raise ValueError(f"pick_place objects={objects!r}; expected one of {sorted(sets)}")
     self.objects = np.asarray(sets[objects], np.int32)
 
-  def xml(self) -> str:
-    with open(SCENE) as f:
-      return f.read()
-
   def setup(self, env):
     mj = env.mj_model
     self.obj_body = np.array([mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, f"obj{i}") for i in range(5)])
     self.obj_qadr = np.array([mj.jnt_qposadr[mj.body_jntadr[b]] for b in self.obj_body])
     self.obj_dadr = np.array([mj.jnt_dofadr[mj.body_jntadr[b]] for b in self.obj_body])
     self.park = np.asarray(mj.body_pos[self.obj_body], np.float32)
-    self.bin_mocap = int(mj.body_mocapid[mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, "bin")])
+    self.bin_mocap = self.mocap_id(env, "bin")
 
   def randomize(self, env, rng, d):
     k = jax.random.split(rng, 6)
@@ -68,11 +62,7 @@ class PickPlaceTask:
     qpos = qpos.at[env.finger_qadr].set(FINGER_OPEN)
     d = d.replace(qpos=qpos, qvel=jnp.zeros_like(d.qvel))
     d = d.replace(mocap_pos=d.mocap_pos.at[self.bin_mocap].set(jnp.concatenate([bin_xy, jnp.zeros(1)])))
-    hand = jnp.asarray(env.home_pos) + jax.random.uniform(k[4], (3,), minval=-0.03, maxval=0.03)
-    hyaw = jax.random.uniform(k[5], (), minval=-0.4, maxval=0.4)
-    d = d.replace(mocap_pos=d.mocap_pos.at[env.hand_mocap].set(hand),
-                  mocap_quat=d.mocap_quat.at[env.hand_mocap].set(sim_env.yaw_down_quat(hyaw)),
-                  ctrl=d.ctrl.at[:2].set(FINGER_OPEN))
+    d = self.place_hand(env, d, k[4], k[5], FINGER_OPEN)
     return d, {"variant": var.astype(jnp.float32), "bin": bin_xy}
 
   def _var(self, info):

@@ -10,16 +10,14 @@ near the centre and lifts.
 
 from __future__ import annotations
 
-import os
-
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 
 from wmdagger_jax.sim import env as sim_env
+from wmdagger_jax.sim.tasks.base import Task
 
-SCENE = os.path.join(os.path.dirname(__file__), "..", "scenes", "push.xml")
 N, SPACING, RADIUS = 3, 0.03, 0.017
 ZONE_HALF = 0.05
 SUCCESS_MARGIN = 0.01
@@ -52,14 +50,13 @@ def lattice_xml(stiffness=60.0, damping=0.6) -> tuple[str, str]:
   return "\n    ".join(bodies), "<tendon>\n    " + "\n    ".join(tendons) + "\n  </tendon>"
 
 
-class PushTask:
+class PushTask(Task):
   name = "push"
   play_box = ((-0.2, -0.18, 0.012), (0.2, 0.18, 0.12))  # metres, TCP waypoints of play data
 
   def xml(self) -> str:
     bodies, tendons = lattice_xml()
-    with open(SCENE) as f:
-      s = f.read()
+    s = super().xml()
     return s.replace("<!-- PARTICLES -->", bodies).replace("<!-- TENDONS -->", tendons)
 
   def setup(self, env):
@@ -69,7 +66,7 @@ class PushTask:
     self.particle_qadr = np.array([[mj.jnt_qposadr[mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_JOINT, n + a)]
                                     for a in "xyz"] for n in names])  # [9, 3]
     self.rest = np.asarray(mj.body_pos[self.particle_bodies], np.float32)  # [9, 3]
-    self.target_mocap = int(mj.body_mocapid[mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, "target")])
+    self.target_mocap = self.mocap_id(env, "target")
 
   # ---------------------------------------------------------------- state
   def particles(self, env, d):
@@ -84,11 +81,7 @@ class PushTask:
     goal = c + dist * jnp.stack([jnp.cos(ang), jnp.sin(ang)])
     d = self.place(env, d, c, jax.random.uniform(k4, (), minval=-np.pi, maxval=np.pi))
     d = d.replace(mocap_pos=d.mocap_pos.at[self.target_mocap].set(jnp.concatenate([goal, jnp.zeros(1)])))
-    hand = jnp.asarray(env.home_pos) + jax.random.uniform(k5, (3,), minval=-0.03, maxval=0.03)
-    yaw = jax.random.uniform(jax.random.fold_in(k5, 1), (), minval=-0.4, maxval=0.4)
-    d = d.replace(mocap_pos=d.mocap_pos.at[env.hand_mocap].set(hand),
-                  mocap_quat=d.mocap_quat.at[env.hand_mocap].set(sim_env.yaw_down_quat(yaw)),
-                  ctrl=d.ctrl.at[:2].set(0.0))
+    d = self.place_hand(env, d, k5, jax.random.fold_in(k5, 1), 0.0)
     return d, {"goal": goal}
 
   def place(self, env, d, centre, yaw):

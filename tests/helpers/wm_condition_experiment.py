@@ -1,7 +1,7 @@
 """Does the world model learn the action condition? (issue 5, "it learns the condition")
 
 Trains the tokenizer and the world model (the real stage functions) on synthetic eye-in-hand videos
-(tests/synthetic_plane.py: a camera moved by a random walk over a textured plane, ray-cast exactly),
+(tests/helpers/synthetic_plane.py: a camera moved by a random walk over a textured plane, ray-cast exactly),
 then predicts q frames for held-out episodes (other random walks) from p context frames with
   true     the recorded actions,
   shuffled the actions of another held-out window (another motion),
@@ -9,7 +9,7 @@ then predicts q frames for held-out episodes (other random walks) from p context
 and reports PSNR / SSIM against the ground truth. A model that uses the condition must score clearly
 higher with the true actions.
 
-  python tests/wm_condition_experiment.py --injection concat --wm-steps 1500 --out /tmp/wmcond
+  python tests/helpers/wm_condition_experiment.py --injection concat --wm-steps 1500 --out /tmp/wmcond
 """
 
 from __future__ import annotations
@@ -29,8 +29,7 @@ import synthetic_plane as sp  # noqa: E402
 def make_config(size=32, tok_steps=400, wm_steps=1500, injection="concat", batch=16, hidden=128, depth=4,
                 tok_lr=1e-3, wm_lr=8e-4, condition_source="pose"):
   from wmdagger_jax import config as wm_config
-  c = wm_config.base_config()
-  wm_config.apply_tiny(c)
+  c = wm_config.base_config(variant="tiny")
   c.sim.image_size = (size, size)
   c.data.update(context_frames=2, future_frames=4)
   c.tokenizer.update(steps=tok_steps, batch_size=32, warmup_steps=min(50, tok_steps // 4), checkpoint_every=10**6,
@@ -73,28 +72,27 @@ def flow_loss_gap(wm, params, win, rows, camera, hand_eye, lams=(0.3, 0.6, 0.9),
 def run(out, *, injection="concat", tok_steps=400, wm_steps=1500, train_episodes=24, steps_per_episode=48,
         test_episodes=8, size=32, tokenizer_dir=None, speed=0.03, tiles=4, condition_source="pose", log=print):
   import jax
-  from wmdagger_jax.stages.tokenizer import train_tokenizer
-  from wmdagger_jax.stages.world_model import (build_windows, evaluate_condition, load_world_model,
-                                               train_world_model)
-  from wmdagger_jax.stages.tokenizer import encode_frames, load_tokenizer
+  from wmdagger_jax.training.tokenizer import encode_frames, load_tokenizer, train_tokenizer
+  from wmdagger_jax.training.world_model import build_windows, evaluate_condition, load_world_model, train_world_model
   out = pathlib.Path(out)
   c = make_config(size, tok_steps, wm_steps, injection, condition_source=condition_source)
   t0 = time.time()
   train = sp.make_episodes(train_episodes, steps_per_episode, size, seed=1, speed=speed, tiles=tiles)
   test = sp.make_episodes(test_episodes, steps_per_episode, size, seed=2, speed=speed, tiles=tiles)
-  logger = lambda stage, step, m: log(f"[{stage}] {step}: " + ", ".join(f"{k}={v:.4g}" for k, v in m.items()))
+  def logger(stage):
+    return lambda step, m: log(f"[{stage}] {step}: " + ", ".join(f"{k}={v:.4g}" for k, v in m.items()))
   tok_dir = pathlib.Path(tokenizer_dir) if tokenizer_dir else out / "tokenizer"
   tok_summary = None
   if not (tok_dir / "tokenizer.json").exists():
     frames = np.concatenate([e["image"] for e in train])
-    tok_summary = train_tokenizer(c, frames, tok_dir, log=logger)
+    tok_summary = train_tokenizer(c, frames, tok_dir, log=logger("tokenizer"))
     log(f"tokenizer: {tok_summary} ({time.time() - t0:.0f}s)")
   t1 = time.time()
   wm_dir = out / f"wm_{injection}_{condition_source}"
   if (wm_dir / "world_model.json").exists():  # trained before: evaluate only
     summary = json.loads((wm_dir / "world_model.json").read_text())["summary"]
   else:
-    summary = train_world_model(c, train, tok_dir, wm_dir, log=logger)
+    summary = train_world_model(c, train, tok_dir, wm_dir, log=logger("world_model"))
   t2 = time.time()
   wm, params, camera, hand_eye = load_world_model(wm_dir, tok_dir)
   vae, stats = load_tokenizer(tok_dir)

@@ -24,7 +24,7 @@ from wmdagger_jax.training.loop import TrainingInterrupted, checkpoint_interval,
 from wmdagger_jax.training.state import create_train_state, ema_decay_at, make_optimizer
 from wmdagger_jax.training.steps import make_train_step
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 OPT, _ = make_optimizer(0.05, 12, 2, weight_decay=0.01)
 STEP = make_train_step(_loss, OPT, ema_decay=0.8, ema_bias_correction=True)
 

@@ -2,7 +2,7 @@
 tiny pipeline run (`python -m wmdagger_jax.train --config configs/push.py:tiny`, slow).
 
 The downstream test drives the real policy/evaluate/report stages over a synthetic upstream run
-(test_policy.make_synthetic_run: ray-cast plane scene, exact "simulator" frames) and replaces only
+(tests/helpers/policy_cases.py make_synthetic_run: ray-cast plane scene, exact "simulator" frames) and replaces only
 the simulator's closed-loop harness by an open-loop check against held-out expert steps: success =
 the policy's first action lands within 2 cm of the expert's. That is a real evaluation of the trained
 policy, just not in MJX.
@@ -18,7 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from test_policy import IMG, make_synthetic_run, tiny_config
+from policy_cases import IMG, make_synthetic_run, tiny_config
+
 from wmdagger_jax import pipeline, stats
 
 
@@ -125,7 +126,7 @@ def test_policy_evaluate_report_stages(tmp_path, monkeypatch):
 
   # eval.methods changed (overwrite): bc is linked from the last run, not trained or evaluated again;
   # only the new method is; the dropped ones are gone
-  from wmdagger_jax import policy_training
+  from wmdagger_jax.training import policy as policy_training
   trained, evaluated = [], []
   real_train, harness = policy_training.train_policy, open_loop_harness(made["run"][0])
   monkeypatch.setattr(policy_training, "train_policy",
@@ -151,16 +152,12 @@ def test_full_tiny_pipeline(tmp_path):
   specs = pipeline.registered_stages()
   missing = [s for s in ("collect", "tokenizer", "world_model", "synthesize", "filter", "policy", "evaluate",
                          "report") if s not in specs]
-  try:
-    import wmdagger_jax.sim.evaluate  # noqa: F401
-  except ModuleNotFoundError:
-    missing.append("sim.evaluate")
   if missing:
     pytest.skip(f"not built yet: {missing}")
   env = dict(os.environ, JAX_PLATFORMS="cpu")
   proc = subprocess.run([sys.executable, "-m", "wmdagger_jax.train", "--config", "configs/push.py:tiny",
                          "--workdir", str(tmp_path), "--config.run.progress=False"],
-                        cwd=pathlib.Path(__file__).parents[1], env=env, capture_output=True, text=True, timeout=3600)
+                        cwd=pathlib.Path(__file__).parents[2], env=env, capture_output=True, text=True, timeout=3600)
   assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
   rep = json.loads((tmp_path / "report.json").read_text())
   assert {"bc", "wm_dagger"} <= set(rep["methods"])

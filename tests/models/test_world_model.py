@@ -1,9 +1,7 @@
-"""World model: tokens, ray-map conditions, FLOP count, predict/rollout consistency, metrics, and (slow)
-the key experiment: it learns the action condition."""
+"""World model (models/world_model.py, dit.py): tokens, ray-map conditions, FLOP count, predict/rollout
+consistency, classifier-free guidance, attention choice, metrics."""
 
 import dataclasses
-import pathlib
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -11,26 +9,13 @@ import numpy as np
 import pytest
 from flax import nnx
 
+import synthetic_plane as sp  # tests/helpers/ (tests/conftest.py puts it on the path)
+from wm_cases import make_actions, make_spec, make_tiny_wm
+
 from wmdagger_jax import geometry
-from wmdagger_jax.models.dit import DiTSpec, VideoDiT, flops_per_clip, patchify, unpatchify
-from wmdagger_jax.models.tokenizer import LatentStats, TokenizerSpec
-from wmdagger_jax.models.world_model import WorldModel, WorldModelSpec, conditions, ssim, window_psnr_ssim
-
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-import synthetic_plane as sp  # noqa: E402
-
-
-def _spec(p=1, q=2, size=16, injection="concat", attention="full"):
-  tok = TokenizerSpec(4, 4, 8)
-  dit = DiTSpec(latent_channels=4, latent_hw=(size // 4, size // 4), num_frames=p + q, patch_size=2, hidden_size=32,
-                depth=2, num_heads=2, cond_injection=injection, attention=attention)
-  return WorldModelSpec(p, q, (size, size), tok, dit)
-
-
-def _actions(b, t, seed=0):
-  r = np.random.default_rng(seed)
-  poses = np.stack([sp.random_walk(r, t) for _ in range(b)])
-  return np.concatenate([poses, np.ones((b, t, 1), np.float32)], -1)
+from wmdagger_jax.models.dit import VideoDiT, flops_per_clip, patchify, unpatchify
+from wmdagger_jax.models.tokenizer import LatentStats
+from wmdagger_jax.models.world_model import WorldModel, conditions, ssim, window_psnr_ssim
 
 
 def test_patchify_roundtrip_and_layout():
@@ -43,9 +28,9 @@ def test_patchify_roundtrip_and_layout():
 
 
 def test_conditions_are_action2image_per_clip():
-  spec = _spec(p=2, q=3, size=32)
+  spec = make_spec(p=2, q=3, size=32)
   cam, he = sp.make_camera(32), np.eye(4, dtype=np.float32)
-  acts = _actions(3, 5)
+  acts = make_actions(3, 5)
   got = np.asarray(jax.jit(lambda a: conditions(spec, a, cam, he))(acts))
   for b in range(3):
     ref = geometry.action2image(acts[b, 1], acts[b], cam, he, height=8, width=8)
@@ -53,38 +38,9 @@ def test_conditions_are_action2image_per_clip():
   np.testing.assert_allclose(got[:, 1, ..., :6], 0.0, atol=1e-6)  # the anchor frame has no motion
 
 
-def test_window_conditions_place_each_frame_at_its_own_camera():
-  """condition_source="pose": the ray map of window frame i is camera i relative to the last context
-  frame's camera (numpy: ΔO = o_i - o_{p-1}, ΔD = unit(R_i d - R_{p-1} d) per pixel); "action" is one step ahead."""
-  from wmdagger_jax.stages.world_model import build_windows
-  p, q, size = 2, 3, 16
-  eps = sp.make_episodes(2, 9, size=size, seed=3)
-  lat = np.zeros((sum(len(e["image"]) for e in eps), 4, 4, 4), np.float32)
-  spec = _spec(p=p, q=q, size=size)
-  cam, he = sp.make_camera(size), np.eye(4, dtype=np.float32)
-  rays = np.asarray(geometry.pixel_rays(cam.resize(4, 4)))  # [4, 4, 3] the latent grid's rays
-  for source, shift in (("pose", 0), ("action", 1)):
-    win = build_windows(eps, lat, p, q, source)
-    cond = np.asarray(conditions(spec, jnp.asarray(win.actions), cam, he))  # [N, p+q, 4, 4, 7]
-    for n in (0, 4, len(win.grid) - 1):
-      ep = eps[win.episode[n]]
-      t0 = int(win.grid[n, 0]) - (0 if win.episode[n] == 0 else len(eps[0]["image"]))
-      poses = np.concatenate([ep["pose"], ep["action"][-1:, :7]])  # pose[T] := the last action's target
-      T = np.asarray(geometry.pose_to_matrix(poses[:, :3], poses[:, 3:7]))
-      anchor = t0 + p - 1 + shift
-      for i in range(p + q):
-        ti = t0 + i + shift
-        np.testing.assert_allclose(cond[n, i, ..., :3], np.broadcast_to(T[ti, :3, 3] - T[anchor, :3, 3], (4, 4, 3)),
-                                   atol=1e-5)
-        dd = rays @ T[ti, :3, :3].T - rays @ T[anchor, :3, :3].T  # the paper's unit direction shift
-        nrm = np.linalg.norm(dd, axis=-1, keepdims=True)
-        d_ref = np.where(nrm > 1e-6, dd / np.maximum(nrm, 1e-12), 0.0)
-        np.testing.assert_allclose(cond[n, i, ..., 3:6], d_ref, atol=1e-5)
-
-
 @pytest.mark.parametrize("attention,injection", [("full", "concat"), ("factorized", "both")])
 def test_flop_count_matches_xla(attention, injection):
-  spec = _spec(p=2, q=2, size=32, injection=injection, attention=attention).dit
+  spec = make_spec(p=2, q=2, size=32, injection=injection, attention=attention).dit
   graphdef, params = nnx.split(VideoDiT(spec, rngs=nnx.Rngs(0)))
   fwd = lambda p, z, c, lam: nnx.merge(graphdef, p)(z, c, lam)
   z = jax.ShapeDtypeStruct((1, 4, 8, 8, 4), jnp.float32)
@@ -96,20 +52,14 @@ def test_flop_count_matches_xla(attention, injection):
 
 @pytest.fixture(scope="module")
 def tiny_wm():
-  spec = _spec(p=1, q=2, size=16)
-  wm = WorldModel(spec, LatentStats((0.1,) * 4, (2.0,) * 4), np.full(7, 0.5, np.float32))
-  params = wm.init_params(jax.random.key(0))
-  # Make the (zero-initialised) output layers non-trivial so the prediction depends on the inputs.
-  perturb = jax.jit(lambda t: jax.tree.map(lambda x: x + 0.05 * jax.random.normal(jax.random.key(x.size), x.shape), t))
-  params["dit"] = perturb(params["dit"])
-  return wm, params
+  return make_tiny_wm()
 
 
 def test_predict_and_rollout_consistent(tiny_wm):
   wm, params = tiny_wm
   cam, he = sp.make_camera(16), np.eye(4, dtype=np.float32)
   ctx = np.random.default_rng(0).integers(0, 256, (2, 1, 16, 16, 3)).astype(np.uint8)
-  acts = _actions(2, 6)
+  acts = make_actions(2, 6)
   key = jax.random.key(5)
   one = np.asarray(wm.predict(params, ctx, acts[:, :3], cam, he, jax.random.fold_in(key, 0), num_steps=2))
   assert one.shape == (2, 2, 16, 16, 3) and one.dtype == np.uint8
@@ -118,7 +68,7 @@ def test_predict_and_rollout_consistent(tiny_wm):
   long = np.asarray(wm.rollout(params, ctx, acts[:, :6], cam, he, key, num_steps=2))  # L = 5: chunks 2 + 2 + 1
   assert long.shape == (2, 5, 16, 16, 3)
   np.testing.assert_array_equal(long[:, :2], one)  # later chunks don't change earlier frames
-  other = np.asarray(wm.predict(params, ctx, _actions(2, 3, seed=9), cam, he, jax.random.fold_in(key, 0), num_steps=2))
+  other = np.asarray(wm.predict(params, ctx, make_actions(2, 3, seed=9), cam, he, jax.random.fold_in(key, 0), num_steps=2))
   assert np.abs(other.astype(int) - one).mean() > 0  # the actions reach the output
   with pytest.raises(ValueError, match="context_frames"):
     wm.predict(params, ctx[:, :, :8], acts[:, :3], cam, he, key)
@@ -162,7 +112,7 @@ def test_one_call_generation_equals_the_chained_rollout_in_shape_and_alignment()
   expected = 100 + np.round(1000 * plan[:, 0])  # 145, 150, 155, 150, 145, 140
   outs = {}
   for q in (2 * k, k, 2):  # one call; two chunks; three chunks
-    spec = dataclasses.replace(_spec(p=p, q=q, size=size), condition_frame="world")
+    spec = dataclasses.replace(make_spec(p=p, q=q, size=size), condition_frame="world")
     wm = _GeometricOracle(spec, LatentStats.identity(4), np.full(7, 0.01, np.float32))
     outs[q] = np.asarray(wm.rollout({"tokenizer": None, "dit": None}, ctx, actions, sp.make_camera(size),
                                     np.eye(4, dtype=np.float32), jax.random.key(0), num_steps=1))
@@ -171,44 +121,12 @@ def test_one_call_generation_equals_the_chained_rollout_in_shape_and_alignment()
   np.testing.assert_array_equal(outs[2 * k], outs[k])
 
 
-def test_device_gathered_batch_gives_the_host_gathered_loss(tiny_wm):
-  """The world-model stage gathers each step's windows on the device (make_loss_fn): the loss equals
-  the flow loss of the same windows gathered on the host with numpy."""
-  import ml_collections
-
-  from wmdagger_jax import parallel
-  from wmdagger_jax.models.world_model import flow_training_loss
-  from wmdagger_jax.stages.world_model import LatentWindows, device_windows, make_loss_fn
-  wm, params = tiny_wm  # p = 1, q = 2, latents 4 x 4 x 4
-  graphdef = wm._dit_def
-  r = np.random.default_rng(0)
-  grid = np.stack([np.arange(i, i + 3) for i in range(20)])  # 20 windows of 3 frames over 22 latents
-  win = LatentWindows(r.normal(size=(22, 4, 4, 4)).astype(np.float32), grid, _actions(20, 3), None, np.zeros(20))
-  cfg = ml_collections.ConfigDict(dict(timestep_sampling="logit_normal", logit_mean=0.0, logit_std=1.0,
-                                       loss_weighting="none", cond_dropout=0.0))
-  cam, he = sp.make_camera(16), jnp.eye(4)
-  rows = np.array([3, 17, 0, 9], np.int32)
-  batch = {"rows": jnp.asarray(rows), **device_windows(win, parallel.make_mesh())}
-  loss = jax.jit(make_loss_fn(wm, graphdef, cam, he, cfg))
-  got, _ = loss(params["dit"], batch, jax.random.key(4))
-
-  @jax.jit
-  def host(dit_params, latents, actions):
-    cond = wm.scaled_conditions(actions, cam, he)
-    return flow_training_loss(wm.dit(dit_params), latents, cond, jax.random.key(4), context_frames=1)[0]
-
-  ref = host(params["dit"], jnp.asarray(win.latents[win.grid[rows]]), jnp.asarray(win.actions[rows]))
-  np.testing.assert_allclose(float(got), float(ref), rtol=1e-6)
-  other, _ = loss(params["dit"], {**batch, "rows": jnp.asarray(rows[::-1])}, jax.random.key(4))
-  assert abs(float(other) - float(got)) > 1e-4  # the rows choose the windows
-
-
 def test_classifier_free_guidance_on_the_ray_map():
   """null_condition: with drop = 1 the DiT ignores the ray map; guided sampling takes
   v_null + w (v_cond - v_null) at every Euler step (a brute-force Euler loop with two DiT calls a step),
   and w = 1 is plain conditional sampling."""
   from wmdagger_jax import flow
-  spec = dataclasses.replace(_spec(p=1, q=2, size=16), dit=dataclasses.replace(_spec().dit, null_condition=True))
+  spec = dataclasses.replace(make_spec(p=1, q=2, size=16), dit=dataclasses.replace(make_spec().dit, null_condition=True))
   wm = WorldModel(spec, LatentStats.identity(4), np.full(7, 0.5, np.float32))
   params = wm.init_params(jax.random.key(0))
   perturb = jax.jit(lambda t: jax.tree.map(lambda x: x + 0.05 * jax.random.normal(jax.random.key(x.size), x.shape), t))
@@ -216,8 +134,8 @@ def test_classifier_free_guidance_on_the_ray_map():
   dit = wm.dit(params["dit"])
   r = np.random.default_rng(0)
   ctx = jnp.asarray(r.normal(size=(2, 1, 4, 4, 4)), jnp.float32)
-  cond = wm.scaled_conditions(jnp.asarray(_actions(2, 3)), sp.make_camera(16), jnp.eye(4))
-  other = wm.scaled_conditions(jnp.asarray(_actions(2, 3, seed=5)), sp.make_camera(16), jnp.eye(4))
+  cond = wm.scaled_conditions(jnp.asarray(make_actions(2, 3)), sp.make_camera(16), jnp.eye(4))
+  other = wm.scaled_conditions(jnp.asarray(make_actions(2, 3, seed=5)), sp.make_camera(16), jnp.eye(4))
   z = jnp.asarray(r.normal(size=(2, 3, 4, 4, 4)), jnp.float32)
   lam = jnp.asarray([[0.0, 0.7, 0.7]] * 2)
   ones = jnp.ones((2,))
@@ -237,7 +155,7 @@ def test_classifier_free_guidance_on_the_ray_map():
   np.testing.assert_allclose(np.asarray(wm.sample_latents(params["dit"], ctx, cond, key, n, "euler", guidance=1.0)),
                              plain, atol=0)
   with pytest.raises(ValueError, match="cond_dropout"):
-    tiny = WorldModel(_spec(p=1, q=2, size=16), LatentStats.identity(4), np.full(7, 0.5, np.float32))
+    tiny = WorldModel(make_spec(p=1, q=2, size=16), LatentStats.identity(4), np.full(7, 0.5, np.float32))
     tiny.sample_latents(params["dit"], ctx, cond, key, n, "euler", guidance=2.0)
 
 
@@ -246,7 +164,7 @@ def test_auto_attention_is_xla_off_gpu_and_probes_outside_the_trace():
   the DiT's output equals XLA's bit for bit, and the probe, called while a program is traced, is
   evaluated at once (a failure is caught there, not staged into the traced program)."""
   from wmdagger_jax.models import layers
-  spec_x = _spec(p=1, q=2, size=16).dit
+  spec_x = make_spec(p=1, q=2, size=16).dit
   spec_a = dataclasses.replace(spec_x, attention_impl="auto")
   spec_x = dataclasses.replace(spec_x, attention_impl="xla")
   r = np.random.default_rng(1)
@@ -294,36 +212,3 @@ def test_psnr_ssim_against_bruteforce():
   luma = lambda u: (u[0] / 255.0) @ np.array([0.299, 0.587, 0.114])
   np.testing.assert_allclose(s, _ssim_bruteforce(luma(b), luma(a)), rtol=1e-4)
   assert float(ssim(a / 255.0, a / 255.0)) == pytest.approx(1.0, abs=1e-6)
-
-
-def test_bench_sizes_mirror_config():
-  from wmdagger_jax import bench
-  from wmdagger_jax import config as wm_config
-  for name in ("gpu", "tiny"):
-    c = wm_config.get_variant(wm_config.base_config(), name)
-    s = bench.SIZES[name]
-    assert s["image_size"] == c.sim.image_size[0]
-    for k in ("downsample", "latent_channels", "base_channels"):
-      assert s[k] == c.tokenizer[k], k
-    for k in ("patch_size", "hidden_size", "depth", "num_heads", "mlp_ratio", "dtype", "batch_size", "sample_steps"):
-      assert s[k] == c.world_model[k], k
-    assert (s["context_frames"], s["future_frames"]) == (c.data.context_frames, c.data.future_frames)
-    assert (s["sample_batch"], s["deviation_steps"]) == (c.synthesis.batch_size, c.synthesis.deviation_steps)
-
-
-@pytest.mark.slow
-def test_learns_the_condition(tmp_path):
-  """Train tokenizer + world model on synthetic eye-in-hand videos (about 30 min on 2 loaded CPU cores).
-
-  Measured on 2 loaded CPU cores with each frame conditioned on its own pose (2026-12-13,
-  bench/results/plane_condition_pose_cpu_2026-12-13.json): held-out flow loss with the true poses
-  0.472 / 0.450 at lambda = 0.6 / 0.9 against 0.662 / 0.640 shuffled and 0.780 / 0.587 zero motion;
-  sampled frames 16.35 dB true, 15.65 shuffled, 16.32 zero (copy-last 16.13). At this budget the
-  pixel-level gap over "no motion" is within noise (it is clear on the GPU, RESULTS.md), so the test
-  asserts the flow-loss gap and true > shuffled."""
-  import wm_condition_experiment as exp
-  r = exp.run(tmp_path, injection="concat", tok_steps=500, wm_steps=1500, train_episodes=24, log=lambda *_: None)
-  for lam in (0.6, 0.9):  # the velocity uses the actions: >= 10% lower held-out flow loss
-    for other in ("shuffled", "zero"):
-      assert r[f"flow_loss_true_lam{lam}"] < 0.9 * r[f"flow_loss_{other}_lam{lam}"], r
-  assert r["psnr_true"] > r["psnr_shuffled"] and r["ssim_true"] > r["ssim_shuffled"], r

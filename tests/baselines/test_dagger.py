@@ -1,4 +1,5 @@
-"""Baselines: DAgger's labelled rollouts vs a sequential step-by-step reference in the simulator."""
+"""DAgger (baselines/dagger.py): its labelled rollouts vs a sequential step-by-step reference in the
+simulator, the labeller following the state, diverged rollouts left out."""
 
 import jax
 import jax.numpy as jnp
@@ -6,6 +7,7 @@ import numpy as np
 import pytest
 
 from wmdagger_jax import config as wm_config
+from wmdagger_jax.sim import tasks as sim_tasks
 
 
 class _Toward:
@@ -20,12 +22,11 @@ class _Toward:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", wm_config.DAGGER_TASKS)
+@pytest.mark.parametrize("task", sim_tasks.state_labeller_tasks())
 def test_dagger_labels_match_a_sequential_reference(task):
   from wmdagger_jax.baselines import dagger
   from wmdagger_jax.sim.env import make_env
-  c = wm_config.base_config()
-  wm_config.apply_tiny(c)
+  c = wm_config.base_config(variant="tiny")
   c.sim.task = task
   env = make_env(c.sim, render=True, max_episode_steps=6, image_size=(32, 32))
   policy = _Toward()
@@ -192,65 +193,6 @@ def test_grasp_labellers_read_the_phase_from_the_state(name):
       assert succ[:, -1].mean() >= 7 / 8, succ[:, -1]
     else:
       assert succ[:, -1].mean() <= 1 / 8, succ[:, -1]
-
-
-def test_dagger_tasks_are_those_with_a_state_phase():
-  from wmdagger_jax.sim import tasks
-  have = tuple(t for t in wm_config.TASKS if hasattr(tasks.get_task(t), "expert_phase"))
-  assert have == wm_config.DAGGER_TASKS
-  c = wm_config.base_config()
-  c.sim.task, c.eval.methods = "fold", "bc,dagger_oracle"
-  with pytest.raises(wm_config.ConfigError, match="dagger_oracle needs a task"):
-    wm_config.validate_config(c)
-  c.eval.methods = "bc,wm_dagger"
-  wm_config.validate_config(c)
-
-
-def test_dmd_pairs_use_each_frames_own_pose():
-  from synthetic_plane import make_episodes
-  from wmdagger_jax.baselines import dmd
-  eps = make_episodes(2, 10, size=16, seed=1, source="expert")
-  pairs = dmd.pose_pair_episodes(eps, max_stride=4)
-  assert [len(p["image"]) for p in pairs] == [10, 10, 5, 5, 3, 3]  # strides 1, 2, 4
-  for p, (ep, d) in zip(pairs, [(e, d) for d in (1, 2, 4) for e in eps]):
-    np.testing.assert_array_equal(p["image"], ep["image"][::d])
-    np.testing.assert_array_equal(p["action"][:, :7], ep["pose"][::d])
-    np.testing.assert_array_equal(p["action"][:, 7], ep["gripper"][::d])
-  cfg = wm_config.base_config()
-  g = dmd.generator_config(cfg)
-  assert (g.data.context_frames, g.data.future_frames, g.world_model.condition,
-          g.world_model.condition_frame) == (1, 1, "plucker", "anchor")
-  assert cfg.data.context_frames == 2  # the run's config is untouched
-
-
-def test_dmd_generates_each_recovery_frame_from_the_pivot_frame():
-  """With a generator that renders the plane scene exactly at the target pose, the DMD frames must be
-  the true frames of the recovery phase (checks pairing, batching and padding)."""
-  from synthetic_plane import make_camera, make_episodes, make_texture, render
-  from wmdagger_jax.aggregation import corrective
-  from wmdagger_jax.baselines import dmd
-  size = 16
-  demos = make_episodes(2, 16, size=size, seed=2, source="expert")
-  plan = corrective.synthesize_plan(jax.random.key(1), demos, 5, 3, min_angle_deg=120.0, context=2, horizon=2)
-  cam, tex, he = make_camera(size), make_texture(0), np.eye(4, dtype=np.float32)
-  calls = []
-
-  class ExactGenerator:
-    def predict(self, params, context, actions, camera, hand_eye, rng, num_steps, sampler):
-      calls.append(len(actions))
-      for c, a in zip(np.asarray(context), np.asarray(actions)):  # source = a real frame at its own pose
-        hits = [(e, t) for e, ep in enumerate(demos) for t in range(len(ep["pose"]))
-                if np.array_equal(ep["pose"][t], a[0, :7])]
-        assert hits and np.array_equal(c[0], demos[hits[0][0]]["image"][hits[0][1]])
-      return np.stack([render(a[1:2, :7], cam, he, tex) for a in np.asarray(actions)])
-
-  frames = dmd.generate_recovery_frames(ExactGenerator(), None, cam, he, demos, plan, batch_size=4,
-                                        num_steps=1, sampler="euler", seed=0)
-  assert frames.shape == (5, 6, size, size, 3) and set(calls) == {4}  # 15 pairs in padded batches of 4
-  for r in range(5):
-    m, ep = plan["pivot"][r], demos[plan["episode"][r]]
-    np.testing.assert_array_equal(frames[r, 3:], render(plan["actions"][r, 3:, :7], cam, he, tex))
-    np.testing.assert_array_equal(frames[r, :3], np.repeat(ep["image"][m][None], 3, 0))
 
 
 def test_relabelled_episodes_leave_out_diverged_rollouts():

@@ -107,7 +107,7 @@ def test_resume_matches_uninterrupted(tmp_path):
 SHARDED = textwrap.dedent("""
   import json, sys
   import jax
-  sys.path.insert(0, "tests")
+  sys.path.insert(0, "tests/helpers")
   from multihost_worker import train_steps
   from wmdagger_jax import parallel
   def run(n):
@@ -120,7 +120,7 @@ SHARDED = textwrap.dedent("""
 
 def _run_sharded():
   env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
-  root = pathlib.Path(__file__).resolve().parents[1]
+  root = pathlib.Path(__file__).resolve().parents[2]
   out = subprocess.run([sys.executable, "-c", SHARDED], cwd=root, env=env, capture_output=True, text=True,
                        timeout=300)
   assert out.returncode == 0, out.stderr[-3000:]

@@ -1,6 +1,6 @@
 """kill -9 at five points of the tiny pipeline, each followed by a resume, against an uninterrupted run.
 
-  python tests/kill_resume.py --out /tmp/kill_resume [--keep]
+  python tests/helpers/kill_resume.py --out /tmp/kill_resume [--keep]
 
 Runs `python -m wmdagger_jax.train --config configs/push.py:tiny` with shortened budgets (OVERRIDES)
 twice with the same seed: once uninterrupted (workdir <out>/clean), once (<out>/killed) killed with
@@ -26,7 +26,7 @@ import subprocess
 import sys
 import time
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 OVERRIDES = ["--config.data.play_steps=600", "--config.tokenizer.steps=60", "--config.world_model.steps=40",
              "--config.synthesis.num_samples=32", "--config.policy.steps=120", "--config.eval.num_episodes=16",
              "--config.eval.num_videos=0", "--config.run.progress=False"]

@@ -7,56 +7,49 @@
 
 On disk (out_dir):
   policy.json   model hyper-parameters, action representation, normalisation statistics (copied
-                from data.windows.policy_stats; also written as action_stats.json), training summary
+                from data.windows.policy_stats; also written as action_stats.json), training summary;
+                written last, its presence marks a complete policy
   ckpt/         training checkpoints (training.Checkpointer; resume after an interrupt)
-  params/       the EMA weights used for acting (orbax StandardCheckpointer), written last
-The train step is training.steps.make_train_step (jitted once, donated, NaN-guarded), sharded over
-parallel.make_mesh(): batch split on the data axis, parameters replicated.
+  params/       the EMA weights used for acting (training/params.py)
+Training is training/trainer.py's fit: one compiled step for every policy of the same architecture
+and optimiser settings (the methods of a run differ only in their data).
 """
 
 from __future__ import annotations
 
 import json
 import pathlib
-from typing import Any, Callable, Sequence
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import orbax.checkpoint as ocp
 from flax import nnx
 
-from wmdagger_jax import parallel
-from wmdagger_jax.data import loader as wm_loader
+from wmdagger_jax import workdir
 from wmdagger_jax.data import windows
 from wmdagger_jax.models import policy as policy_model
-from wmdagger_jax.training import checkpoint as wm_ckpt
-from wmdagger_jax.training import loop as wm_loop
-from wmdagger_jax.training import state as wm_state
-from wmdagger_jax.training import steps as wm_steps
+from wmdagger_jax.training import params as params_lib
+from wmdagger_jax.training import trainer
 
 META_FILE = "policy.json"
 
 
-def model_spec(policy_cfg, image_size, rotation_repr: str) -> dict:
-  """The JSON-able arguments of PolicyNet for a config's policy section."""
-  return dict(image_size=[int(s) for s in image_size], horizon=int(policy_cfg.horizon),
-              action_dim=windows.action_dim(rotation_repr),
-              encoder_channels=[int(c) for c in policy_cfg.encoder_channels],
-              hidden_size=int(policy_cfg.hidden_size), head=str(policy_cfg.head),
-              use_proprio=bool(policy_cfg.use_proprio))
+def model_spec(policy_cfg, image_size, rotation_repr: str) -> policy_model.PolicySpec:
+  """The PolicyNet hyper-parameters of a config's policy section for images (H, W) pixels."""
+  return policy_model.PolicySpec(image_size=tuple(int(s) for s in image_size), horizon=int(policy_cfg.horizon),
+                                 action_dim=windows.action_dim(rotation_repr),
+                                 encoder_channels=tuple(int(c) for c in policy_cfg.encoder_channels),
+                                 hidden_size=int(policy_cfg.hidden_size), head=str(policy_cfg.head),
+                                 use_proprio=bool(policy_cfg.use_proprio))
 
 
-def build_model(spec: dict, seed: int = 0, *, abstract: bool = False) -> policy_model.PolicyNet:
-  """PolicyNet of `spec`, initialised from `seed` in one jitted program (stages.tokenizer.init_module:
-  one compile instead of one per parameter shape), or with abstract=True only its structure
-  (ShapeDtypeStruct leaves, nothing computed) as the target of a restore."""
-  from wmdagger_jax.stages.tokenizer import init_module
-  kw = dict(spec)
-  kw["image_size"] = tuple(kw["image_size"])
-  kw["encoder_channels"] = tuple(kw["encoder_channels"])
-  ctor = lambda: policy_model.PolicyNet(**kw, rngs=nnx.Rngs(seed))
-  return nnx.eval_shape(ctor) if abstract else init_module(ctor)
+def build_model(spec: policy_model.PolicySpec, seed: int = 0, *, abstract: bool = False) -> policy_model.PolicyNet:
+  """PolicyNet of `spec`, initialised from `seed` in one jitted program (training/params.py
+  init_module: one compile instead of one per parameter shape), or with abstract=True only its
+  structure (ShapeDtypeStruct leaves, nothing computed) as the target of a restore."""
+  ctor = lambda: policy_model.PolicyNet(**spec.kwargs(), rngs=nnx.Rngs(seed))  # noqa: E731
+  return params_lib.abstract_module(ctor) if abstract else params_lib.init_module(ctor)
 
 
 def make_samples(episodes: Sequence[dict], horizon: int, action_mode: str, rotation_repr: str) -> dict:
@@ -74,7 +67,8 @@ def make_samples(episodes: Sequence[dict], horizon: int, action_mode: str, rotat
 
 
 def make_loss(graphdef, policy_cfg) -> Callable:
-  """loss(params, batch, rng) -> (loss, metrics) for training.steps.make_train_step."""
+  """loss(params, batch, rng) -> (loss, metrics) of the policy section's augmentation, for
+  trainer.fit (the batch: models/policy.loss_fn's)."""
   shift, jitter = int(policy_cfg.augment_shift), float(policy_cfg.color_jitter)
 
   def loss(params, batch, rng):
@@ -89,13 +83,12 @@ def train_policy(episodes: Sequence[dict], out_dir, config, *, seed: int = 0, lo
   """Trains one policy on `episodes` (D, or D ∪ D_virtual) into out_dir; resumes from out_dir/ckpt.
 
   config: the run config (reads policy.*, data.action_mode/rotation_repr, sim.image_size).
-  Returns the summary (also in policy.json): steps, samples, final loss, parameter count.
+  log(step, values): the logged metrics. Returns the summary (also in policy.json): steps, samples,
+  episodes, parameter count, final loss.
   """
   pc, dc = config.policy, config.data
   out_dir = pathlib.Path(out_dir)
   out_dir.mkdir(parents=True, exist_ok=True)
-  mesh = parallel.make_mesh() if mesh is None else mesh
-  parallel.check_divisible(pc.batch_size, mesh, "policy.batch_size")
   image_size = tuple(np.shape(episodes[0]["image"])[1:3]) if episodes else tuple(config.sim.image_size)
   arrays, stats = make_samples(episodes, pc.horizon, dc.action_mode, dc.rotation_repr)
   n = len(arrays["actions"])
@@ -106,75 +99,28 @@ def train_policy(episodes: Sequence[dict], out_dir, config, *, seed: int = 0, lo
     arrays = {k: (v[idx] if not isinstance(v, windows.LazyGather) else windows.LazyGather(v.flat, v.grid[idx]))
               for k, v in arrays.items()}
   spec = model_spec(pc, image_size, dc.rotation_repr)
-  model = build_model(spec, seed)
-  graphdef, params = nnx.split(model)
-  n_params = int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))
-  optimizer, schedule = wm_state.make_optimizer(pc.learning_rate, pc.steps, pc.warmup_steps,
-                                                pc.weight_decay, pc.grad_clip)
-  repl = parallel.replicated(mesh)
-  state = jax.device_put(wm_state.create_train_state(params, optimizer), repl)
-  step_fn = _train_step(graphdef, spec, pc, optimizer, schedule, repl, mesh)
-  it = wm_loader.BatchIterator(arrays, batch_size, seed=seed, process_index=jax.process_index(),
-                               process_count=jax.process_count(), prefetch=0)
-  get_batch = lambda step: parallel.shard_batch(it.batch(step), mesh)
-  last = {}
+  shift, jitter = int(pc.augment_shift), float(pc.color_jitter)
 
-  def on_log(step, values):
-    last.update(values)
-    if log is not None:
-      log(step, values)
-
-  ckpt = wm_ckpt.Checkpointer(out_dir / "ckpt", max_to_keep=2)  # 2: a damaged latest falls back to the other
-  try:
-    state = wm_loop.train_loop(state=state, train_step=step_fn, get_batch=get_batch, num_steps=pc.steps,
-                               rng=jax.random.key(seed), checkpointer=ckpt, checkpoint_every=pc.checkpoint_every,
-                               log=on_log, log_every=config.run.log_every, progress=progress)
-  finally:
-    ckpt.close()
-  summary = {"steps": int(jax.device_get(state.step)), "samples": int(n),
-             "episodes": len(episodes), "params": n_params, "final_loss": last.get("loss")}
-  meta = {"model": spec, "action_mode": dc.action_mode, "rotation_repr": dc.rotation_repr,
+  result = trainer.fit(build_model(spec, seed), lambda graphdef: make_loss(graphdef, pc), trainer.host_batches(arrays, batch_size, seed=seed),
+                       trainer.FitConfig.from_section(pc, "policy"), rng=jax.random.key(seed),
+                       checkpoint_dir=out_dir / "ckpt", params_dir=out_dir / "params",
+                       step_key=(json.dumps(spec.to_dict(), sort_keys=True), shift, jitter), log=log,
+                       log_every=config.run.log_every, progress=progress, mesh=mesh)
+  summary = {"steps": int(jax.device_get(result.state.step)), "samples": int(n),
+             "episodes": len(episodes), "params": result.num_params, "final_loss": result.last_metrics.get("loss")}
+  meta = {"model": spec.to_dict(), "action_mode": dc.action_mode, "rotation_repr": dc.rotation_repr,
           "execute_steps": int(pc.execute_steps), "flow_steps": int(pc.flow_steps),
           "stats": _jsonable(stats), "summary": summary, **(extra_meta or {})}
-  save_params(out_dir / "params", jax.device_get(state.ema_params))  # every process (orbax coordinates)
   if jax.process_index() == 0:  # policy.json last: its presence marks a complete policy
     windows.save_stats(str(out_dir / windows.STATS_FILE), stats)
-    tmp = out_dir / f".{META_FILE}.tmp"
-    tmp.write_text(json.dumps(meta, indent=1, sort_keys=True))
-    tmp.replace(out_dir / META_FILE)
+    workdir.write_json(out_dir / META_FILE, meta, indent=1)
   return summary
-
-
-_STEP_CACHE: dict = {}
-
-
-def _train_step(graphdef, spec: dict, pc, optimizer, schedule, repl, mesh):
-  """The jitted train step, shared by every policy of the same architecture and optimiser settings
-  (the methods of a run differ only in their data), so it is compiled once per process, not once per
-  method (each compile of the tiny step costs seconds to tens of seconds of CPU)."""
-  keys = ("learning_rate", "steps", "warmup_steps", "weight_decay", "grad_clip", "ema_decay", "ema_bias_correction",
-          "augment_shift", "color_jitter")
-  key = (graphdef, json.dumps(spec, sort_keys=True), tuple(float(pc[k]) for k in keys), mesh, repl)
-  if key not in _STEP_CACHE:
-    if len(_STEP_CACHE) >= 8:
-      _STEP_CACHE.clear()
-    _STEP_CACHE[key] = wm_steps.make_train_step(make_loss(graphdef, pc), optimizer, ema_decay=pc.ema_decay,
-                                                ema_bias_correction=pc.ema_bias_correction, schedule=schedule,
-                                                state_sharding=repl)
-  return _STEP_CACHE[key]
 
 
 def _jsonable(v):
   if isinstance(v, dict):
     return {k: _jsonable(u) for k, u in v.items()}
   return np.asarray(v).tolist() if isinstance(v, (np.ndarray, np.generic, jax.Array)) else v
-
-
-def save_params(path, params) -> None:
-  path = pathlib.Path(path).absolute()
-  ckptr = ocp.StandardCheckpointer()
-  ckptr.save(path, params, force=True)
-  ckptr.wait_until_finished()
 
 
 class Policy:
@@ -245,8 +191,5 @@ def load_policy(directory) -> Policy:
   if not meta_path.exists() or not (directory / "params").exists():
     raise FileNotFoundError(f"{directory} holds no trained policy (expected {META_FILE} and params/)")
   meta = json.loads(meta_path.read_text())
-  model = build_model(meta["model"], abstract=True)
-  graphdef, abstract = nnx.split(model)
-  target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), abstract)
-  params = ocp.StandardCheckpointer().restore(directory / "params", target)
-  return Policy(graphdef, params, meta)
+  graphdef, abstract = nnx.split(build_model(policy_model.PolicySpec.from_dict(meta["model"]), abstract=True))
+  return Policy(graphdef, params_lib.load_params(directory / "params", abstract), meta)

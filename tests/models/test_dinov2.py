@@ -77,11 +77,11 @@ def test_hub_layout_converts_like_hf_layout():
 
 def test_checkpoint_errors_name_the_problem(tmp_path):
   with pytest.raises(FileNotFoundError, match="does not exist"):
-    dinov2.load(tmp_path / "nope.safetensors")
+    dinov2_convert.load_model(tmp_path / "nope.safetensors")
   bad = tmp_path / "bad.safetensors"
   bad.write_bytes(b"this is not a safetensors file")
   with pytest.raises(ValueError, match="not a readable safetensors"):
-    dinov2.load(bad)
+    dinov2_convert.load_model(bad)
   sd = _random_hf_checkpoint(np.random.default_rng(1))
   wrong = dict(sd)
   del wrong["encoder.layer.1.mlp.fc2.bias"]
@@ -102,7 +102,7 @@ def test_vit_s_parameter_count():
 def test_embed_preprocessing_matches_manual_normalisation(tmp_path):
   sd = _random_hf_checkpoint(np.random.default_rng(2))
   save_file(sd, str(tmp_path / "model.safetensors"))
-  model = dinov2.load(tmp_path, image_size=28)  # a directory holding model.safetensors
+  model = dinov2_convert.load_model(tmp_path, image_size=28)  # a directory holding model.safetensors
   imgs = np.random.default_rng(3).integers(0, 256, (2, 28, 28, 3), dtype=np.uint8)
   graphdef, state = nnx.split(model)
   got = np.asarray(jax.jit(dinov2.embed_fn, static_argnums=0)(graphdef, state, jnp.asarray(imgs)))
@@ -167,7 +167,7 @@ def test_flax_dinov2_matches_transformers(hf_models, variant):
   pixels = np.random.default_rng(5).normal(size=(2, 224, 224, 3)).astype(np.float32)
   with torch.no_grad():
     ref = ref_model(pixel_values=torch.from_numpy(pixels).permute(0, 3, 1, 2)).last_hidden_state.numpy()
-  model = dinov2.load(path, image_size=224)
+  model = dinov2_convert.load_model(path, image_size=224)
   assert model.cfg.num_registers == (4 if variant == "registers" else 0)
   got = _cls(model, jnp.asarray(pixels))
   assert got.shape == ref.shape  # [2, 1 (+4) + 256, 384]
@@ -186,4 +186,4 @@ def test_non_finite_weights_are_refused_at_load(tmp_path):
   save_file(sd, str(tmp_path / "model.safetensors"))
   with pytest.raises(ValueError, match=r"model\.safetensors'?: DINOv2 weight 'encoder\.layer\.1\.mlp\.fc1\.weight' "
                                        r"holds 2 non-finite values \(NaN/inf\) of 4096"):
-    dinov2.load(tmp_path / "model.safetensors", image_size=28)
+    dinov2_convert.load_model(tmp_path / "model.safetensors", image_size=28)

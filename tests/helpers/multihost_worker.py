@@ -3,8 +3,8 @@ and a sharded synthesis call, on a global batch that every process builds the sa
 its own rows of (parallel.shard_batch). Process 0 writes the losses, a slice of the parameters and
 the synthesised frames to the JSON file named by argv[1].
 
-  python tests/multihost_worker.py out.json                                   # one process
-  NUM_DEVICES=1 launch/local_multiprocess.sh 2 -- python tests/multihost_worker.py out.json
+  python tests/helpers/multihost_worker.py out.json                                   # one process
+  NUM_DEVICES=1 launch/local_multiprocess.sh 2 -- python tests/helpers/multihost_worker.py out.json
 """
 
 import json

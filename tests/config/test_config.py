@@ -1,0 +1,82 @@
+"""The config (config/): every key declared once (default, tiny value, rule), the tasks' own values
+applied by base_config(task, variant), one variant parser, keys nothing reads dropped."""
+
+import ast
+import pathlib
+
+import pytest
+
+from wmdagger_jax import config as wm_config
+from wmdagger_jax import configs as wm_configs
+from wmdagger_jax.config import keys
+from wmdagger_jax.sim import tasks as sim_tasks
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+
+
+def test_every_declared_key_is_in_the_config_once_and_its_values_pass_its_rule():
+  for task in sim_tasks.TASKS:
+    for variant in keys.VARIANTS:
+      c = wm_config.base_config(task, variant)
+      flat = wm_config.flatten(c)
+      assert set(flat) == set(keys.declared()), (task, variant)
+      for name, key in keys.declared().items():
+        ok, expected = key.rule(flat[name])
+        assert ok, f"{task}:{variant} {name}={flat[name]!r}: expected {expected}"
+      wm_config.validate_config(c)
+
+
+def test_the_task_applies_its_own_values_after_the_variant():
+  for task, info in sim_tasks.TASKS.items():
+    for variant in keys.VARIANTS:
+      c = wm_config.base_config(task, variant)
+      assert (c.name, c.sim.task, c.variant) == (task, task, variant)
+      for key, value in info.config[variant].items():
+        sec, name = key.split(".")
+        assert c[sec][name] == value, (task, variant, key)
+  assert wm_config.base_config("pick_place", "tiny").sim.max_episode_steps == 110
+  assert wm_config.base_config("insert").sim.max_episode_steps == 150
+  with pytest.raises(ValueError, match="unknown task 'stack'"):
+    wm_config.base_config("stack")
+
+
+def test_the_packaged_task_configs_are_their_tasks_base_config():
+  for task in sim_tasks.TASKS:
+    for variant in keys.VARIANTS:
+      assert wm_configs.load(f"{task}:{variant}").to_dict() == wm_config.base_config(task, variant).to_dict()
+
+
+def test_one_variant_parser():
+  assert [wm_config.parse_variant(a) for a in (None, "", "gpu", " tiny ")] == ["gpu", "gpu", "gpu", "tiny"]
+  with pytest.raises(ValueError, match="unknown config variant 'huge'; expected 'tiny' or 'gpu'"):
+    wm_config.parse_variant("huge")
+  for spec in ("push", "sweeps/push_ablations"):
+    with pytest.raises(wm_configs.ConfigFileError, match="unknown config variant 'huge'"):
+      wm_configs.load(f"{spec}:huge")
+  for spec in wm_configs.SWEEPS:
+    with pytest.raises(wm_configs.ConfigFileError, match="unknown config variant 'huge'"):
+      wm_configs.load(f"{spec}:huge", sweep=True)
+
+
+def test_the_config_is_locked_against_new_keys():
+  c = wm_config.base_config()
+  c.policy.steps = 7  # values change
+  with pytest.raises(AttributeError):
+    c.policy.stepz = 7
+
+
+def test_data_prefetch_is_gone_and_every_key_is_read_somewhere():
+  """A key nothing reads would re-run every stage whose section holds it when changed: each declared
+  key's name appears as an attribute or item read in the package outside config/."""
+  assert "data.prefetch" not in keys.declared()
+  read = set()
+  for path in (ROOT / "wmdagger_jax").rglob("*.py"):
+    if path.parent.name == "config":
+      continue
+    for node in ast.walk(ast.parse(path.read_text())):
+      if isinstance(node, ast.Attribute):
+        read.add(node.attr)
+      elif isinstance(node, ast.Constant) and isinstance(node.value, str):
+        read.add(node.value)
+  unread = [name for name, key in keys.declared().items() if key.name not in read]
+  assert not unread, unread

@@ -1,0 +1,44 @@
+"""The methods registry (methods/): every method declared once with its label, tasks and builder; the
+config's default methods and the report's tables follow it; a method refuses the tasks it does not
+support."""
+
+import pytest
+
+from wmdagger_jax import config as wm_config
+from wmdagger_jax import methods
+from wmdagger_jax.sim import tasks as sim_tasks
+
+
+def test_state_labeller_tasks_are_those_with_a_state_phase():
+  have = tuple(t for t in sim_tasks.TASKS if hasattr(sim_tasks.get_task(t), "expert_phase"))
+  assert have == sim_tasks.state_labeller_tasks() == methods.get("dagger_oracle").tasks
+  c = wm_config.base_config()
+  c.sim.task, c.eval.methods = "fold", "bc,dagger_oracle"
+  with pytest.raises(wm_config.ConfigError, match="dagger_oracle needs a task"):
+    wm_config.validate_config(c)
+  c.eval.methods = "bc,wm_dagger"
+  wm_config.validate_config(c)
+
+
+def test_the_registry_orders_the_tables_and_the_defaults():
+  assert methods.in_table("main") == ("bc", "dmd", "wm_dagger", "dagger_oracle", "oracle_wm")
+  assert methods.in_table("ablation") == ("wm_dagger", "wm_dagger_no_play", "wm_dagger_no_filter", "wm_dagger_no_dir")
+  assert methods.in_table("diagnostic") == ("oracle_wm_roundtrip", "copy_pivot")
+  for task in sim_tasks.TASKS:  # every method of the tables the task supports; no diagnostics
+    want = [m.name for m in methods.REGISTRY.values() if m.table != "diagnostic" and task in m.tasks]
+    assert methods.default_methods(task).split(",") == want
+    assert wm_config.base_config(task).eval.methods == methods.default_methods(task)
+  assert "dagger_oracle" not in methods.default_methods("fold")
+
+
+def test_each_method_declares_what_the_rest_reads():
+  for name, m in methods.REGISTRY.items():
+    assert m.name == name and m.label and m.help and callable(m.build) and m.tasks
+    assert all(key.split(".")[0] in wm_config.SECTIONS for key in m.overrides)  # dotted config keys
+  assert methods.label("wm_dagger") == "WM-DAgger (ours)" and methods.label("not_a_method") == "not_a_method"
+  with pytest.raises(ValueError, match="unknown method 'nope'"):
+    methods.get("nope")
+  with pytest.raises(ValueError, match="table"):
+    methods.Method("x", label="x", help="x", table="appendix", build=lambda inputs: ([], {}))
+  with pytest.raises(ValueError, match="ablates"):
+    methods.Method("x", label="x", help="x", table="ablation", build=lambda inputs: ([], {}))

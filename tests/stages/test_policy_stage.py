@@ -1,0 +1,80 @@
+"""The policy stage's training sets, one per method of the registry (methods/), and the stage itself,
+on a synthetic run directory (ray-cast plane scene: the "true" frames of a synthesised clip are
+rendered exactly from its actions, the "world model" frames are those plus noise)."""
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from policy_cases import make_synthetic_run, tiny_config
+
+from wmdagger_jax import methods, metrics, pipeline
+from wmdagger_jax.rundir import RunDir
+from wmdagger_jax.stages import policy as stage
+from wmdagger_jax.training import policy as pt
+
+
+@pytest.fixture(scope="module")
+def stage_workdir(tmp_path_factory):
+  wd = tmp_path_factory.mktemp("run")
+  return (wd, *make_synthetic_run(wd))
+
+
+def _ctx(wd, cfg, name="policy"):
+  out = wd / f"{name}.partial"
+  out.mkdir(exist_ok=True)
+  return pipeline.StageContext(name, cfg, wd, out, metrics.MetricLogger(wd / "logs", tensorboard=False))
+
+
+def _stage_config(methods="bc,wm_dagger"):
+  cfg = tiny_config(steps=20)
+  cfg.synthesis.update(continuation_steps=3, shard_size=64)
+  cfg.eval.methods = methods
+  return cfg
+
+
+def test_training_sets_of_each_method(stage_workdir):
+  wd, demos, plan, true, noisy, keep = stage_workdir
+  ctx = _ctx(wd, _stage_config())
+  inputs = methods.Inputs(config=ctx.config, run=RunDir(wd, reader="policy"), demos=demos, out_dir=ctx.out_dir,
+                          log=ctx.log.write)
+
+  def training_set(name):
+    return methods.get(name).build(inputs)
+
+  bc, f_bc = training_set("bc")
+  assert len(bc) == 3 and f_bc == {"demos": 3, "virtual": 0}
+  wm, f_wm = training_set("wm_dagger")
+  assert f_wm["virtual"] == keep.sum() and all(e["source"] == "virtual" for e in wm[3:])
+  nf, f_nf = training_set("wm_dagger_no_filter")
+  assert f_nf["virtual"] == 6  # every clip, filter bypassed
+  orc, f_orc = training_set("oracle_wm")
+  assert f_orc["virtual"] == 6
+  for r in range(6):  # the recovery frames Î_{k+1..2k}: world model's vs the simulator's own
+    np.testing.assert_array_equal(nf[3 + r]["image"][:2], noisy[r, 2:])
+    np.testing.assert_array_equal(orc[3 + r]["image"][:2], true[r, 2:])
+    np.testing.assert_array_equal(orc[3 + r]["action"], nf[3 + r]["action"])
+  # the kept clips are the filter's
+  kept_clips = sorted(e["meta"]["clip"] for e in wm[3:])
+  assert kept_clips == list(np.flatnonzero(keep))
+  cp, f_cp = training_set("copy_pivot")  # the diagnostic: every recovery frame is the real I_m
+  for r in range(6):
+    np.testing.assert_array_equal(cp[3 + r]["image"][:2], np.stack([demos[plan.episode[r]]["image"][plan.pivot[r]]] * 2))
+  with pytest.raises(ValueError, match="unknown method"):
+    training_set("nope")
+
+
+@pytest.mark.slow  # test_pipeline_tiny runs the stage through pipeline.run by default
+def test_policy_stage_trains_each_method(stage_workdir):
+  wd, demos, *_ = stage_workdir
+  ctx = _ctx(wd, _stage_config("bc,wm_dagger"))
+  summary = stage.run(ctx)
+  assert set(summary["methods"]) == {"bc", "wm_dagger"}
+  assert summary["methods"]["wm_dagger"]["virtual"] > 0 and summary["methods"]["bc"]["steps"] == 20
+  assert json.loads((ctx.out_dir / "methods.json").read_text()) == json.loads(json.dumps(summary["methods"]))
+  pol = pt.load_policy(ctx.out_dir / "wm_dagger")
+  a = np.asarray(pol.jitted(jnp.asarray(demos[0]["image"][:2]), jnp.asarray(demos[0]["pose"][:2])))
+  assert a.shape == (2, 4, 8) and np.isfinite(a).all()
+  again = stage.run(ctx)  # complete methods are not retrained
+  assert again["methods"]["bc"]["steps"] == 20

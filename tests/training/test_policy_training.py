@@ -1,0 +1,110 @@
+"""Policy training (training/policy.py): a memorisation run (loss falls, the step compiles once),
+save/load round trip, chunk execution, the flow head, the README's snippet."""
+
+import pathlib
+import re
+
+import chex
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+from policy_cases import make_episode, tiny_config
+
+from wmdagger_jax.data import windows
+from wmdagger_jax.models import policy as pm
+from wmdagger_jax.training import policy as pt
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+  r = np.random.default_rng(0)
+  eps = [make_episode(r) for _ in range(2)]
+  out = tmp_path_factory.mktemp("policy")
+  cfg = tiny_config(steps=90)
+  logs = []
+  orig = pt.make_loss
+
+  def wrapped_make_loss(graphdef, pc):
+    return chex.assert_max_traces(orig(graphdef, pc), n=1)  # the loss is traced once: one compile
+
+  pt.make_loss = wrapped_make_loss
+  try:
+    summary = pt.train_policy(eps, out, cfg, seed=0, log=lambda s, v: logs.append((s, v["loss"])))
+  finally:
+    pt.make_loss = orig
+  return eps, out, cfg, summary, logs
+
+
+def test_memorisation_loss_decreases_and_compiles_once(trained):
+  _, _, _, summary, logs = trained
+  assert summary["steps"] == 90
+  first, last = logs[0][1], logs[-1][1]
+  assert last < 0.1 * first, logs
+
+
+def test_load_policy_acts_like_the_expert(trained):
+  eps, out, cfg, _, _ = trained
+  policy = pt.load_policy(out)
+  assert policy.horizon == 4 and policy.execute_steps == 2
+  ep = eps[0]
+  chunk = np.asarray(policy.jitted(jnp.asarray(ep["image"]), jnp.asarray(ep["pose"])))  # [T, 4, 8]
+  assert chunk.shape == (12, 4, 8)
+  # the expert's absolute chunk at every step (last action repeated past the end)
+  T = len(ep["action"])
+  ref = np.stack([ep["action"][np.minimum(np.arange(t, t + 4), T - 1)] for t in range(T)])
+  valid = (np.arange(T)[:, None] + np.arange(4)[None]) < T  # padded steps are not supervised (masked)
+  assert np.abs(chunk[..., :3] - ref[..., :3])[valid].max() < 0.01  # metres
+  dots = np.abs((chunk[..., 3:7] * ref[..., 3:7]).sum(-1))
+  assert dots[valid].min() > 0.999
+  assert np.abs(chunk[..., 7] - ref[..., 7])[valid].max() < 0.25
+  # same result without jit, and it is the unnormalised network output through chunk_to_absolute
+  direct = policy(ep["image"][:3], ep["pose"][:3])
+  raw = policy.normalized_chunk(jnp.asarray(ep["image"][:3]), jnp.asarray(ep["pose"][:3]))
+  manual = windows.chunk_to_absolute(ep["pose"][:3], windows.unnormalize(raw, policy.action_stats),
+                                     policy.action_mode, policy.rotation_repr)
+  np.testing.assert_allclose(np.asarray(direct), np.asarray(manual), atol=1e-5)
+  np.testing.assert_allclose(np.asarray(direct), chunk[:3], atol=1e-4)
+
+
+def test_resume_is_a_noop_when_complete(trained):
+  eps, out, cfg, summary, _ = trained
+  again = pt.train_policy(eps, out, cfg, seed=0)
+  assert again["steps"] == summary["steps"]
+
+
+def test_flow_head_trains_and_samples(tmp_path):
+  r = np.random.default_rng(2)
+  eps = [make_episode(r)]
+  cfg = tiny_config(head="flow", steps=30)
+  logs = []
+  pt.train_policy(eps, tmp_path, cfg, seed=1, log=lambda s, v: logs.append(v["loss"]))
+  assert logs[-1] < logs[0]
+  policy = pt.load_policy(tmp_path)
+  a = np.asarray(policy.jitted(jnp.asarray(eps[0]["image"][:2]), jnp.asarray(eps[0]["pose"][:2])))
+  assert a.shape == (2, 4, 8) and np.isfinite(a).all()
+  np.testing.assert_allclose(np.linalg.norm(a[..., 3:7], axis=-1), 1.0, atol=1e-5)
+
+
+def test_errors_name_the_problem(tmp_path):
+  with pytest.raises(FileNotFoundError, match="no trained policy"):
+    pt.load_policy(tmp_path)
+  with pytest.raises(ValueError, match="image_size"):
+    pm.PolicyNet(image_size=(36, 36), horizon=2, action_dim=10, encoder_channels=(8, 8, 8), rngs=nnx.Rngs(0))
+  with pytest.raises(ValueError, match="policy.head"):
+    pm.PolicyNet(image_size=(32, 32), horizon=2, action_dim=10, head="x", rngs=nnx.Rngs(0))
+
+
+def test_readme_snippet_loads_and_acts(trained):
+  """The README's three lines, run as written (only the folder and the observation are ours)."""
+  eps, out, _, _, _ = trained
+  readme = (pathlib.Path(__file__).parents[2] / "README.md").read_text()
+  block = re.search(r"```python\n(from wmdagger_jax.training.policy import load_policy\n.*?)```", readme, re.S).group(1)
+  assert len(block.strip().splitlines()) == 3
+  ep = eps[0]
+  scope = {"image": ep["image"][5], "pose": ep["pose"][5], "gripper": ep["gripper"][5]}
+  exec(block.replace('"runs/push/policy/wm_dagger"', repr(str(out))), scope)
+  policy = pt.load_policy(out)
+  assert scope["chunk"].shape == (1, policy.horizon, 8)
+  np.testing.assert_allclose(np.asarray(scope["chunk"]), np.asarray(policy.jitted(ep["image"][5:6], ep["pose"][5:6])),
+                             atol=1e-5)

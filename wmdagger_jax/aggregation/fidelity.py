@@ -1,0 +1,186 @@
+"""The filter's evaluation against the simulator's ground truth (sim demos only): how true the
+synthesised frames are, and how well each candidate encoder's similarity tells divergent clips.
+
+Divergence (ground truth): a clip truly diverges when PSNR(Î_2k, true frame after a'_2k) is below a
+threshold: its terminal frame, which the filter judges, is wrong against the simulator's own
+rendering of the same actions from the same state. The threshold is, with `filter.divergence` =
+"absolute", `filter.divergence_psnr` dB, or with "auto" (the default) the tokenizer's mean PSNR on
+those true terminal frames minus `filter.divergence_margin_db` (6 dB: an error RMS twice the
+tokenizer's own), so that "diverges" means "far worse than the latent space allows" at any
+world-model fidelity (an absolute 22 dB marks every clip of an early world model as divergent,
+leaving precision/recall/AUROC undefined).
+
+`ground_truth(...)` is filter.json's "ground_truth": world-model fidelity per frame index (PSNR/SSIM
+of Î_j vs the simulator's frame, for every frame source), and for each candidate encoder
+(`filter.candidates`) precision/recall of rejecting truly divergent clips, the AUROC of the
+similarity at ranking them and its Spearman correlation with the terminal PSNR.
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+from scipy import stats
+
+from wmdagger_jax import plots
+from wmdagger_jax.aggregation import filtering, rollout
+from wmdagger_jax.models import dinov2
+from wmdagger_jax.models.world_model import ssim
+
+
+def make_encoder(name: str, config, wm_bundle) -> filtering.Encoder:
+  """The filter encoder `name` (filtering.ENCODERS, or "dinov2_random": DINOv2's architecture with
+  random weights from config.seed, a measured non-fallback); wm_bundle() -> (WorldModel, params) is
+  called for the tokenizer encoder only."""
+  if name == "dinov2_random":
+    make = lambda: dinov2.Dinov2(dinov2.Dinov2Config(), rngs=nnx.Rngs(config.seed))  # noqa: E731
+    graphdef = nnx.graphdef(nnx.eval_shape(make))
+    state = jax.jit(lambda: nnx.state(make()))()
+    fn = jax.jit(dinov2.embed_fn, static_argnums=0)
+    return filtering.Encoder(name, lambda x: fn(graphdef, state, jnp.asarray(x)))
+  wm, params = wm_bundle() if name == "tokenizer" else (None, None)
+  return filtering.make_encoder(name, dinov2_weights=config.filter.dinov2_weights, world_model=wm,
+                                vae_params=None if params is None else params["tokenizer"])
+
+
+def auroc(score, positive) -> float | None:
+  """P(score of a random positive > score of a random negative), ties 1/2 (Mann-Whitney U)."""
+  score, positive = np.asarray(score, np.float64), np.asarray(positive, bool)
+  n_pos, n_neg = positive.sum(), (~positive).sum()
+  if n_pos == 0 or n_neg == 0:
+    return None
+  ranks = stats.rankdata(score)
+  return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+def fidelity(frames, true_frames) -> dict:
+  """Per frame index j = 1..2k: mean PSNR (dB) and SSIM of frames [N, 2k, H, W, 3] vs the simulator's
+  true_frames (same shape); plus the means over the recovery phase j = k+1..2k (the frames D_virtual
+  keeps) and over the deviation phase j = 1..k."""
+  k = frames.shape[1] // 2
+  ps = rollout.psnr(frames, true_frames)  # [N, 2k]
+  ss = np.asarray([float(ssim(jnp.asarray(frames[:, j], np.float32) / 255.0,
+                              jnp.asarray(true_frames[:, j], np.float32) / 255.0))
+                   for j in range(frames.shape[1])])
+  return {"psnr_per_frame": ps.mean(0).round(3).tolist(), "ssim_per_frame": ss.round(4).tolist(),
+          "terminal_psnr_mean": float(ps[:, -1].mean()), "recovery_psnr_mean": float(ps[:, k:].mean()),
+          "recovery_ssim_mean": float(ss[k:].mean()), "deviation_psnr_mean": float(ps[:, :k].mean())}
+
+
+def recovery_fidelity(frames, true_frames) -> dict:
+  """`fidelity` of the recovery frames frames[:, k:] alone against true_frames [N, 2k, H, W, 3] (the
+  deviation entries None: for a source that makes no deviation frames, the DMD-style generator)."""
+  k = frames.shape[1] // 2
+  ps = rollout.psnr(frames[:, k:], true_frames[:, k:])  # [N, k]
+  ss = [float(ssim(jnp.asarray(frames[:, j], np.float32) / 255.0,
+                   jnp.asarray(true_frames[:, j], np.float32) / 255.0)) for j in range(k, 2 * k)]
+  return {"psnr_per_frame": [None] * k + ps.mean(0).round(3).tolist(),
+          "ssim_per_frame": [None] * k + np.round(ss, 4).tolist(), "terminal_psnr_mean": float(ps[:, -1].mean()),
+          "recovery_psnr_mean": float(ps.mean()), "recovery_ssim_mean": float(np.mean(ss))}
+
+
+def fidelity_sources(frames, true_frames, pivot_frames, wm_bundle=None, batch: int = 256) -> dict:
+  """`fidelity` of every source of frames for the same plans, against the simulator's true_frames
+  [N, 2k, H, W, 3]:
+    world_model  the synthesised frames Î_1..Î_2k;
+    copy_pivot   the real pivot frame I_m (pivot_frames [N, H, W, 3]) at every j: no generation at all;
+    tokenizer    the tokenizer's round trip decode(encode(true frame)): the ceiling of any world model
+                 in this latent space (needs wm_bundle).
+  The DMD-style generator's frames are scored by `recovery_fidelity` (baselines/dmd.py)."""
+  out = {"world_model": fidelity(frames, true_frames),
+         "copy_pivot": fidelity(np.broadcast_to(pivot_frames[:, None], true_frames.shape), true_frames)}
+  if wm_bundle is not None:
+    wm, params = wm_bundle()
+    flat = true_frames.reshape((-1,) + true_frames.shape[2:])
+    out["tokenizer"] = fidelity(wm.reconstruct(params, flat, batch).reshape(true_frames.shape), true_frames)
+  return out
+
+
+def divergence_threshold(f, true_terminal, wm_bundle, batch: int = 256) -> tuple[float, float | None]:
+  """(threshold dB, the tokenizer's mean PSNR on true_terminal [N, H, W, 3] or None) per the module
+  docstring's definition (f: the filter config section)."""
+  if f.divergence == "absolute":
+    return float(f.divergence_psnr), None
+  wm, params = wm_bundle()
+  ceiling = float(rollout.psnr(wm.reconstruct(params, true_terminal, batch), true_terminal).mean())
+  return ceiling - float(f.divergence_margin_db), ceiling
+
+
+def evaluate_candidates(config, names, terminal, real, true_terminal, wm_bundle) -> dict:
+  """Precision/recall, AUROC and Spearman of each candidate encoder in `names` on the clips with
+  terminal frames [N, H, W, 3], the real pivot frames `real` and the true terminal frames; the
+  keys starting with "_" hold arrays for the figures (similarities per encoder, terminal PSNR)."""
+  f = config.filter
+  mode = f.threshold if f.threshold != "none" else "mean"  # "none" rejects nothing: judge at the mean
+  term_psnr = rollout.psnr(terminal, true_terminal)
+  threshold, ceiling = divergence_threshold(f, true_terminal, wm_bundle)
+  bad = term_psnr < threshold
+  out = {"divergence_psnr": threshold, "tokenizer_psnr_true_terminal": ceiling,
+         "num_truly_divergent": int(bad.sum()), "num_clips": int(len(bad)),
+         "threshold_mode_for_evaluation": mode, "candidates": {}, "_sims": {}}
+  for name in names:
+    if name == "dinov2" and not f.dinov2_weights:
+      out["candidates"][name] = {"skipped": "no filter.dinov2_weights"}
+      continue
+    enc = make_encoder(name, config, wm_bundle)
+    sim = filtering.similarities(enc, terminal, real, f.batch_size)
+    keep, st = filtering.filter_clips(sim, mode, quantile=f.quantile, value=f.value)
+    pr = filtering.precision_recall(~keep, bad)
+    rho = stats.spearmanr(sim, term_psnr).statistic if len(sim) > 2 else None
+    out["candidates"][name] = {**pr, "auroc_good": auroc(sim, ~bad), "spearman_sim_psnr": None if rho is None
+                               or not np.isfinite(rho) else float(rho), "threshold": st["threshold"]}
+    out["_sims"][name] = sim
+  out["_term_psnr"] = term_psnr
+  return out
+
+
+def figures(fig_dir, fid, cand) -> None:
+  """fig_dir/fidelity.png (PSNR/SSIM per frame, a curve per source) and similarity_vs_psnr.png."""
+  from matplotlib.figure import Figure  # lazy: matplotlib's import is slow; no pyplot: the caller's backend stays
+  fig_dir = pathlib.Path(fig_dir)
+  fig_dir.mkdir(parents=True, exist_ok=True)
+  fig = Figure(figsize=(8, 3))
+  ax = fig.subplots(1, 2)
+  plots.plot_fidelity(ax, fid.get("sources", {"world_model": fid}))
+  fig.tight_layout()
+  fig.savefig(fig_dir / "fidelity.png", dpi=100)
+  sims = cand["_sims"]
+  if sims:
+    fig = Figure(figsize=(3.2 * len(sims), 3))
+    axes = fig.subplots(1, len(sims), squeeze=False)
+    for a, (name, s) in zip(axes[0], sims.items()):
+      a.scatter(cand["_term_psnr"], s, s=6)
+      a.axvline(cand["divergence_psnr"], color="r", lw=0.8)
+      a.set(xlabel="terminal PSNR vs truth (dB)", ylabel="cos sim to I_m", title=name)
+    fig.tight_layout()
+    fig.savefig(fig_dir / "similarity_vs_psnr.png", dpi=100)
+
+
+def ground_truth(config, frames, true_frames, real, keep, wm_bundle, fig_dir) -> dict:
+  """filter.json's "ground_truth" for the clips' frames [N, 2k, H, W, 3], the simulator's
+  true_frames, the real pivot frames [N, H, W, 3] and the filter's keep [N]; writes the figures."""
+  f = config.filter
+  sources = fidelity_sources(frames, true_frames, real, wm_bundle, f.batch_size)
+  fid = {**sources["world_model"], "sources": sources}
+  names = [x.strip() for x in f.candidates.split(",") if x.strip()]
+  cand = evaluate_candidates(config, names, frames[:, -1], real, true_frames[:, -1], wm_bundle)
+  figures(fig_dir, fid, cand)
+  pr_used = filtering.precision_recall(~keep, cand["_term_psnr"] < cand["divergence_psnr"])
+  return {"fidelity": fid, "filter_used": pr_used, **{k: v for k, v in cand.items() if not k.startswith("_")}}
+
+
+def summary_of(gt: dict) -> dict:
+  """The filter stage summary's entries of a `ground_truth` dict (flattened into report.md's table)."""
+  fid, pr = gt["fidelity"], gt["filter_used"]
+  return {"terminal_psnr": round(fid["terminal_psnr_mean"], 3), "precision": pr["precision"], "recall": pr["recall"],
+          "ground_truth": {
+              "psnr_frame_1": fid["psnr_per_frame"][0], "psnr_frame_2k": fid["psnr_per_frame"][-1],
+              "ssim_frame_1": fid["ssim_per_frame"][0], "ssim_frame_2k": fid["ssim_per_frame"][-1],
+              **{f"recovery_psnr_{name}": round(v["recovery_psnr_mean"], 3) for name, v in fid["sources"].items()},
+              "truly_divergent": gt["num_truly_divergent"], "divergence_psnr": round(gt["divergence_psnr"], 3),
+              **{name: {k: c[k] for k in ("precision", "recall", "auroc_good", "spearman_sim_psnr") if k in c}
+                 for name, c in gt["candidates"].items() if "skipped" not in c}}}

@@ -1,0 +1,128 @@
+"""D_virtual: the recovery phases of synthesised clips as episodes, and the consistency filter that
+picks them (the paper's "Consistency-Guided Filtering Module" applied to a synthesis).
+
+A clip's D_virtual episode (`virtual_episode`) keeps its recovery phase only: frames Î_{k+1} .. Î_2k
+labelled a'_{k+2} .. a'_2k, a_m, followed by the expert's next `continuation` frames I_{m+1} .. with
+their actions, so a policy chunk of horizon H <= continuation + 1 starting inside the recovery holds
+real labels only. `meta.num_recovery_frames` = k says where the recovery ends.
+
+    summary = run_filter(config, demos, synth_dir, out_dir, wm_bundle)
+
+reads synth_dir (aggregation/synthesis.py: plan.npz, shards/) and writes into out_dir:
+  d_virtual/      RLDS dataset of the kept clips' recovery phases, source="virtual", meta: similarity,
+                  pivot, direction, encoder, ... (omitted when no clip is kept)
+  filter.npz      similarity [N], keep [N] (for the encoder that filtered)
+  filter.json     encoder, threshold statistics and, for sim demos, the ground-truth evaluation
+                  (aggregation/fidelity.py)
+  figures/        fidelity.png, similarity_vs_psnr.png (with ground truth)
+"""
+
+from __future__ import annotations
+
+import math
+import pathlib
+import shutil
+from typing import Sequence
+
+import numpy as np
+
+from wmdagger_jax import workdir
+from wmdagger_jax.aggregation import fidelity, filtering, rollout, synthesis
+from wmdagger_jax.aggregation.corrective import Plan
+from wmdagger_jax.data import rlds
+
+D_VIRTUAL_DIR = "d_virtual"
+SCORES_FILE = "filter.npz"
+REPORT_FILE = "filter.json"
+FIGURES_DIR = "figures"
+
+
+def virtual_episode(expert: dict, plan: Plan, row: int, frames: np.ndarray, *, continuation: int,
+                    similarity: float, encoder: str) -> dict:
+  """The D_virtual episode of clip `row` (module docstring). frames: uint8 [2k, H, W, 3] = Î_{1..2k}."""
+  k = frames.shape[0] // 2
+  m = int(plan.pivot[row])
+  syn = np.asarray(plan.actions[row], np.float32)  # a'_{1..2k}
+  c = max(0, min(continuation, len(expert["action"]) - 1 - m))
+  img = np.concatenate([frames[k:], np.asarray(expert["image"][m + 1:m + 1 + c])])
+  pose = np.concatenate([syn[k:, :7], np.asarray(expert["pose"][m + 1:m + 1 + c], np.float32)])
+  grip = np.concatenate([syn[k:, 7], np.asarray(expert["gripper"][m + 1:m + 1 + c], np.float32)])
+  act = np.concatenate([syn[k + 1:], np.asarray(expert["action"][m:m + 1 + c], np.float32)])
+  meta = {"source_episode": int(plan.episode[row]), "pivot": m, "clip": int(row),
+          "direction": [float(x) for x in plan.direction[row]],
+          "next_motion": [float(x) for x in plan.next_motion[row]],
+          "similarity": float(similarity), "encoder": encoder, "num_recovery_frames": int(k),
+          "step_length": float(plan.step_length)}
+  return {"image": img.astype(np.uint8), "pose": pose, "gripper": grip, "action": act,
+          "task": expert["task"], "source": "virtual", "camera": expert["camera"],
+          "hand_eye": np.asarray(expert["hand_eye"], np.float32), "meta": meta}
+
+
+def virtual_episodes(demos: Sequence[dict], plan: Plan, frames: np.ndarray, rows=None, *, continuation: int,
+                     similarity, encoder: str) -> list[dict]:
+  """`virtual_episode` of every clip in `rows` (default: all) with frames [N, 2k, H, W, 3] of the
+  whole plan and similarity [N] (or one number for every clip)."""
+  rows = range(len(plan)) if rows is None else rows
+  sim = np.broadcast_to(np.asarray(similarity, np.float64), (len(plan),))
+  return [virtual_episode(demos[plan.episode[r]], plan, r, frames[r], continuation=continuation,
+                          similarity=float(sim[r]), encoder=encoder) for r in rows]
+
+
+def check_similarities(sim, encoder: str) -> None:
+  """StageError naming how many clips have a NaN/inf similarity [N] and why."""
+  bad = ~np.isfinite(sim)
+  if bad.any():
+    raise workdir.StageError(
+        f"filter: {int(bad.sum())} of {len(sim)} clips have a non-finite similarity (NaN/inf) under the "
+        f"{encoder!r} encoder: its embeddings of those clips are not finite (non-finite encoder weights or "
+        f"latents). A mean threshold over them is NaN and keeps no clip, which would make WM-DAgger plain BC; "
+        f"check filter.encoder / filter.dinov2_weights and the tokenizer stage's outputs")
+
+
+def check_kept(keep, f) -> None:
+  """StageError when the filter keeps fewer than ceil(filter.min_kept_fraction x N) of the N clips."""
+  n, kept = len(keep), int(np.sum(keep))
+  need = math.ceil(f.min_kept_fraction * n)
+  if kept < need:
+    raise workdir.StageError(
+        f"filter: kept {kept} of {n} clips, fewer than filter.min_kept_fraction={f.min_kept_fraction} x {n} "
+        f"= {need} (filter.threshold={f.threshold!r}, filter.value={f.value}): WM-DAgger would train on the "
+        f"demos alone, BC under another name. Change filter.threshold / filter.value, or lower "
+        f"filter.min_kept_fraction (0 turns the check off)")
+
+
+def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
+  """Filters the clips of the synthesis in synth_dir and writes out_dir (module docstring); returns
+  the summary (encoder, threshold statistics, D_virtual's size, and with ground truth the terminal
+  PSNR and the precision/recall of the filter used). wm_bundle() -> (WorldModel, params): called
+  only when the tokenizer encoder or the ground-truth evaluation needs it."""
+  f, s = config.filter, config.synthesis
+  synth_dir, out_dir = pathlib.Path(synth_dir), pathlib.Path(out_dir)
+  plan = Plan.load(synth_dir / synthesis.PLAN_FILE)
+  shards = synthesis.read_shards(synth_dir, len(plan), s.shard_size)
+  frames = shards["frames"]  # [N, 2k, H, W, 3]
+  terminal, real = frames[:, -1], rollout.real_frames(demos, plan.episode, plan.pivot)
+  name = filtering.resolve_encoder(f)
+  enc = fidelity.make_encoder(name, config, wm_bundle)
+  sim = filtering.similarities(enc, terminal, real, f.batch_size)
+  check_similarities(sim, name)
+  keep, stats = filtering.filter_clips(sim, f.threshold, quantile=f.quantile, value=f.value)
+  check_kept(keep, f)
+  workdir.write_npz(out_dir / SCORES_FILE, similarity=sim, keep=keep)
+
+  virtual = virtual_episodes(demos, plan, frames, np.flatnonzero(keep), continuation=s.continuation_steps,
+                             similarity=sim, encoder=name)
+  d_virtual = out_dir / D_VIRTUAL_DIR
+  if d_virtual.exists():  # an interrupted earlier attempt: the filter is recomputed whole
+    shutil.rmtree(d_virtual)
+  if virtual:
+    rlds.write_episodes(str(d_virtual), virtual)
+  summary = {"encoder": name, **stats, "num_virtual_episodes": len(virtual),
+             "virtual_frames": int(sum(len(v["image"]) for v in virtual))}
+  report = {"summary": summary}
+  if "true_frames" in shards:
+    report["ground_truth"] = fidelity.ground_truth(config, frames, shards["true_frames"], real, keep, wm_bundle,
+                                                   out_dir / FIGURES_DIR)
+    summary.update(fidelity.summary_of(report["ground_truth"]))
+  workdir.write_json(out_dir / REPORT_FILE, report)
+  return summary

@@ -1,0 +1,54 @@
+"""oracle_wm: WM-DAgger's synthesised recovery clips with the simulator's own frames, a perfect world
+model (the upper bound of WM-DAgger), and two diagnostics of the frames with the same clips and labels.
+
+The same corrective plans (synthesize/plan.npz) replayed in the simulator from the demo's saved state
+at each pivot m with the same 2k actions: the synthesize stage stores these frames as `true_frames`
+when `synthesis.ground_truth` is on, otherwise they are rendered (RunDir.true_frames). No filter: a
+perfect model needs none. The diagnostics (not rows of the paper's tables):
+  oracle_wm_roundtrip  the simulator's frames through the tokenizer's round trip decode(encode(x)):
+                       the blur of the latent space alone, with the true dynamics;
+  copy_pivot           every recovery frame replaced by the real pivot frame I_m: what the labels are
+                       worth without any displacement in the frames (a world model must beat this).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from wmdagger_jax.methods.base import Inputs, Method
+
+
+def _with_frames(inputs: Inputs, frames: np.ndarray, oracle: str) -> tuple[list, dict]:
+  """D ∪ every clip's recovery phase with `frames` [N, 2k, H, W, 3]; meta.oracle says whose frames."""
+  virtual = inputs.run.clips(inputs.config, inputs.demos, frames)
+  for ep in virtual:
+    ep["meta"]["oracle"] = oracle
+  return list(inputs.demos) + virtual, inputs.facts(virtual)
+
+
+def simulator(inputs: Inputs) -> tuple[list, dict]:
+  return _with_frames(inputs, inputs.run.true_frames(inputs.config, inputs.demos), "simulator")
+
+
+def simulator_roundtrip(inputs: Inputs) -> tuple[list, dict]:
+  clips = inputs.run.true_frames(inputs.config, inputs.demos)
+  wm, params, _, _ = inputs.run.world_model()
+  flat = wm.reconstruct(params, clips.reshape((-1,) + clips.shape[2:]), inputs.config.synthesis.batch_size)
+  return _with_frames(inputs, flat.reshape(clips.shape), "simulator, tokenizer round trip")
+
+
+def pivot_copies(inputs: Inputs) -> tuple[list, dict]:
+  plan = inputs.run.plan()
+  real = np.stack([np.asarray(inputs.demos[e]["image"][m]) for e, m in zip(plan.episode, plan.pivot)])
+  return _with_frames(inputs, np.broadcast_to(real[:, None], (len(real), plan.actions.shape[1]) + real.shape[1:]),
+                      "copies of I_m")
+
+
+METHODS = (
+    Method("oracle_wm", label="Oracle WM (simulator renders)", table="main", build=simulator,
+           help="the same recovery clips rendered by the simulator (a perfect world model)"),
+    Method("oracle_wm_roundtrip", label="Oracle WM through the tokenizer (diagnostic)", table="diagnostic",
+           build=simulator_roundtrip, help="diagnostic: oracle_wm's frames through the tokenizer's round trip"),
+    Method("copy_pivot", label="Recovery frames = I_m (diagnostic)", table="diagnostic", build=pivot_copies,
+           help="diagnostic: every recovery frame replaced by the real pivot frame I_m"),
+)

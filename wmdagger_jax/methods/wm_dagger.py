@@ -1,0 +1,40 @@
+"""wm_dagger (ours) and its ablations: the policy trained on D ∪ D_virtual, the world model's
+recovery clips that the consistency filter kept (filter/d_virtual).
+
+The ablations of the paper's Table 3 change one part of the method:
+  wm_dagger_no_play    the world model trained without the play data (world_model.use_play_data=False)
+  wm_dagger_no_filter  every synthesised clip's recovery phase, no filter
+  wm_dagger_no_dir     deviations drawn without the direction constraint (synthesis.min_angle_deg=0)
+The two with config overrides are built by a nested run of collect..filter with the override
+(policy/variants/<name>/, sharing every stage of the run the override leaves unchanged).
+"""
+
+from __future__ import annotations
+
+from wmdagger_jax.methods.base import Inputs, Method
+
+
+def with_d_virtual(inputs: Inputs) -> tuple[list, dict]:
+  """D ∪ D_virtual (of inputs.run: this run's filter, or a variant's)."""
+  virtual = inputs.run.d_virtual()
+  return list(inputs.demos) + virtual, inputs.facts(virtual)
+
+
+def with_every_clip(inputs: Inputs) -> tuple[list, dict]:
+  """D ∪ the recovery phase of every synthesised clip (the filter's verdict ignored)."""
+  virtual = inputs.run.clips(inputs.config, inputs.demos)
+  return list(inputs.demos) + virtual, inputs.facts(virtual)
+
+
+METHODS = (
+    Method("wm_dagger", label="WM-DAgger (ours)", table="main", build=with_d_virtual,
+           help="D + the world model's recovery clips kept by the consistency filter (ours)"),
+    Method("wm_dagger_no_play", label="w/o Play Data", table="ablation", ablates="wm_dagger", build=with_d_virtual,
+           overrides={"world_model.use_play_data": False},
+           help="ablation: a world model trained without the play data"),
+    Method("wm_dagger_no_filter", label="w/o Filter", table="ablation", ablates="wm_dagger", build=with_every_clip,
+           help="ablation: D + every synthesised recovery clip, no filter"),
+    Method("wm_dagger_no_dir", label="w/o Dir.", table="ablation", ablates="wm_dagger", build=with_d_virtual,
+           overrides={"synthesis.min_angle_deg": 0.0},
+           help="ablation: deviations drawn without the direction constraint (min angle 0)"),
+)
