@@ -2,9 +2,12 @@
 
   python -m wmdagger_jax.sweep --sweep sweeps/push_samples:tiny --workdir runs/push_tiny
 
-A sweep file's `get_config(variant)` returns {base (a packaged run-config name or a file), variant, axis (a name: "demos",
-"samples", ...), key (dotted config key), points (tuple of values), overrides (a nested dict like the run config,
-e.g. {"eval": {"methods": "bc,wm_dagger"}}, applied to every cell)}. Cell v runs in WORKDIR/sweeps/<axis>/<v>/ with `key = v`. Before it runs, each stage
+A sweep file's `get_config(variant)` returns {base (a packaged run-config name or a file), variant, axis
+(a name: "demos", "samples", ...), key (dotted config key), points (tuple of values), overrides (a
+nested dict like the run config, e.g. {"eval": {"methods": "bc,wm_dagger"}}, applied to every cell),
+and optionally bases ({point: config name or file}: the config a point's cell starts from instead of
+base, e.g. each task's own config in a sweep over sim.task)}. Cell v runs in
+WORKDIR/sweeps/<axis>/<v>/ with its base config, the overrides and `key = v`. Before it runs, each stage
 directory of the base run (WORKDIR) or of an earlier cell whose fingerprint equals the cell's is
 linked into the cell, so the pipeline skips it: a samples sweep trains the tokenizer and the world
 model once and re-runs synthesis, filter, policy and evaluation per cell; a cell equal to the base run
@@ -24,13 +27,24 @@ from wmdagger_jax import parallel, pipeline, rundir
 from wmdagger_jax import report as wm_report
 
 
-def base_config(sweep):
-  """The run config a sweep's cells start from: `sweep.base`, a config (kept as it is) or the name or
-  file of one, loaded with `sweep.variant`; configs.ConfigFileError (one line) if that fails."""
-  if not isinstance(sweep.base, str):
-    return sweep.base
-  spec = f"{sweep.base}:{sweep.variant or ''}"
+def base_config(sweep, point=None):
+  """The run config the cell of `point` starts from (None: the sweep's base run): `sweep.bases[point]`
+  where the sweep names one for the point, else `sweep.base`; a config (kept as it is) or the name
+  or file of one, loaded with `sweep.variant`; configs.ConfigFileError (one line) if that fails."""
+  base = sweep.base
+  if point is not None and "bases" in sweep and str(point) in sweep.bases:
+    base = sweep.bases[str(point)]
+  if not isinstance(base, str):
+    return base
+  spec = f"{base}:{sweep.variant or ''}"
   return wm_configs.load(spec, label=f"sweep base {spec}")
+
+
+def cell_config(sweep, point):
+  """The locked, validated config of the cell of `point`: its base config (base_config), the sweep's
+  overrides, then `sweep.key = point`."""
+  overrides = wm_config.flatten(sweep.overrides) if "overrides" in sweep else {}
+  return with_overrides(base_config(sweep, point), {**overrides, sweep.key: point})
 
 
 def with_overrides(config, overrides: dict):
@@ -61,7 +75,7 @@ def run_sweep(sweep, workdir, *, echo=print, specs=None) -> dict:
   overrides = wm_config.flatten(sweep.overrides) if "overrides" in sweep else {}
   results, sources = {}, [workdir]
   for value in sweep.points:
-    cfg = with_overrides(base, {**overrides, sweep.key: value})
+    cfg = cell_config(sweep, value)
     d = cell_dir(workdir, sweep.axis, value)
     linked = rundir.link_matching_stages(cfg, sources, d, specs=specs)
     echo(f"[sweep {sweep.axis}={value}] shared stages: {', '.join(linked) or 'none'}")
@@ -102,6 +116,8 @@ def parse_sweep_args(args: list[str]):
         raise cli.UsageError(f"--sweep {spec}: the sweep has no {key!r} (expected base, variant, axis, key, points)")
     base = base_config(sweep)
     wm_config.validate_config(with_overrides(base, wm_config.flatten(sweep.get("overrides", {}))))
+    for point in sweep.points:
+      cell_config(sweep, point)  # each cell's base loads and its config is valid
   except wm_configs.ConfigFileError as e:
     raise cli.UsageError(str(e)) from None
   except wm_config.ConfigError as e:

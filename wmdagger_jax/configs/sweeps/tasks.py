@@ -1,11 +1,15 @@
 """The main comparison on each task of the sim (the paper's Tasks 1-4).
 
   python -m wmdagger_jax.sweep --sweep sweeps/tasks:gpu --workdir runs/tasks_gpu
+
+Each task's cell starts from that task's own config (`bases`: its name, episode length, ...), then
+the overrides; the base run (WORKDIR) is push's.
 """
 
 import ml_collections
 
 from wmdagger_jax import config as wm_config
+from wmdagger_jax.sim import tasks as sim_tasks
 
 
 def get_config(arg=None):
@@ -15,6 +19,7 @@ def get_config(arg=None):
   c.variant = variant
   c.axis = "task"
   c.key = "sim.task"
-  c.points = ("push", "pick_place", "insert", "fold")
+  c.points = tuple(sim_tasks.TASKS)
+  c.bases = {task: task for task in c.points}  # the packaged config of each task (wmdagger_jax/configs/)
   c.overrides = {"eval": {"methods": "bc,dmd,wm_dagger" if variant == "gpu" else "bc,wm_dagger"}}
   return c

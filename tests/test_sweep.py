@@ -1,0 +1,41 @@
+"""Sweeps (sweep.py): a cell's config is its base config, the overrides and the swept key. The tasks
+sweep builds each task from that task's own config (issue 20: it ran pick_place, insert and fold
+with push's name and episode length)."""
+
+import pytest
+
+from wmdagger_jax import config as wm_config
+from wmdagger_jax import configs as wm_configs
+from wmdagger_jax import sweep
+from wmdagger_jax.sim import tasks as sim_tasks
+
+
+def _swept_keys(sw) -> set:
+  return {sw.key, *wm_config.flatten(sw.get("overrides", {}))}
+
+
+@pytest.mark.parametrize("variant", wm_configs.VARIANTS)
+def test_a_task_cell_is_that_tasks_own_config_but_for_the_swept_keys(variant):
+  sw = wm_configs.load(f"sweeps/tasks:{variant}", sweep=True)
+  assert set(sw.points) == set(sim_tasks.TASKS)
+  for task in sw.points:
+    cell = wm_config.flatten(sweep.cell_config(sw, task))
+    own = wm_config.flatten(wm_configs.load(f"{task}:{variant}"))
+    differ = {k for k in own if cell[k] != own[k]}
+    assert differ <= _swept_keys(sw), (task, {k: (own[k], cell[k]) for k in differ - _swept_keys(sw)})
+    assert cell["name"] == task and cell["sim.max_episode_steps"] == own["sim.max_episode_steps"]
+    assert cell["eval.methods"] == sw.overrides.eval.methods
+  # the episode lengths the bug replaced by push's (gpu 150 against 120)
+  if variant == "gpu":
+    assert wm_config.flatten(sweep.cell_config(sw, "insert"))["sim.max_episode_steps"] == 150
+
+
+@pytest.mark.parametrize("name", [s for s in wm_configs.SWEEPS if s != "sweeps/tasks"])
+def test_other_sweeps_start_every_cell_from_their_base(name):
+  for variant in wm_configs.VARIANTS:
+    sw = wm_configs.load(f"{name}:{variant}", sweep=True)
+    base = wm_config.flatten(sweep.base_config(sw))
+    for point in sw.points:
+      cell = wm_config.flatten(sweep.cell_config(sw, point))
+      assert {k for k in base if cell[k] != base[k]} <= _swept_keys(sw)
+      assert cell[sw.key] == point
