@@ -142,7 +142,7 @@ class _GeometricOracle(WorldModel):
     v = jnp.round(latents[..., 0, 0, 0]).astype(jnp.uint8)
     return jnp.broadcast_to(v[..., None, None, None], v.shape + (hh, ww, 3))
 
-  def sample_latents(self, dit_params, context_latents, cond, rng, num_steps, sampler):
+  def sample_latents(self, dit_params, context_latents, cond, rng, num_steps, sampler, guidance=1.0):
     p = self.spec.context_frames
     dx_mm = 1000.0 * cond[:, p:, 0, 0, 0] * self.cond_scale[0]  # [B, q]
     return jnp.broadcast_to((context_latents[:, -1, 0, 0, 0][:, None] + dx_mm)[..., None, None, None],
@@ -185,7 +185,7 @@ def test_device_gathered_batch_gives_the_host_gathered_loss(tiny_wm):
   grid = np.stack([np.arange(i, i + 3) for i in range(20)])  # 20 windows of 3 frames over 22 latents
   win = LatentWindows(r.normal(size=(22, 4, 4, 4)).astype(np.float32), grid, _actions(20, 3), None, np.zeros(20))
   cfg = ml_collections.ConfigDict(dict(timestep_sampling="logit_normal", logit_mean=0.0, logit_std=1.0,
-                                       loss_weighting="none"))
+                                       loss_weighting="none", cond_dropout=0.0))
   cam, he = sp.make_camera(16), jnp.eye(4)
   rows = np.array([3, 17, 0, 9], np.int32)
   batch = {"rows": jnp.asarray(rows), **device_windows(win, parallel.make_mesh())}
@@ -206,39 +206,44 @@ def test_device_gathered_batch_gives_the_host_gathered_loss(tiny_wm):
 def test_classifier_free_guidance_on_the_ray_map():
   """null_condition: with drop = 1 the DiT ignores the ray map; guided sampling takes
   v_null + w (v_cond - v_null) at every Euler step (a brute-force Euler loop with two DiT calls a step),
-  and w = 1 is plain conditional sampling."""
+  and w = 1 is plain conditional sampling (the same loop with the conditional velocity alone)."""
   from wmdagger_jax import flow
-  spec = dataclasses.replace(_spec(p=1, q=2, size=16), dit=dataclasses.replace(_spec().dit, null_condition=True))
+  base = _spec(p=1, q=2, size=16)
+  spec = dataclasses.replace(base, dit=dataclasses.replace(base.dit, depth=1, null_condition=True))
   wm = WorldModel(spec, LatentStats.identity(4), np.full(7, 0.5, np.float32))
-  params = wm.init_params(jax.random.key(0))
+  params = {"dit": nnx.state(VideoDiT(spec.dit, rngs=nnx.Rngs(0)), nnx.Param)}  # the DiT alone: no VAE to compile
   perturb = jax.jit(lambda t: jax.tree.map(lambda x: x + 0.05 * jax.random.normal(jax.random.key(x.size), x.shape), t))
   params["dit"] = perturb(params["dit"])
   dit = wm.dit(params["dit"])
   r = np.random.default_rng(0)
   ctx = jnp.asarray(r.normal(size=(2, 1, 4, 4, 4)), jnp.float32)
-  cond = wm.scaled_conditions(jnp.asarray(_actions(2, 3)), sp.make_camera(16), jnp.eye(4))
-  other = wm.scaled_conditions(jnp.asarray(_actions(2, 3, seed=5)), sp.make_camera(16), jnp.eye(4))
+  conds = jax.jit(lambda a: wm.scaled_conditions(a, sp.make_camera(16), jnp.eye(4)))
+  cond, other = conds(jnp.asarray(_actions(2, 3))), conds(jnp.asarray(_actions(2, 3, seed=5)))
   z = jnp.asarray(r.normal(size=(2, 3, 4, 4, 4)), jnp.float32)
   lam = jnp.asarray([[0.0, 0.7, 0.7]] * 2)
   ones = jnp.ones((2,))
-  np.testing.assert_allclose(np.asarray(dit(z, cond, lam, ones)), np.asarray(dit(z, other, lam, ones)), atol=1e-6)
-  assert np.abs(np.asarray(dit(z, cond, lam, ones * 0)) - np.asarray(dit(z, other, lam, ones * 0))).max() > 1e-4
-  key, w, n = jax.random.key(3), 2.5, 3
-  got = np.asarray(jax.jit(lambda: wm.sample_latents(params["dit"], ctx, cond, key, n, "euler", guidance=w))())
-  zt = jax.random.normal(key, (2, 2, 4, 4, 4), jnp.float32)
+  run = jax.jit(lambda x, c, lf, d: dit(x, c, lf, d))  # one compile, not op by op
+  np.testing.assert_allclose(np.asarray(run(z, cond, lam, ones)), np.asarray(run(z, other, lam, ones)), atol=1e-6)
+  assert np.abs(np.asarray(run(z, cond, lam, ones * 0)) - np.asarray(run(z, other, lam, ones * 0))).max() > 1e-4
+  key, n = jax.random.key(3), 3
   grid = np.asarray(flow.timestep_grid(n))
-  for a, b in zip(grid[:-1], grid[1:]):  # lambda from 1 down to 0
-    lf = jnp.concatenate([jnp.zeros((2, 1)), jnp.full((2, 2), a)], axis=1)
-    x = jnp.concatenate([ctx, zt], axis=1)
-    v_c, v_n = dit(x, cond, lf, ones * 0)[:, 1:], dit(x, cond, lf, ones)[:, 1:]
-    zt = zt + (b - a) * (v_n + w * (v_c - v_n))
-  np.testing.assert_allclose(got, np.asarray(zt), atol=2e-4)
-  plain = np.asarray(wm.sample_latents(params["dit"], ctx, cond, key, n, "euler"))
-  np.testing.assert_allclose(np.asarray(wm.sample_latents(params["dit"], ctx, cond, key, n, "euler", guidance=1.0)),
-                             plain, atol=0)
+
+  def brute(w):
+    zt = jax.random.normal(key, (2, 2, 4, 4, 4), jnp.float32)
+    for a, b in zip(grid[:-1], grid[1:]):  # lambda from 1 down to 0
+      lf = jnp.concatenate([jnp.zeros((2, 1)), jnp.full((2, 2), a)], axis=1)
+      x = jnp.concatenate([ctx, zt], axis=1)
+      v_c = run(x, cond, lf, ones * 0)[:, 1:]
+      v = v_c if w == 1.0 else run(x, cond, lf, ones)[:, 1:] + w * (v_c - run(x, cond, lf, ones)[:, 1:])
+      zt = zt + (b - a) * v
+    return np.asarray(zt)
+
+  for w in (2.5, 1.0):
+    got = jax.jit(lambda: wm.sample_latents(params["dit"], ctx, cond, key, n, "euler", guidance=w))()
+    np.testing.assert_allclose(np.asarray(got), brute(w), atol=2e-4)
   with pytest.raises(ValueError, match="cond_dropout"):
-    tiny = WorldModel(_spec(p=1, q=2, size=16), LatentStats.identity(4), np.full(7, 0.5, np.float32))
-    tiny.sample_latents(params["dit"], ctx, cond, key, n, "euler", guidance=2.0)
+    plain = WorldModel(base, LatentStats.identity(4), np.full(7, 0.5, np.float32))
+    plain.sample_latents(params["dit"], ctx, cond, key, n, "euler", guidance=2.0)
 
 
 def test_auto_attention_is_xla_off_gpu_and_probes_outside_the_trace():
