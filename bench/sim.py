@@ -1,4 +1,6 @@
-"""Throughput of the MJX envs with the eye-in-hand JAX renderer: env-steps/s for N envs.
+"""Throughput of the MJX envs with the eye-in-hand JAX renderer: env-steps/s for N envs
+(`python -m wmdagger_jax.bench sim` is the same measurement; this script is kept for the commands in
+BENCHMARKS.md).
 
   python bench/sim.py --task push --envs 1024 4096 --image 64 --steps 50
   python bench/sim.py --task push --envs 64 --steps 20 --no-render      # physics only
@@ -20,41 +22,11 @@ import time
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 
 
 def bench(task: str, num_envs: int, steps: int, image: int, render: bool, substeps: int) -> dict:
-  from wmdagger_jax.sim import env as sim_env
-  from wmdagger_jax.sim import expert, tasks
-  env = sim_env.Env(tasks.get_task(task), image_size=(image, image), render=render, substeps=substeps,
-                    max_episode_steps=10 ** 6)
-  init, act = expert.expert_controller(env, {"waypoint": 0.01, "timing": 0.1})
-
-  def run(keys):
-    s = jax.vmap(env.reset)(keys)
-    c = jax.vmap(init)(keys, s)
-
-    def body(carry, _):
-      s, c = carry
-      a, c = jax.vmap(act)(s, c)
-      s = jax.vmap(env.step)(s, a)
-      return (s, c), None
-
-    (s, c), _ = jax.lax.scan(body, (s, c), None, length=steps)
-    img = s.obs["image"].astype(jnp.float32).mean() if render else 0.0
-    return s.obs["pose"].sum() + img
-
-  fn = jax.jit(run)
-  keys = jax.random.split(jax.random.PRNGKey(0), num_envs)
-  t0 = time.time()
-  jax.block_until_ready(fn(keys))
-  compile_s = time.time() - t0
-  t0 = time.time()
-  jax.block_until_ready(fn(jax.random.split(jax.random.PRNGKey(1), num_envs)))
-  dt = time.time() - t0
-  return {"task": task, "envs": num_envs, "steps": steps, "image": image if render else 0,
-          "substeps": substeps, "env_steps_per_s": num_envs * steps / dt,
-          "seconds": dt, "first_call_s": compile_s, "device": str(jax.devices()[0])}
+  from wmdagger_jax import bench as wm_bench  # the implementation: `python -m wmdagger_jax.bench sim`
+  return {**wm_bench.bench_sim(task, num_envs, steps, image, render, substeps), "device": str(jax.devices()[0])}
 
 
 def main(argv=None):

@@ -187,3 +187,21 @@ def test_non_finite_weights_are_refused_at_load(tmp_path):
   with pytest.raises(ValueError, match=r"model\.safetensors'?: DINOv2 weight 'encoder\.layer\.1\.mlp\.fc1\.weight' "
                                        r"holds 2 non-finite values \(NaN/inf\) of 4096"):
     dinov2.load(tmp_path / "model.safetensors", image_size=28)
+
+
+def test_bfloat16_compute_keeps_the_embeddings():
+  """Dinov2Config(dtype="bfloat16") (the filter's fast path on a GPU) computes in bf16 with the same
+  float32 parameters: its CLS embeddings agree with float32's (cosine > 0.999 per image) and the
+  parameter tree is the same, so one weights file loads into either."""
+  cfg32 = dinov2.Dinov2Config(num_layers=2, image_size=56)
+  cfg16 = dinov2.Dinov2Config(num_layers=2, image_size=56, dtype="bfloat16")
+  m32 = dinov2.Dinov2(cfg32, rngs=nnx.Rngs(0))
+  graphdef16, _ = nnx.split(dinov2.Dinov2(cfg16, rngs=nnx.Rngs(1)))
+  graphdef32, state = nnx.split(m32)
+  images = np.random.default_rng(0).integers(0, 256, (4, 56, 56, 3), dtype=np.uint8)
+  run = lambda g: np.asarray(jax.jit(dinov2.embed_fn, static_argnums=0)(g, state, jnp.asarray(images)))
+  a, b = run(graphdef32), run(graphdef16)
+  assert b.dtype == np.float32 and a.shape == b.shape == (4, 384)
+  cos = (a * b).sum(-1) / np.linalg.norm(a, axis=-1) / np.linalg.norm(b, axis=-1)
+  assert cos.min() > 0.999, cos
+  assert not np.array_equal(a, b)  # it did compute in bf16

@@ -332,3 +332,29 @@ def test_learns_the_condition(tmp_path):
     for other in ("shuffled", "zero"):
       assert r[f"flow_loss_true_lam{lam}"] < 0.9 * r[f"flow_loss_{other}_lam{lam}"], r
   assert r["psnr_true"] > r["psnr_shuffled"] and r["ssim_true"] > r["ssim_shuffled"], r
+
+
+def test_bench_policy_command_prints_its_figures(capsys):
+  """`python -m wmdagger_jax.bench policy` (one command per figure), at CPU sizes: one JSON line with
+  the figures the docstring names."""
+  import json as _json
+  from wmdagger_jax import bench
+  res = bench.main(["policy", "--config", "push:tiny", "--batch", "4"])
+  line = [l for l in capsys.readouterr().out.splitlines() if l.startswith("{")][0]
+  got = _json.loads(line)
+  assert got["what"] == "policy" and got["batch"] == 4 and got["latency_ms_p50"] > 0
+  assert got["latency_ms_p99"] >= got["latency_ms_p50"] and got["chunks_per_s"] > 0 and res[0]["horizon"] == 16
+  assert bench.COMMANDS == ("world_model", "synthesis", "sim", "policy", "dinov2")
+
+
+@pytest.mark.slow
+def test_bench_sim_dinov2_synthesis_commands_run(capsys):
+  """The other benchmark commands at CPU sizes (MJX and ViT-S compiles: slow on a CPU)."""
+  import json as _json
+  from wmdagger_jax import bench
+  sim = bench.main(["sim", "--envs", "2", "--steps", "3", "--image", "16"])[0]
+  assert sim["env_steps_per_s"] > 0 and sim["envs"] == 2
+  dino = bench.main(["dinov2", "--batch", "2", "--dtype", "float32", "bfloat16"])
+  assert [d["dtype"] for d in dino] == ["float32", "bfloat16"] and all(d["images_per_s"] > 0 for d in dino)
+  out = bench.main(["synthesis", "--config", "push:tiny", "--num_clips", "8"])
+  assert out and _json.dumps(out)

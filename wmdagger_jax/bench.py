@@ -1,13 +1,25 @@
-"""Benchmarks: `python -m wmdagger_jax.bench world_model --size tiny|gpu [--image-size 64]`.
+"""Benchmarks, one command each, printing the device and one JSON line per figure:
 
-Self-contained (no tfds / mujoco / ml_collections import): random latents and random valid actions.
-Prints the device, then
+  python -m wmdagger_jax.bench world_model --size tiny|gpu [--image-size 64] [--attention-impl cudnn]
+  python -m wmdagger_jax.bench synthesis   --config push:gpu --num_clips 1500   (synthesis + filter)
+  python -m wmdagger_jax.bench sim         --task push --envs 1024 4096 --image 64 --steps 50
+  python -m wmdagger_jax.bench policy      --config push:gpu [--batch 256]
+  python -m wmdagger_jax.bench dinov2      [--batch 256] [--dtype bfloat16]
+
+world_model is self-contained (no tfds / mujoco / ml_collections import): random latents and random
+valid actions.
   train: steps/s, clips/s and MFU of the jitted world-model train step (the stage's loss, optimiser,
          EMA and NaN guard). FLOPs: analytic count of the DiT's matmuls (models.dit.flops_per_clip,
          x3 for forward + backward), and XLA's own count (compiled.cost_analysis()) beside it.
          MFU = analytic FLOPs / s / peak (989e12 dense bf16 for H100/H200 SXM).
   sample: generated frames/s of WorldModel.rollout for B clips x 2k frames (VAE encode of the context,
          ray maps, Euler steps, VAE decode: the synthesis stage's call).
+synthesis: aggregation/benchmark.py (plan, world-model rollout, filter encoders) for a config.
+sim: env-steps/s of the MJX scene with the eye-in-hand JAX renderer, the scripted expert acting.
+policy: latency of one action chunk at batch 1 (jitted, warm: median and 99th percentile of single
+  calls) and chunks/s at --batch, for the config's policy with random weights; with --episodes > 0 also
+  the closed-loop evaluation harness's episodes/s (MJX, the config's task).
+dinov2: images/s of DINOv2 ViT-S/14 at 224 px (random weights; the filter's encoder), per --dtype.
 """
 
 from __future__ import annotations
@@ -154,7 +166,146 @@ def bench_sample(size, reps=3, **kw) -> dict:
           "seconds": sec, "frames_per_s": b * horizon / sec, "first_call_s": first}
 
 
+def bench_sim(task: str, num_envs: int, steps: int, image: int, render: bool = True, substeps: int = 10) -> dict:
+  """Env-steps/s of `num_envs` envs for `steps` control steps (one jitted reset + lax.scan of steps,
+  the scripted expert acting), timed on a second call."""
+  from wmdagger_jax.sim import env as sim_env
+  from wmdagger_jax.sim import expert, tasks
+  env = sim_env.Env(tasks.get_task(task), image_size=(image, image), render=render, substeps=substeps,
+                    max_episode_steps=10 ** 6)
+  init, act = expert.expert_controller(env, {"waypoint": 0.01, "timing": 0.1})
+
+  def run(keys):
+    s = jax.vmap(env.reset)(keys)
+    c = jax.vmap(init)(keys, s)
+
+    def body(carry, _):
+      s, c = carry
+      a, c = jax.vmap(act)(s, c)
+      return (jax.vmap(env.step)(s, a), c), None
+
+    (s, c), _ = jax.lax.scan(body, (s, c), None, length=steps)
+    img = s.obs["image"].astype(jnp.float32).mean() if render else 0.0
+    return s.obs["pose"].sum() + img
+
+  fn = jax.jit(run)
+  t0 = time.perf_counter()
+  jax.block_until_ready(fn(jax.random.split(jax.random.PRNGKey(0), num_envs)))
+  first = time.perf_counter() - t0
+  t0 = time.perf_counter()
+  jax.block_until_ready(fn(jax.random.split(jax.random.PRNGKey(1), num_envs)))
+  dt = time.perf_counter() - t0
+  return {"task": task, "envs": num_envs, "steps": steps, "image": image if render else 0, "substeps": substeps,
+          "env_steps_per_s": num_envs * steps / dt, "seconds": dt, "first_call_s": first}
+
+
+def bench_policy(config_spec: str, batch: int = 256, calls: int = 200, episodes: int = 0) -> dict:
+  """Chunk latency at batch 1 and chunks/s at `batch` of the config's policy (random weights, unit
+  statistics); with episodes > 0 the evaluation harness's episodes/s (one compile excluded)."""
+  from flax import nnx
+  from wmdagger_jax import configs as wm_configs
+  from wmdagger_jax import policy_training
+  from wmdagger_jax.data import windows
+  cfg = wm_configs.load(config_spec)
+  size = tuple(cfg.sim.image_size)
+  spec = policy_training.model_spec(cfg.policy, size, cfg.data.rotation_repr)
+  graphdef, params = nnx.split(policy_training.build_model(spec, 0))
+  d = windows.action_dim(cfg.data.rotation_repr)
+  unit = {"mean": [0.0] * d, "std": [1.0] * d}
+  meta = {"model": spec, "execute_steps": cfg.policy.execute_steps, "action_mode": cfg.data.action_mode,
+          "rotation_repr": cfg.data.rotation_repr, "flow_steps": cfg.policy.flow_steps,
+          "stats": {"action": unit, "proprio": unit}}
+  policy = policy_training.Policy(graphdef, params, meta)
+  r = np.random.default_rng(0)
+  pose = np.tile(np.array([[0.0, 0.0, 0.1, 0.0, 1.0, 0.0, 0.0]], np.float32), (batch, 1))
+  img = r.integers(0, 256, (batch,) + size + (3,), dtype=np.uint8)
+  one_img, one_pose = jnp.asarray(img[:1]), jnp.asarray(pose[:1])
+  jax.block_until_ready(policy.jitted(one_img, one_pose))
+  lat = []
+  for _ in range(calls):
+    t0 = time.perf_counter()
+    jax.block_until_ready(policy.jitted(one_img, one_pose))
+    lat.append(time.perf_counter() - t0)
+  big_img, big_pose = jnp.asarray(img), jnp.asarray(pose)
+  sec = _time(lambda: policy.jitted(big_img, big_pose), 20)
+  out = {"image_size": list(size), "horizon": spec["horizon"], "head": spec["head"],
+         "latency_ms_p50": 1e3 * float(np.median(lat)), "latency_ms_p99": 1e3 * float(np.percentile(lat, 99)),
+         "batch": batch, "chunks_per_s": batch / sec}
+  if episodes > 0:
+    from wmdagger_jax.sim import env as sim_env
+    from wmdagger_jax.sim import evaluate as sim_evaluate
+    env = sim_env.make_env(cfg.sim, render=True)
+    kw = dict(num_episodes=episodes, seed=0, batch_size=min(cfg.eval.batch_size, episodes),
+              execute_steps=cfg.policy.execute_steps)
+    t0 = time.perf_counter()
+    sim_evaluate.evaluate(policy, env, **kw)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    sim_evaluate.evaluate(policy, env, **dict(kw, seed=1))
+    dt = time.perf_counter() - t0
+    out.update(episodes=episodes, max_episode_steps=cfg.sim.max_episode_steps, episodes_per_s=episodes / dt,
+               evaluate_first_call_s=first)
+  return out
+
+
+def bench_dinov2(batch: int = 256, dtype: str = "float32", steps: int = 10, image: int = 64) -> dict:
+  """Images/s of DINOv2 ViT-S/14 at 224 px (random weights) on uint8 frames of `image` px (resized
+  inside, as the filter does)."""
+  from flax import nnx
+  from wmdagger_jax.models import dinov2
+  cfg = dinov2.Dinov2Config(dtype=dtype)
+  graphdef, state = nnx.split(dinov2.Dinov2(cfg, rngs=nnx.Rngs(0)))
+  frames = jnp.asarray(np.random.default_rng(0).integers(0, 256, (batch, image, image, 3), dtype=np.uint8))
+  fn = jax.jit(dinov2.embed_fn, static_argnums=0)
+  t0 = time.perf_counter()
+  jax.block_until_ready(fn(graphdef, state, frames))
+  first = time.perf_counter() - t0
+  sec = _time(lambda: fn(graphdef, state, frames), steps)
+  return {"dtype": dtype, "batch": batch, "image": image, "images_per_s": batch / sec, "first_call_s": first}
+
+
+COMMANDS = ("world_model", "synthesis", "sim", "policy", "dinov2")
+
+
 def main(argv=None):
+  import sys
+  argv = sys.argv[1:] if argv is None else list(argv)
+  if argv and argv[0] == "synthesis":  # its own flags (aggregation/benchmark.py)
+    from wmdagger_jax.aggregation import benchmark
+    return benchmark.main(argv[1:])
+  if argv and argv[0] in ("sim", "policy", "dinov2"):
+    return _main_other(argv)
+  return _main_world_model(argv)
+
+
+def _main_other(argv):
+  ap = argparse.ArgumentParser(prog="python -m wmdagger_jax.bench")
+  ap.add_argument("what", choices=["sim", "policy", "dinov2"])
+  ap.add_argument("--task", default="push")
+  ap.add_argument("--envs", type=int, nargs="+", default=[64])
+  ap.add_argument("--steps", type=int, default=50)
+  ap.add_argument("--image", type=int, default=64)
+  ap.add_argument("--substeps", type=int, default=10)
+  ap.add_argument("--no-render", action="store_true")
+  ap.add_argument("--config", default="push:gpu")
+  ap.add_argument("--batch", type=int, default=256)
+  ap.add_argument("--episodes", type=int, default=0)
+  ap.add_argument("--dtype", nargs="+", default=["float32", "bfloat16"])
+  a = ap.parse_args(argv)
+  dev = jax.devices()[0]
+  print(f"device: {dev.platform} {getattr(dev, 'device_kind', '')} x{jax.device_count()}, jax {jax.__version__}")
+  if a.what == "sim":
+    res = [bench_sim(a.task, n, a.steps, a.image, not a.no_render, a.substeps) for n in a.envs]
+  elif a.what == "policy":
+    res = [bench_policy(a.config, a.batch, episodes=a.episodes)]
+  else:
+    res = [bench_dinov2(a.batch, dt) for dt in a.dtype]
+  for r in res:
+    print(json.dumps({"what": a.what, "device": getattr(dev, "device_kind", dev.platform), **r}), flush=True)
+  return res
+
+
+def _main_world_model(argv):
   ap = argparse.ArgumentParser(prog="python -m wmdagger_jax.bench")
   ap.add_argument("what", choices=["world_model"])
   ap.add_argument("--size", choices=list(SIZES), default="tiny")

@@ -36,6 +36,7 @@ class Dinov2Config:
   image_size: int = 224
   num_registers: int = 0      # 4 for the with-registers variant
   layer_norm_eps: float = 1e-6
+  dtype: str = "float32"      # compute dtype ("bfloat16" on a GPU: ~2x the images/s); parameters stay float32
 
   @property
   def grid(self) -> int:
@@ -46,16 +47,18 @@ class Dinov2Config:
     return int(self.hidden_size * self.mlp_ratio)
 
 
-def _dense(din, dout, rngs):
-  return nnx.Linear(din, dout, kernel_init=nnx.initializers.truncated_normal(0.02), rngs=rngs)
+def _dense(din, dout, rngs, dtype="float32"):
+  return nnx.Linear(din, dout, kernel_init=nnx.initializers.truncated_normal(0.02), dtype=jnp.dtype(dtype),
+                    param_dtype=jnp.float32, rngs=rngs)
 
 
 class Attention(nnx.Module):
   def __init__(self, cfg: Dinov2Config, rngs: nnx.Rngs):
     d = cfg.hidden_size
     self.num_heads = cfg.num_heads
-    self.query, self.key, self.value = _dense(d, d, rngs), _dense(d, d, rngs), _dense(d, d, rngs)
-    self.out = _dense(d, d, rngs)
+    dt = cfg.dtype
+    self.query, self.key, self.value = _dense(d, d, rngs, dt), _dense(d, d, rngs, dt), _dense(d, d, rngs, dt)
+    self.out = _dense(d, d, rngs, dt)
 
   def __call__(self, x):  # [B, N, D]
     b, n, d = x.shape
@@ -69,18 +72,18 @@ class Attention(nnx.Module):
 
 class Block(nnx.Module):
   def __init__(self, cfg: Dinov2Config, rngs: nnx.Rngs):
-    d = cfg.hidden_size
-    self.norm1 = nnx.LayerNorm(d, epsilon=cfg.layer_norm_eps, rngs=rngs)
+    d, dt = cfg.hidden_size, jnp.dtype(cfg.dtype)
+    self.norm1 = nnx.LayerNorm(d, epsilon=cfg.layer_norm_eps, dtype=dt, param_dtype=jnp.float32, rngs=rngs)
     self.attn = Attention(cfg, rngs)
     self.ls1 = nnx.Param(jnp.ones((d,)))
-    self.norm2 = nnx.LayerNorm(d, epsilon=cfg.layer_norm_eps, rngs=rngs)
-    self.fc1 = _dense(d, cfg.mlp_size, rngs)
-    self.fc2 = _dense(cfg.mlp_size, d, rngs)
+    self.norm2 = nnx.LayerNorm(d, epsilon=cfg.layer_norm_eps, dtype=dt, param_dtype=jnp.float32, rngs=rngs)
+    self.fc1 = _dense(d, cfg.mlp_size, rngs, cfg.dtype)
+    self.fc2 = _dense(cfg.mlp_size, d, rngs, cfg.dtype)
     self.ls2 = nnx.Param(jnp.ones((d,)))
 
   def __call__(self, x):
-    x = x + self.attn(self.norm1(x)) * self.ls1[...]
-    return x + self.fc2(jax.nn.gelu(self.fc1(self.norm2(x)), approximate=False)) * self.ls2[...]
+    x = x + (self.attn(self.norm1(x)) * self.ls1[...]).astype(x.dtype)
+    return x + (self.fc2(jax.nn.gelu(self.fc1(self.norm2(x)), approximate=False)) * self.ls2[...]).astype(x.dtype)
 
 
 class Dinov2(nnx.Module):
@@ -90,13 +93,15 @@ class Dinov2(nnx.Module):
   def __init__(self, cfg: Dinov2Config = Dinov2Config(), *, rngs: nnx.Rngs):
     self.cfg = cfg
     d, p = cfg.hidden_size, cfg.patch_size
-    self.patch_embed = nnx.Conv(3, d, (p, p), (p, p), padding="VALID", rngs=rngs)
+    self.patch_embed = nnx.Conv(3, d, (p, p), (p, p), padding="VALID", dtype=jnp.dtype(cfg.dtype),
+                                param_dtype=jnp.float32, rngs=rngs)
     init = nnx.initializers.truncated_normal(0.02)
     self.cls_token = nnx.Param(init(rngs.params(), (1, 1, d)))
     self.pos_embed = nnx.Param(init(rngs.params(), (1, 1 + cfg.grid * cfg.grid, d)))
     self.register_tokens = nnx.Param(jnp.zeros((1, cfg.num_registers, d)))
     self.blocks = nnx.List([Block(cfg, rngs) for _ in range(cfg.num_layers)])
-    self.norm = nnx.LayerNorm(d, epsilon=cfg.layer_norm_eps, rngs=rngs)
+    self.norm = nnx.LayerNorm(d, epsilon=cfg.layer_norm_eps, dtype=jnp.dtype(cfg.dtype), param_dtype=jnp.float32,
+                              rngs=rngs)
 
   def __call__(self, pixels):
     cfg = self.cfg
@@ -106,13 +111,13 @@ class Dinov2(nnx.Module):
     b = pixels.shape[0]
     x = self.patch_embed(pixels).reshape(b, cfg.grid * cfg.grid, cfg.hidden_size)  # row-major patches
     cls = jnp.broadcast_to(self.cls_token[...], (b, 1, cfg.hidden_size))
-    x = jnp.concatenate([cls, x], axis=1) + self.pos_embed[...]
+    x = (jnp.concatenate([cls.astype(x.dtype), x], axis=1) + self.pos_embed[...]).astype(x.dtype)
     if cfg.num_registers:
-      reg = jnp.broadcast_to(self.register_tokens[...], (b, cfg.num_registers, cfg.hidden_size))
+      reg = jnp.broadcast_to(self.register_tokens[...], (b, cfg.num_registers, cfg.hidden_size)).astype(x.dtype)
       x = jnp.concatenate([x[:, :1], reg, x[:, 1:]], axis=1)
     for blk in self.blocks:
       x = blk(x)
-    return self.norm(x)
+    return self.norm(x).astype(jnp.float32)
 
   def cls(self, pixels):
     return self(pixels)[:, 0]
