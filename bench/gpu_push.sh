@@ -19,11 +19,13 @@ timeout "$LIMIT" python -m wmdagger_jax.train --config push:gpu --workdir "$W" "
   > >(tee "$OUT/train.log" | grep --line-buffered -v "it/s]$" | tail -c 20000) 2> "$OUT/train.err"
 echo "rc=$? wall=$(( $(date +%s) - start ))s" | tee -a "$OUT/train.log"
 tail -c 6000 "$OUT/train.err"
-# small artefacts back: everything except datasets, checkpoints, parameters and shards
+# small artefacts back as one archive (the device tool returns files of at most 16 MB): summaries,
+# reports, figures, the plan and the filter's similarities (for analysis here); no videos, datasets,
+# checkpoints, parameters or shards
 (cd "$W" && find . -type f \( -name '*.json' -o -name '*.jsonl' -o -name '*.md' -o -name '*.png' \
-   -o -name '*.gif' -o -name '*.mp4' -o -name '*.txt' \) -size -8M \
+   -o -name '*.txt' -o -name 'plan.npz' -o -name 'filter.npz' \) -size -8M \
    -not -path '*/checkpoints/*' -not -path '*/ckpt/*' -not -path '*/params/*' -not -path '*/shards/*' \
-   -not -path '*/demos/*' -not -path '*/play/*' | tar -cf - -T - ) | (mkdir -p "$OUT/run" && cd "$OUT/run" && tar -xf -)
-du -sh "$OUT/run"
+   -not -path '*/demos/*' -not -path '*/play/*' -not -path '*/d_virtual/*' | tar -czf "$OUT/run.tgz" -T - )
+ls -la "$OUT/run.tgz"
 for f in "$W"/*/_stage.json; do python -c "
 import json,sys; d=json.load(open('$f')); print('$f'.split('/')[-2], round(d.get('seconds',0),1), json.dumps(d.get('summary',{}))[:600])"; done
