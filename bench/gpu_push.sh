@@ -2,7 +2,8 @@
 # The push comparison on one GPU: the whole pipeline in WORKDIR, then its small artefacts (stage
 # summaries, report, sample images, videos, metrics) copied to $OUT (the device tool's return folder).
 #   bash bench/gpu_push.sh WORKDIR SECONDS [--config.key=value ...]
-# Stage times are in WORKDIR/<stage>/_stage.json ("seconds"); the run resumes if started again.
+# Stage times are in WORKDIR/<stage>/_stage.json ("seconds"); the run resumes if started again. Exits with
+# the pipeline's status, so `gpu_push.sh ... && next` runs next only on a complete run.
 set -u
 W=$1; LIMIT=$2; shift 2
 OUT=${OUT:-/tmp/gpu_push_out}
@@ -17,7 +18,8 @@ PY
 start=$(date +%s)
 timeout "$LIMIT" python -m wmdagger_jax.train --config push:gpu --workdir "$W" "$@" \
   > >(tee "$OUT/train.log" | grep --line-buffered -v "it/s]$" | tail -c 20000) 2> "$OUT/train.err"
-echo "rc=$? wall=$(( $(date +%s) - start ))s" | tee -a "$OUT/train.log"
+rc=$?
+echo "rc=$rc wall=$(( $(date +%s) - start ))s" | tee -a "$OUT/train.log"
 tail -c 6000 "$OUT/train.err"
 # small artefacts back as one archive (the device tool returns files of at most 16 MB): summaries,
 # reports, figures, the plan and the filter's similarities (for analysis here); no videos, datasets,
@@ -29,3 +31,4 @@ tail -c 6000 "$OUT/train.err"
 ls -la "$OUT/run.tgz"
 for f in "$W"/*/_stage.json; do python -c "
 import json,sys; d=json.load(open('$f')); print('$f'.split('/')[-2], round(d.get('seconds',0),1), json.dumps(d.get('summary',{}))[:600])"; done
+exit $rc  # the pipeline's status (124: stopped at SECONDS; run again to resume)
