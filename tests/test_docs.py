@@ -1,5 +1,6 @@
 """Everything the documentation and code comments cite exists in the repository: file paths, relative
-Markdown links and their #anchors; nothing cites files kept outside it (DESIGN.md, STYLE.md, notes/)."""
+Markdown links and their #anchors; nothing cites files kept outside it (a DESIGN.md other than the
+project's docs/DESIGN.md, STYLE.md, notes/)."""
 
 import pathlib
 import re
@@ -8,7 +9,10 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 SKIP = (".git", ".venv", "build", "dist", "runs", "workdirs", ".pytest_cache", "__pycache__")
 PATH = re.compile(r"(?<![\w/.<-])((?:docs|launch|tests|notebooks|configs|wmdagger_jax|bench)/[\w./-]*\.(?:md|py|sh|sbatch|ipynb|toml))")
 LINK = re.compile(r"\]\(([^)\s]+)\)")
-OUTSIDE = re.compile(r"\bDESIGN\.md|\bSTYLE\.md|(?<![\w/])notes/\w+\.md|\.\./shared")
+OUTSIDE = re.compile(r"\bSTYLE\.md|(?<![\w/])notes/\w+\.md|\.\./shared")
+# the project's own design document is docs/DESIGN.md: cited by that path, or by its bare name from a
+# sibling file in docs/; a bare DESIGN.md anywhere else means the one kept outside the repository
+OUTSIDE_DESIGN = re.compile(r"(?<!docs/)\bDESIGN\.md")
 
 
 def _files(scope=("wmdagger_jax", "docs", "launch", "notebooks", "configs", "bench")):
@@ -56,4 +60,8 @@ def test_nothing_cites_files_outside_the_repository():
   hits = [f"{f.relative_to(ROOT)}: {m.group(0)}" for f in _files(scope=("wmdagger_jax", "docs", "launch",
                                                                            "notebooks", "configs", "bench", "tests"))
           if f.name != "test_docs.py" for m in OUTSIDE.finditer(f.read_text(errors="replace"))]
+  hits += [f"{f.relative_to(ROOT)}: {m.group(0)}" for f in _files(scope=("wmdagger_jax", "launch", "notebooks",
+                                                                            "configs", "bench", "tests"))
+           if f.name != "test_docs.py" and f.parent.name != "docs"
+           for m in OUTSIDE_DESIGN.finditer(f.read_text(errors="replace"))]
   assert not hits, "\n".join(hits)

@@ -1,7 +1,7 @@
 """Geometry of the eye-in-hand camera: quaternions, rigid transforms, camera models, pixel rays and
 the paper's Action2Image condition. Pure functions, jit-able and vmappable.
 
-Conventions (docs/design.md):
+Conventions (docs/DESIGN.md):
   * Quaternions are (w, x, y, z), unit norm, Hamilton product, as MuJoCo.
   * A pose is (t [3] metres, q [4]) in the world frame; a 4x4 transform maps local -> world.
   * An action is [t(3), q(4), g(1)]: the commanded end-effector pose and gripper opening in [0, 1].

@@ -1,4 +1,4 @@
-"""The run's report: `report.json` (docs/design.md contract) and `report.md` (tables laid out like the
+"""The run's report: `report.json` (docs/DESIGN.md contract) and `report.md` (tables laid out like the
 paper's, a bar chart of the main comparison and plots of sweeps with 95% intervals, links to videos).
 
 report.json:
@@ -306,7 +306,7 @@ def build_report(config, root, out_dir, log_clip=None) -> dict:
 
 
 def copy_to_workdir(rep: dict, root, md_dir=None) -> None:
-  """DIR/report.json and DIR/report.md (docs/design.md), the latter (md_dir/report.md, default
+  """DIR/report.json and DIR/report.md (docs/DESIGN.md), the latter (md_dir/report.md, default
   DIR/report/) with its links pointing into DIR/report/."""
   root = pathlib.Path(root)
   workdir.write_json(root / "report.json", rep)

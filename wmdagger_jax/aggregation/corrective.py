@@ -6,7 +6,7 @@ motion is at least `min_angle_deg` (the paper: 120 deg, so the recovery directio
 are a deviation phase (k steps along v_d from the pose at m, orientation and gripper held) and a
 recovery phase (k steps back along -v_d) whose last action is exactly the pose at m.
 
-Conventions (docs/design.md): an action is [t(3), q(4) wxyz, g(1)], world frame, metres; `action[t]` is the
+Conventions (docs/DESIGN.md): an action is [t(3), q(4) wxyz, g(1)], world frame, metres; `action[t]` is the
 target that follows observation t. Here:
   - the pose at m is `pivot_action = [pose[m], gripper[m]]` (the state, not the command);
   - the expert's next motion is the translation of action[m+1] relative to the pose at m,

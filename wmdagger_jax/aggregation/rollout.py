@@ -1,6 +1,6 @@
 """Batched world-model rollout of corrective plans, the simulator's ground truth, and the shards.
 
-Alignment (docs/design.md: action[t] is the target commanded after observation t). The synthesised
+Alignment (docs/DESIGN.md: action[t] is the target commanded after observation t). The synthesised
 trajectory is
   frames   I_{m-p+1} .. I_m,  Î_1 .. Î_2k
   actions  a_{m-p+1} .. a_{m-1}, a'_1,  a'_2 .. a'_2k, a_m

@@ -88,7 +88,7 @@ def make_labelled_rollout(env, policy, *, execute_steps: int, max_steps: int):
 
 
 def relabelled_episodes(env, traj: dict, round_index: int) -> list[dict]:
-  """Episodes (docs/design.md) of one batch of labelled rollouts (numpy); a rollout whose simulation
+  """Episodes (docs/DESIGN.md) of one batch of labelled rollouts (numpy); a rollout whose simulation
   diverged (non-finite pose / gripper / label; BENCHMARKS.md) is left out, and collect_round
   counts it."""
   cam = geometry.camera_to_dict(env.camera)

@@ -10,7 +10,7 @@ own values (episode length, ...) live with the task (`sim.tasks.TaskInfo.config`
 changes; the command line (`wmdagger_jax/cli.py`) loads them, applies `--config.KEY=VALUE` overrides
 and reports errors in one line. `validate_config` is run by the pipeline before any stage starts.
 
-Sections (each stage reads its own, docs/design.md):
+Sections (each stage reads its own, docs/DESIGN.md):
   sim, data, tokenizer, world_model, synthesis, filter, policy, eval, run.
 """
 

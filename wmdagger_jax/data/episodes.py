@@ -1,4 +1,4 @@
-"""The in-memory episode (docs/design.md) and the one validation every data entry point runs.
+"""The in-memory episode (docs/DESIGN.md) and the one validation every data entry point runs.
 
 An episode is a plain dict with a leading time axis T:
 

@@ -8,7 +8,7 @@ Position embeddings are stored for ONE input resolution (default 224 px = a 16x1
 the checkpoint's 37x37 grid at conversion time with torch's bicubic kernel, as transformers does at run
 time. Token order: [cls, registers (no position embedding), patches].
 
-Functional use (docs/design.md): `graphdef, state = nnx.split(model)` once, then
+Functional use (docs/DESIGN.md): `graphdef, state = nnx.split(model)` once, then
 `embed_fn(graphdef, state, images)` under `jax.jit`.
 """
 

@@ -16,7 +16,7 @@ Which [t, q, g] places frame i's camera is `spec.condition_source` (`frame_actio
   "pose"    [pose[i], gripper[i]], the frame's own recorded end-effector pose: the ray map of frame i
             describes image i, and the anchor is the pose of the last context frame (the paper's
             "relative to the last context frame"). The default.
-  "action"  action[i], the target commanded after frame i (docs/design.md), i.e. about the pose of frame
+  "action"  action[i], the target commanded after frame i (docs/DESIGN.md), i.e. about the pose of frame
             i+1: every ray map is one step ahead of its image. Measured worse (RESULTS.md); kept so
             that the comparison can be rerun and for datasets whose poses are unreliable.
 The `actions` arguments below are these per-frame vectors, whichever the source.

@@ -2,7 +2,7 @@
 
 A floating two-finger gripper: body "hand" (free joint, gravity-compensated) welded to the mocap
 body "hand_target"; the hand's frame is the tool centre point (TCP), the end-effector pose of the
-project (docs/design.md). An action `[t(3), q(4), g(1)]` is the target TCP pose (world, metres, quaternion
+project (docs/DESIGN.md). An action `[t(3), q(4), g(1)]` is the target TCP pose (world, metres, quaternion
 w,x,y,z) and opening g in [0, 1] (1 open). Each control step moves the mocap towards the target, at
 most `max_speed` m/s and `max_ang_speed` rad/s, interpolated linearly over the physics substeps
 (`lax.scan`); the weld (time constant 10 ms) pulls the hand after it, so the hand reaches the

@@ -5,7 +5,7 @@ steps with a controller (the task's expert, `play.play_controller`, or a replay 
 records, per step t, the observation *before* action t, action t and the sim state before action t
 (so `env.replay_from(sim_state[t], action[t:])` reproduces the episode from step t exactly).
 `to_episodes` cuts each trajectory after its first success (plus `tail` steps) and builds the
-project's episode dicts (docs/design.md).
+project's episode dicts (docs/DESIGN.md).
 """
 
 from __future__ import annotations
@@ -114,7 +114,7 @@ def first_success(success) -> np.ndarray:
 
 def to_episodes(env, traj: dict, *, source: str, tail: int = 3, only_success: bool = True,
                 meta: dict | None = None) -> list[dict]:
-  """Episodes (docs/design.md) from a numpy trajectory batch. Expert episodes end `tail` steps after the
+  """Episodes (docs/DESIGN.md) from a numpy trajectory batch. Expert episodes end `tail` steps after the
   first success (action t = step t's target); play episodes keep all steps."""
   cam = geometry.camera_to_dict(env.camera)
   B, T = traj["action"].shape[:2]

@@ -1,5 +1,5 @@
 """Stage `report`: DIR/report/{report.json, report.md, plots/, videos/, figures/} and copies of
-report.json and report.md at DIR/ (docs/design.md: `DIR/report.json`).
+report.json and report.md at DIR/ (docs/DESIGN.md: `DIR/report.json`).
 
 Inputs: evaluate/results.json (per-method success flags), policy/methods.json (training-set facts),
 the `_stage.json` summaries of every completed upstream stage, evaluate/videos and the stages'
