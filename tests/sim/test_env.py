@@ -52,7 +52,8 @@ def test_hand_follows_action_and_camera_matches_geometry(env, expert_traj):
   """After the gripper settles, obs pose == commanded action pose, and the env camera pose ==
   geometry.camera_pose(action_to_matrix(action), hand_eye)."""
   a = expert_traj["action"][0, 20].copy()
-  s = env.state_from_sim({k: v[0, 20] for k, v in expert_traj["sim_state"].items()})
+  # jitted: op by op, mjx.forward inside state_from_sim takes ~90 s on 2 CPU cores (~5 s compiled)
+  s = jax.jit(env.state_from_sim)({k: v[0, 20] for k, v in expert_traj["sim_state"].items()})
   step = jax.jit(env.step)
   for _ in range(6):
     s = step(s, a)
