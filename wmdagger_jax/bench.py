@@ -268,10 +268,16 @@ COMMANDS = ("world_model", "synthesis", "sim", "policy", "dinov2")
 def main(argv=None):
   argv = sys.argv[1:] if argv is None else list(argv)
   parallel.configure_xla()  # this entry point's one side effect, before JAX starts its backends
-  if argv and argv[0] == "synthesis":  # its own flags (aggregation/benchmark.py)
+  if not argv or argv[0] in ("-h", "--help"):
+    print(f"usage: python -m wmdagger_jax.bench {{{','.join(COMMANDS)}}} [flags]\n"
+          f"  python -m wmdagger_jax.bench COMMAND --help lists a command's flags")
+    return None
+  if argv[0] not in COMMANDS:
+    raise SystemExit(f"python -m wmdagger_jax.bench: unknown command {argv[0]!r}; expected one of {', '.join(COMMANDS)}")
+  if argv[0] == "synthesis":  # its own flags (aggregation/benchmark.py)
     from wmdagger_jax.aggregation import benchmark  # lazy: ml_collections (the config), see the module docstring
     return benchmark.main(argv[1:])
-  if argv and argv[0] in ("sim", "policy", "dinov2"):
+  if argv[0] in ("sim", "policy", "dinov2"):
     return _main_other(argv)
   return _main_world_model(argv)
 
