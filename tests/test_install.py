@@ -47,6 +47,9 @@ def test_ci_test_command_uses_the_constraints():
   readme = (ROOT / "README.md").read_text()
   block = readme.split("<!-- test-command -->", 1)[1].split("```", 2)[1]
   assert re.search(r"pip install -c constraints\.txt -e \"\.\[test,umi\]\"", block), block
+  if re.search(r"pytest .* -n \d", block):  # xdist workers: the plugin comes with the test extra
+    test_extra = {canonicalize_name(Requirement(r).name) for r in _pyproject()["project"]["optional-dependencies"]["test"]}
+    assert "pytest-xdist" in test_extra, block
 
 
 def test_declared_extras_and_imports():
