@@ -44,29 +44,12 @@ def make_config(size=32, tok_steps=400, wm_steps=1500, injection="concat", batch
 
 
 def flow_loss_gap(wm, params, win, rows, camera, hand_eye, lams=(0.3, 0.6, 0.9), seeds=3) -> dict:
-  """Held-out rectified-flow loss (latent velocity MSE) at fixed noise levels with true / shuffled / zero
-  actions: the most direct measure of whether the DiT's velocity uses the condition."""
-  import jax
-  import jax.numpy as jnp
-  from wmdagger_jax import flow
-  p = wm.spec.context_frames
-  lat = jnp.asarray(win.latents[win.grid[rows]])
-  acts = win.actions[rows]
-  variants = {"true": acts, "shuffled": acts[np.roll(np.arange(len(rows)), max(1, len(rows) // 2))],
-              "zero": np.repeat(acts[:, p - 1:p], acts.shape[1], axis=1)}
-  dit = wm.dit(params["dit"])
-
-  @jax.jit
-  def loss(a, lam, key):
-    cond = wm.scaled_conditions(a, camera, hand_eye)
-    x = lat[:, p:]
-    eps = jax.random.normal(key, x.shape)
-    z = jnp.concatenate([lat[:, :p], flow.interpolate(x, eps, jnp.full((len(rows),), lam))], axis=1)
-    lam_frames = jnp.concatenate([jnp.zeros((len(rows), p)), jnp.full((len(rows), x.shape[1]), lam)], axis=1)
-    return flow.flow_loss(dit(z, cond, lam_frames)[:, p:], x, eps).mean()
-
-  return {f"flow_loss_{name}_lam{lam}": round(float(np.mean([loss(a, lam, jax.random.key(k)) for k in range(seeds)])), 4)
-          for lam in lams for name, a in variants.items()}
+  """Held-out rectified-flow loss at fixed noise levels with true / shuffled / zero actions (the
+  library's training.world_model.flow_loss_gap, all three variants), rounded to 4 decimals."""
+  from wmdagger_jax.training import world_model as wm_training
+  gap = wm_training.flow_loss_gap(wm, params, win, rows, camera, hand_eye, lams=lams, seeds=seeds,
+                                  variants=wm_training.FLOW_GAP_VARIANTS)
+  return {k: round(v, 4) for k, v in gap.items()}
 
 
 def run(out, *, injection="concat", tok_steps=400, wm_steps=1500, train_episodes=24, steps_per_episode=48,

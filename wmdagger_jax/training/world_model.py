@@ -124,16 +124,25 @@ def evaluate_condition(wm: WorldModel, params, win: LatentWindows, rows: np.ndar
   return out
 
 
+FLOW_GAP_VARIANTS = ("true", "shuffled", "zero")
+
+
 def flow_loss_gap(wm: WorldModel, params, win: LatentWindows, rows: np.ndarray, camera, hand_eye,
-                  lams=(0.5, 0.9), seeds: int = 2) -> dict:
+                  lams=(0.5, 0.9), seeds: int = 2, variants: tuple[str, ...] = ("true", "zero")) -> dict:
   """Held-out rectified-flow loss (velocity MSE of the normalised latents) at fixed noise levels lambda,
-  with the windows' true per-frame vectors and with zero motion (every vector = the anchor's): the most
-  direct measure of how much the DiT's velocity uses the condition (sampled frames can look alike
-  while this already differs). Returns {"flow_loss_true_lam0.5": ..., "flow_loss_zero_lam0.5": ...}."""
+  with the windows' true per-frame vectors, with zero motion (every vector = the anchor's) and, if
+  asked, with the vectors of other windows ("shuffled": rolled by half the rows): the most direct
+  measure of how much the DiT's velocity uses the condition (sampled frames can look alike while this
+  already differs). Returns {"flow_loss_true_lam0.5": ..., "flow_loss_zero_lam0.5": ...}."""
+  unknown = set(variants) - set(FLOW_GAP_VARIANTS)
+  if unknown:
+    raise ValueError(f"flow_loss_gap: unknown variants {sorted(unknown)}; expected some of {FLOW_GAP_VARIANTS}")
   p = wm.spec.context_frames
   lat = jnp.asarray(win.latents[win.grid[rows]])
   acts = win.actions[rows]
-  variants = {"true": acts, "zero": np.repeat(acts[:, p - 1:p], acts.shape[1], axis=1)}
+  every = {"true": acts, "shuffled": acts[np.roll(np.arange(len(rows)), max(1, len(rows) // 2))],
+           "zero": np.repeat(acts[:, p - 1:p], acts.shape[1], axis=1)}
+  variants = {name: every[name] for name in variants}
   dit = wm.dit(params["dit"])
 
   @jax.jit
