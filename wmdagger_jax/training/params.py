@@ -3,10 +3,12 @@
     model = init_module(lambda: VAE(spec, rngs=nnx.Rngs(seed)))   # initialised, one XLA compile
     save_params(out_dir / "params", ema_params)                    # an orbax StandardCheckpointer folder
     params = load_params(out_dir / "params", like)                 # onto like's structure (and shardings)
+    meta = read_meta(stage_dir, "tokenizer.json", "tokenizer")     # a trained model's metadata JSON
 """
 
 from __future__ import annotations
 
+import json
 import pathlib
 from typing import Callable
 
@@ -52,3 +54,12 @@ def load_params(path, params_like):
     raise FileNotFoundError(f"no parameters at {path}")
   with ocp.StandardCheckpointer() as ck:
     return ck.restore(path, checkpoint.abstract_like(params_like))
+
+
+def read_meta(stage_dir, meta_file: str, stage: str) -> dict:
+  """The metadata JSON `meta_file` a training wrote beside its params/ in stage_dir;
+  FileNotFoundError naming the file and the stage to run when it is not there."""
+  meta_path = pathlib.Path(stage_dir) / meta_file
+  if not meta_path.exists():
+    raise FileNotFoundError(f"{meta_path} does not exist: run the {stage} stage first")
+  return json.loads(meta_path.read_text())

@@ -12,7 +12,6 @@ On disk (out_dir):
 
 from __future__ import annotations
 
-import json
 import pathlib
 from typing import Callable
 
@@ -32,10 +31,7 @@ META_FILE = "tokenizer.json"
 def load_tokenizer(stage_dir) -> tuple[VAE, LatentStats]:
   """(VAE module with the trained EMA weights, LatentStats) from a trained tokenizer's directory."""
   stage_dir = pathlib.Path(stage_dir)
-  meta_path = stage_dir / META_FILE
-  if not meta_path.exists():
-    raise FileNotFoundError(f"{meta_path} does not exist: run the tokenizer stage first")
-  meta = json.loads(meta_path.read_text())
+  meta = params_lib.read_meta(stage_dir, META_FILE, "tokenizer")
   spec = TokenizerSpec.from_dict(meta["spec"])
   model = params_lib.abstract_module(lambda: VAE(spec, rngs=nnx.Rngs(0)))  # structure only: no initializer runs
   nnx.update(model, params_lib.load_params(stage_dir / "params", nnx.state(model, nnx.Param)))

@@ -16,7 +16,6 @@ The DMD-style baseline trains its single-frame generator with the same function 
 from __future__ import annotations
 
 import dataclasses
-import json
 import pathlib
 from typing import Callable
 
@@ -237,10 +236,7 @@ def train_world_model(config, episodes, tokenizer_dir, out_dir, *, log: Callable
 def load_world_model(stage_dir, tokenizer_dir):
   """(WorldModel, params {"tokenizer", "dit"}, Camera, hand_eye [4,4]) from completed stage dirs."""
   stage_dir = pathlib.Path(stage_dir)
-  meta_path = stage_dir / META_FILE
-  if not meta_path.exists():
-    raise FileNotFoundError(f"{meta_path} does not exist: run the world_model stage first")
-  meta = json.loads(meta_path.read_text())
+  meta = params_lib.read_meta(stage_dir, META_FILE, "world_model")
   spec = WorldModelSpec.from_dict(meta["spec"])
   wm = WorldModel(spec, LatentStats.from_dict(meta["latent_stats"]), np.asarray(meta["cond_scale"], np.float32))
   vae, _ = load_tokenizer(tokenizer_dir)
