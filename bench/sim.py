@@ -35,12 +35,7 @@ def bench(task: str, num_envs: int, steps: int, image: int, render: bool, subste
 
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  p.add_argument("--task", default="push")
-  p.add_argument("--envs", type=int, nargs="+", default=[64])
-  p.add_argument("--steps", type=int, default=50)
-  p.add_argument("--image", type=int, default=64)
-  p.add_argument("--substeps", type=int, default=10)
-  p.add_argument("--no-render", action="store_true")
+  wm_bench.add_sim_arguments(p)
   a = p.parse_args(argv)
   for n in a.envs:
     print(json.dumps(bench(a.task, n, a.steps, a.image, not a.no_render, a.substeps)), flush=True)

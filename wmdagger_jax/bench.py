@@ -282,15 +282,20 @@ def main(argv=None):
   return _main_world_model(argv)
 
 
-def _main_other(argv):
-  ap = argparse.ArgumentParser(prog="python -m wmdagger_jax.bench")
-  ap.add_argument("what", choices=["sim", "policy", "dinov2"])
+def add_sim_arguments(ap: argparse.ArgumentParser) -> None:
+  """The sim command's flags (bench_sim's arguments), also those of bench/sim.py."""
   ap.add_argument("--task", default="push")
   ap.add_argument("--envs", type=int, nargs="+", default=[64])
   ap.add_argument("--steps", type=int, default=50)
   ap.add_argument("--image", type=int, default=64)
   ap.add_argument("--substeps", type=int, default=10)
   ap.add_argument("--no-render", action="store_true")
+
+
+def _main_other(argv):
+  ap = argparse.ArgumentParser(prog="python -m wmdagger_jax.bench")
+  ap.add_argument("what", choices=["sim", "policy", "dinov2"])
+  add_sim_arguments(ap)
   ap.add_argument("--config", default="push:gpu")
   ap.add_argument("--batch", type=int, default=256)
   ap.add_argument("--episodes", type=int, default=0)
