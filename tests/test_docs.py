@@ -57,11 +57,11 @@ def test_cited_paths_exist():
 
 
 def test_nothing_cites_files_outside_the_repository():
-  hits = [f"{f.relative_to(ROOT)}: {m.group(0)}" for f in _files(scope=("wmdagger_jax", "docs", "launch",
-                                                                           "notebooks", "configs", "bench", "tests"))
-          if f.name != "test_docs.py" for m in OUTSIDE.finditer(f.read_text(errors="replace"))]
-  hits += [f"{f.relative_to(ROOT)}: {m.group(0)}" for f in _files(scope=("wmdagger_jax", "launch", "notebooks",
-                                                                            "configs", "bench", "tests"))
-           if f.name != "test_docs.py" and f.parent.name != "docs"
-           for m in OUTSIDE_DESIGN.finditer(f.read_text(errors="replace"))]
+  hits = []
+  for f in _files(scope=("wmdagger_jax", "docs", "launch", "notebooks", "configs", "bench", "tests")):
+    if f.name == "test_docs.py":
+      continue
+    text = f.read_text(errors="replace")
+    patterns = (OUTSIDE,) if f.relative_to(ROOT).parts[0] == "docs" else (OUTSIDE, OUTSIDE_DESIGN)
+    hits += [f"{f.relative_to(ROOT)}: {m.group(0)}" for pat in patterns for m in pat.finditer(text)]
   assert not hits, "\n".join(hits)
