@@ -2,9 +2,10 @@
 # Issue 15's levers on one GPU, one after another on a workdir that already holds a complete push run
 # (bench/gpu_push.sh): each variant re-runs only the stages its config changes (run.overwrite=True),
 # then its small outputs go to $OUT/levers.tgz at once, so a call stopped at its limit still returns
-# what finished. A method's policy is reused only when no stage upstream of the policy stage changed
-# (pipeline.method_fingerprint): a filter variant retrains BC too, so list in each variant's
-# eval.methods only the methods the variant changes.
+# what finished. A method's policy is reused only when none of the stages it reads changed
+# (pipeline.method_fingerprint, Method.reads): BC and DAgger read only collect and are reused by every
+# variant that leaves collect alone; any other method is retrained when an upstream stage changed, so
+# list in each variant's eval.methods only the methods the variant changes.
 #   bash bench/gpu_levers.sh WORKDIR SECONDS "TAG --config.a=1 ..." "TAG2 --config.b=2 ..." ...
 # The variants share the common arguments in $LEVER_ARGS (e.g. the eval.methods, num_demos); $CONFIG
 # (default push:gpu) names the base config.

@@ -48,6 +48,17 @@ def test_an_incomplete_stage_is_refused_naming_it(tmp_path):
     RunDir(tmp_path).results()
 
 
+def test_a_reader_limited_to_some_stages_is_refused_the_others(synthetic):
+  wd, (demos, *_rest) = synthetic
+  run = RunDir(wd, reader="method 'bc'", allowed=("collect",))
+  assert len(run.demos()) == len(demos)  # collect: allowed
+  with pytest.raises(StageError, match=r"method 'bc' declares that it reads only \('collect',\), but asked for "
+                                       r"the outputs of 'filter'"):
+    run.d_virtual()
+  with pytest.raises(StageError, match="'synthesize'"):
+    run.plan()
+
+
 def test_stages_of_another_run_with_the_same_fingerprint_are_linked(tmp_path):
   cfg, specs = load_config(), make_specs(type("Calls", (), {"log": []})())
   pipeline.run(cfg, tmp_path / "a", specs=specs, echo=lambda m: None)

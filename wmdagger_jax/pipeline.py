@@ -156,16 +156,26 @@ def _fingerprint(name: str, seed, section_values: dict, dep_fps: dict) -> str:
   return hashlib.sha256(blob).hexdigest()[:16]
 
 
-def method_fingerprint(config, stage_name: str, method: str, specs: dict[str, StageSpec] | None = None) -> str:
+def method_fingerprint(config, stage_name: str, method: str, specs: dict[str, StageSpec] | None = None, *,
+                       reads: tuple[str, ...] | None = None) -> str:
   """The fingerprint `stage_name` would have in a run of `config` with eval.methods = `method` alone.
 
   The per-method stages (policy, evaluate) store it with each method's outputs, so a run whose
   eval.methods gains or loses a method (re-run with run.overwrite=True) reuses every method whose
-  inputs did not change instead of training and evaluating it again."""
+  inputs did not change instead of training and evaluating it again. reads (`Method.reads`): the
+  stages the method's training set comes from, in place of the policy stage's inputs; e.g. BC's
+  ("collect",) keeps its fingerprint whatever the world model, synthesis or filter do."""
   cfg = config.copy_and_resolve_references()
   cfg.unlock()
   cfg.eval.methods = method
-  return fingerprints(cfg, registered_stages() if specs is None else specs)[stage_name]
+  specs = dict(registered_stages() if specs is None else specs)
+  if reads is not None:
+    unknown = set(reads) - set(wm_config.STAGES)
+    if unknown:
+      raise ValueError(f"method {method!r}: reads={tuple(reads)!r} names unknown stages {sorted(unknown)}; "
+                       f"expected some of {wm_config.STAGES}")
+    specs["policy"] = dataclasses.replace(specs["policy"], deps=tuple(reads))
+  return fingerprints(cfg, specs)[stage_name]
 
 
 def _diff(old: dict, new: dict) -> list[str]:

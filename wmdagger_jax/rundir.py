@@ -61,9 +61,12 @@ def load_episodes(d: pathlib.Path, what: str) -> list[dict]:
 class RunDir:
   """The artefacts of the run directory `root` (module docstring). Loaded models are cached."""
 
-  def __init__(self, root, *, reader: str | None = None):
+  def __init__(self, root, *, reader: str | None = None, allowed: Iterable[str] | None = None):
+    """reader: who reads (named in errors); allowed: the only stages it may read (None: any), e.g. a
+    method's declared `Method.reads`."""
     self.root = pathlib.Path(root)
     self.reader = reader
+    self.allowed = None if allowed is None else tuple(allowed)
     self._cache: dict = {}
 
   def __repr__(self) -> str:
@@ -71,7 +74,10 @@ class RunDir:
 
   # -------------------------------------------------------------------------------- stages
   def stage_dir(self, stage: str) -> pathlib.Path:
-    """DIR/<stage>, complete; StageError otherwise."""
+    """DIR/<stage>, complete; StageError otherwise, or when `stage` is not one this reader may read."""
+    if self.allowed is not None and stage not in self.allowed:
+      raise StageError(f"{self.reader or 'this reader'} declares that it reads only {self.allowed}, but asked for "
+                       f"the outputs of {stage!r}: add {stage!r} to its reads (its reuse key must cover them)")
     d = self.root / stage
     if not (d / pipeline.MARKER).exists():
       who = f"stage {self.reader!r} needs" if self.reader else "this needs"

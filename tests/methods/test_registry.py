@@ -42,3 +42,23 @@ def test_each_method_declares_what_the_rest_reads():
     methods.Method("x", label="x", help="x", table="appendix", build=lambda inputs: ([], {}))
   with pytest.raises(ValueError, match="ablates"):
     methods.Method("x", label="x", help="x", table="ablation", build=lambda inputs: ([], {}))
+  with pytest.raises(ValueError, match="nested run"):
+    methods.Method("x", label="x", help="x", table="main", build=lambda inputs: ([], {}),
+                   overrides={"synthesis.min_angle_deg": 0.0}, reads=("collect",))
+  # the methods trained on the demos alone (and the expert's labels) declare it: their policies are
+  # reused whatever the world model, the synthesis or the filter do
+  assert {n for n, m in methods.REGISTRY.items() if m.reads == ("collect",)} == {"bc", "dagger_oracle"}
+
+
+def test_a_methods_reuse_key_covers_the_stages_it_reads():
+  from wmdagger_jax import pipeline
+  cfg = wm_config.base_config("push", "tiny")
+  other = cfg.copy_and_resolve_references()
+  other.synthesis.num_samples += 1  # synthesize, filter change; collect does not
+  for stage in ("policy", "evaluate"):
+    key = lambda c, m: pipeline.method_fingerprint(c, stage, m, reads=methods.get(m).reads)  # noqa: E731
+    assert key(cfg, "bc") == key(other, "bc")
+    assert key(cfg, "wm_dagger") != key(other, "wm_dagger")
+    assert key(cfg, "bc") != key(cfg, "wm_dagger")
+  with pytest.raises(ValueError, match=r"reads=\('nope',\) names unknown stages \['nope'\]"):
+    pipeline.method_fingerprint(cfg, "policy", "bc", reads=("nope",))

@@ -45,7 +45,7 @@ def _upstream_specs(wd):
 
   return {"collect": pipeline.StageSpec("collect", collect, ("seed",), ()),
           "synthesize": pipeline.StageSpec("synthesize", copy("synthesize"), ("seed",), ("collect",)),
-          "filter": pipeline.StageSpec("filter", copy("filter"), ("seed",), ("collect", "synthesize"))}, made
+          "filter": pipeline.StageSpec("filter", copy("filter"), ("seed", "filter"), ("collect", "synthesize"))}, made
 
 
 def open_loop_harness(demos):
@@ -145,6 +145,17 @@ def test_policy_evaluate_report_stages(tmp_path, monkeypatch):
   assert json.loads((tmp_path / "evaluate" / "results.json").read_text())["methods"]["bc"] == results["methods"]["bc"]
   assert (tmp_path / "evaluate" / "videos" / "bc_0.mp4").exists()
   assert not (tmp_path / "policy" / "wm_dagger").exists() and not (tmp_path / "evaluate" / "videos" / "wm_dagger_0.mp4").exists()
+
+  # an upstream stage changed (the filter's config): bc reads only collect (Method.reads), so it is
+  # linked again; the method that reads the filter is trained and evaluated again
+  trained.clear(), evaluated.clear()
+  cfg3 = cfg2.copy_and_resolve_references()
+  cfg3.filter.quantile = 0.25
+  res = pipeline.run(cfg3, tmp_path, specs=specs, echo=lambda m: None)
+  assert res["filter"] == res["policy"] == res["evaluate"] == "done"
+  assert trained == evaluated == ["wm_dagger_no_filter"]
+  assert sorted(p.stat().st_ino for p in (tmp_path / "policy" / "bc" / "params").rglob("*") if p.is_file()) == bc_params
+  assert json.loads((tmp_path / "policy" / "methods.json").read_text())["bc"]["reused"]
 
 
 @pytest.mark.slow

@@ -37,7 +37,9 @@ class Method:
   tasks: the tasks it can run; build(inputs) -> (training episodes, facts for the report);
   overrides: {dotted key: value} of a nested run it is built from; ablates: the method an ablation
   removes a part of (its full row in the ablation table); outputs: what it writes in the policy
-  stage's directory besides <name>/ (linked with it when reused)."""
+  stage's directory besides <name>/ (linked with it when reused); reads: the stages whose outputs its
+  build reads, when fewer than all the policy stage's inputs (its policy is then reused across runs
+  that change only other stages, and its RunDir refuses any other stage); None: every one."""
 
   name: str
   label: str
@@ -48,6 +50,7 @@ class Method:
   overrides: dict = dataclasses.field(default_factory=dict)
   ablates: str = ""
   outputs: tuple[str, ...] = ()
+  reads: tuple[str, ...] | None = None
 
   def __post_init__(self):
     if self.table not in TABLES:
@@ -58,3 +61,6 @@ class Method:
     if bool(self.ablates) != (self.table == "ablation"):
       raise ValueError(f"method {self.name!r}: an ablation (table='ablation') names the method it ablates, "
                        f"and only an ablation does")
+    if self.reads is not None and self.overrides:
+      raise ValueError(f"method {self.name!r}: a method built from a nested run (overrides) reads that run's "
+                       f"stages; it cannot also declare reads={self.reads!r}")

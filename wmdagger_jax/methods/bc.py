@@ -11,4 +11,5 @@ def build(inputs: Inputs) -> tuple[list, dict]:
 
 
 METHODS = (Method("bc", label="Standard BC", help="behaviour cloning on the demos D only (the paper's Standard BC)",
-                  table="main", build=build),)
+                  table="main", build=build,
+                  reads=("collect",)),)

@@ -17,6 +17,6 @@ def build(inputs: Inputs) -> tuple[list, dict]:
 
 
 METHODS = (Method("dagger_oracle", label="DAgger (oracle expert)", table="main", build=build, outputs=(ROUNDS_DIR,),
-                  tasks=sim_tasks.state_labeller_tasks(),
+                  reads=("collect",), tasks=sim_tasks.state_labeller_tasks(),
                   help="DAgger with the scripted expert labelling the policy's states "
                        f"({', '.join(sim_tasks.state_labeller_tasks())})"),)

@@ -77,14 +77,19 @@ def train_methods(ctx, names) -> dict:
   for name in names:
     method = methods.get(name)
     mdir = ctx.out_dir / name
-    key = pipeline.method_fingerprint(ctx.config, ctx.name, name)
+    key = pipeline.method_fingerprint(ctx.config, ctx.name, name, reads=method.reads)
     reused = not (mdir / policy_lib.META_FILE).exists() and _reusable(ctx, method, key)
     if (mdir / policy_lib.META_FILE).exists():  # completed before an interrupt, or reused
       meta = json.loads((mdir / policy_lib.META_FILE).read_text())
       out[name] = {**meta.get("data", {}), **meta["summary"], **({"reused": True} if reused else {})}
       continue
     t0 = time.time()
-    inputs = dataclasses.replace(base, run=run_variant(ctx, method)) if method.overrides else base
+    if method.overrides:
+      inputs = dataclasses.replace(base, run=run_variant(ctx, method))
+    elif method.reads is not None:  # the stages its reuse key covers, and no other
+      inputs = dataclasses.replace(base, run=RunDir(ctx.workdir, reader=f"method {name!r}", allowed=method.reads))
+    else:
+      inputs = base
     episodes, facts = method.build(inputs)
     log = lambda step, values, m=name: ctx.log.write(f"policy.{m}", step, values)  # noqa: E731
     prog = lambda **kw: ctx.progress(**{**kw, "desc": f"{name} {kw.get('desc', '')}".strip()})  # noqa: E731
