@@ -2,11 +2,13 @@
 # Issue 19's figures on one GPU in one device call, each benchmark in its own process with its own
 # timeout, every line appended to $OUT/bench.log as it is printed (a call stopped at its limit still
 # returns what finished). Stops starting new benchmarks SECONDS after it began.
-#   bash bench/gpu_throughput.sh SECONDS
+#   bash bench/gpu_throughput.sh SECONDS [TAG ...]
+# TAGs pick benchmarks and their order (default: all, in the order below): wm, wm_xla, dinov2, policy,
+# sim, wm_b128, wm_d4, wm_sample, wm_w768.
 # The world-model rows are the pipeline's gpu size (384 x 8, patch 2, 1152 tokens a clip, batch 64)
 # under variants: XLA vs cuDNN attention, batch 128, depth 4 (per-layer vs fixed cost), width 768.
 set -u
-LIMIT=${1:-480}
+LIMIT=${1:?usage: bash bench/gpu_throughput.sh SECONDS [TAG ...]}
 OUT=${OUT:-/tmp/gpu_throughput_out}
 mkdir -p "$OUT"
 LOG="$OUT/bench.log"
@@ -22,13 +24,24 @@ b() {  # b SECONDS ARGS...: one benchmark, skipped when the deadline is near
     | tee -a "$LOG"
   echo "   (${PIPESTATUS[0]}: $(( $(date +%s) - s )) s)" | tee -a "$LOG"
 }
-b 90 world_model --size gpu --skip-sample --steps 40
-b 90 world_model --size gpu --skip-sample --steps 40 --attention-impl xla
-b 60 dinov2 --batch 512 --dtype bfloat16 float32
-b 150 policy --config push:gpu --batch 256 --episodes 256
-b 120 sim --envs 4096 --steps 50
-b 90 world_model --size gpu --skip-sample --steps 40 --attention-impl cudnn --set batch_size=128
-b 90 world_model --size gpu --skip-sample --steps 40 --attention-impl cudnn --set depth=4
-b 90 world_model --size gpu --steps 10 --attention-impl cudnn
-b 90 world_model --size gpu --skip-sample --steps 40 --attention-impl cudnn --set hidden_size=768 --set num_heads=12
+declare -A B=(
+  [wm]="90 world_model --size gpu --skip-sample --steps 40"
+  [wm_xla]="90 world_model --size gpu --skip-sample --steps 40 --attention-impl xla"
+  [dinov2]="60 dinov2 --batch 512 --dtype bfloat16 float32"
+  [policy]="150 policy --config push:gpu --batch 256 --episodes 256"
+  [policy_latency]="60 policy --config push:gpu --batch 256"
+  [sim]="120 sim --envs 4096 --steps 50"
+  [wm_b128]="90 world_model --size gpu --skip-sample --steps 40 --attention-impl cudnn --set batch_size=128"
+  [wm_d4]="90 world_model --size gpu --skip-sample --steps 40 --attention-impl cudnn --set depth=4"
+  [wm_sample]="90 world_model --size gpu --steps 10 --attention-impl cudnn"
+  [wm_w768]="90 world_model --size gpu --skip-sample --steps 40 --attention-impl cudnn --set hidden_size=768 --set num_heads=12"
+)
+shift
+tags=("$@")
+(( ${#tags[@]} )) || tags=(wm wm_xla dinov2 policy sim wm_b128 wm_d4 wm_sample wm_w768)
+for tag in "${tags[@]}"; do
+  if [[ -z "${B[$tag]:-}" ]]; then echo "unknown benchmark tag $tag; expected one of ${!B[*]}" | tee -a "$LOG"; exit 2; fi
+  # shellcheck disable=SC2086  # the entry's words on purpose
+  b ${B[$tag]}
+done
 echo "done" | tee -a "$LOG"
