@@ -47,6 +47,7 @@ from typing import Any, Callable, Iterable
 from tqdm.auto import tqdm
 
 from wmdagger_jax import config as wm_config
+from wmdagger_jax import methods as methods_registry
 from wmdagger_jax import metrics as wm_metrics
 from wmdagger_jax import workdir as wm_workdir
 from wmdagger_jax.workdir import StageError, WorkdirInUse, link_outputs  # noqa: F401  (re-exported)
@@ -156,19 +157,19 @@ def _fingerprint(name: str, seed, section_values: dict, dep_fps: dict) -> str:
   return hashlib.sha256(blob).hexdigest()[:16]
 
 
-def method_fingerprint(config, stage_name: str, method: str, specs: dict[str, StageSpec] | None = None, *,
-                       reads: tuple[str, ...] | None = None) -> str:
+def method_fingerprint(config, stage_name: str, method: str, specs: dict[str, StageSpec] | None = None) -> str:
   """The fingerprint `stage_name` would have in a run of `config` with eval.methods = `method` alone.
 
   The per-method stages (policy, evaluate) store it with each method's outputs, so a run whose
   eval.methods gains or loses a method (re-run with run.overwrite=True) reuses every method whose
-  inputs did not change instead of training and evaluating it again. reads (`Method.reads`): the
-  stages the method's training set comes from, in place of the policy stage's inputs; e.g. BC's
-  ("collect",) keeps its fingerprint whatever the world model, synthesis or filter do."""
+  inputs did not change instead of training and evaluating it again. A method that declares the
+  stages its training set comes from (`Method.reads`) has those in place of the policy stage's
+  inputs; e.g. BC's ("collect",) keeps its fingerprint whatever the world model, synthesis or filter do."""
   cfg = config.copy_and_resolve_references()
   cfg.unlock()
   cfg.eval.methods = method
   specs = dict(registered_stages() if specs is None else specs)
+  reads = methods_registry.get(method).reads
   if reads is not None:
     unknown = set(reads) - set(wm_config.STAGES)
     if unknown:

@@ -50,15 +50,17 @@ def test_each_method_declares_what_the_rest_reads():
   assert {n for n, m in methods.REGISTRY.items() if m.reads == ("collect",)} == {"bc", "dagger_oracle"}
 
 
-def test_a_methods_reuse_key_covers_the_stages_it_reads():
+def test_a_methods_reuse_key_covers_the_stages_it_reads(monkeypatch):
   from wmdagger_jax import pipeline
   cfg = wm_config.base_config("push", "tiny")
   other = cfg.copy_and_resolve_references()
   other.synthesis.num_samples += 1  # synthesize, filter change; collect does not
   for stage in ("policy", "evaluate"):
-    key = lambda c, m: pipeline.method_fingerprint(c, stage, m, reads=methods.get(m).reads)  # noqa: E731
+    key = lambda c, m: pipeline.method_fingerprint(c, stage, m)  # noqa: E731
     assert key(cfg, "bc") == key(other, "bc")
     assert key(cfg, "wm_dagger") != key(other, "wm_dagger")
     assert key(cfg, "bc") != key(cfg, "wm_dagger")
+  bad = methods.Method("nope_reader", label="x", help="x", table="main", build=lambda inputs: ([], {}), reads=("nope",))
+  monkeypatch.setitem(methods.REGISTRY, bad.name, bad)
   with pytest.raises(ValueError, match=r"reads=\('nope',\) names unknown stages \['nope'\]"):
-    pipeline.method_fingerprint(cfg, "policy", "bc", reads=("nope",))
+    pipeline.method_fingerprint(cfg, "policy", "nope_reader")

@@ -24,7 +24,7 @@ from typing import Callable
 import numpy as np
 
 from wmdagger_jax import config as wm_config
-from wmdagger_jax import methods, pipeline, rundir, stats, video, workdir
+from wmdagger_jax import pipeline, rundir, stats, video, workdir
 from wmdagger_jax.sim import env as sim_env
 from wmdagger_jax.sim import evaluate as sim_evaluate
 from wmdagger_jax.training import policy as policy_lib
@@ -111,7 +111,6 @@ def run(ctx) -> dict:
   res = evaluate_methods(ctx.config, ctx.input_dir("policy"), ctx.out_dir, harness,
                          log=lambda m, v: ctx.log.write(f"evaluate.{m}", 0, v), progress=ctx.progress,
                          reuse_dir=None if ctx.rerun else ctx.workdir / ctx.name,  # the last complete one
-                         reuse_key=lambda m: pipeline.method_fingerprint(ctx.config, ctx.name, m,
-                                                                       reads=methods.get(m).reads),
+                         reuse_key=lambda m: pipeline.method_fingerprint(ctx.config, ctx.name, m),
                          log_clip=lambda m, i, clip: ctx.log.clip("evaluate", f"rollout_{m}_{i}", clip))
   return {m: stats.success_summary(r["success"]) for m, r in res["methods"].items()}

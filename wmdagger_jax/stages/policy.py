@@ -77,7 +77,7 @@ def train_methods(ctx, names) -> dict:
   for name in names:
     method = methods.get(name)
     mdir = ctx.out_dir / name
-    key = pipeline.method_fingerprint(ctx.config, ctx.name, name, reads=method.reads)
+    key = pipeline.method_fingerprint(ctx.config, ctx.name, name)
     reused = not (mdir / policy_lib.META_FILE).exists() and _reusable(ctx, method, key)
     if (mdir / policy_lib.META_FILE).exists():  # completed before an interrupt, or reused
       meta = json.loads((mdir / policy_lib.META_FILE).read_text())
