@@ -3,8 +3,8 @@
 # timeout, every line appended to $OUT/bench.log as it is printed (a call stopped at its limit still
 # returns what finished). Stops starting new benchmarks SECONDS after it began.
 #   bash bench/gpu_throughput.sh SECONDS [TAG ...]
-# TAGs pick benchmarks and their order (default: all, in the order below): wm, wm_xla, dinov2, policy,
-# sim, wm_b128, wm_d4, wm_sample, wm_w768.
+# TAGs pick benchmarks and their order (default: all but policy_latency, in this order): wm, wm_xla, dinov2, policy,
+# sim, wm_b128, wm_d4, wm_sample, wm_w768; policy_latency is policy without the evaluate harness.
 # The world-model rows are the pipeline's gpu size (384 x 8, patch 2, 1152 tokens a clip, batch 64)
 # under variants: XLA vs cuDNN attention, batch 128, depth 4 (per-layer vs fixed cost), width 768.
 set -u
