@@ -13,6 +13,7 @@ from wmdagger_jax import geometry
 from wmdagger_jax.data import windows
 from wmdagger_jax.models.policy import PolicySpec
 from wmdagger_jax.sim import collect, expert, tasks
+from wmdagger_jax.sim import play as sim_play
 from wmdagger_jax.sim import env as sim_env
 from wmdagger_jax.sim import evaluate as sim_eval
 from wmdagger_jax.training import policy as policy_training
@@ -82,6 +83,7 @@ def test_collect_play_replaces_diverged_episodes(monkeypatch):
   def fake_rollout_fn(env, controller, num_steps, nan_in=(1,)):
     def fn(keys, arg):
       B = len(keys)
+      assert np.asarray(arg).shape == (B,) and np.asarray(arg).all()  # every env runs the play controller
       calls.append(np.asarray(jax.random.key_data(keys)) if jnp.issubdtype(keys.dtype, jax.dtypes.prng_key)
                    else np.asarray(keys))
       pose = np.tile(np.array([0, 0, 0.1, 1, 0, 0, 0], np.float32), (B, num_steps, 1))
@@ -94,7 +96,8 @@ def test_collect_play_replaces_diverged_episodes(monkeypatch):
     return fn
 
   env = types.SimpleNamespace(camera=geometry.pinhole(jnp.array([[4.0, 0, 2], [0, 4, 2], [0, 0, 1]]), 4, 4),
-                              hand_eye=np.eye(4, dtype=np.float32), task=types.SimpleNamespace(name="pick_place"))
+                              hand_eye=np.eye(4, dtype=np.float32), task=types.SimpleNamespace(name="pick_place"),
+                              max_episode_steps=T)
   c = wm_config.base_config()
   c.data.play_steps, c.data.play_episode_steps, c.sim.num_envs = 4 * T, T, 4
   monkeypatch.setattr(expert, "rollout_fn", fake_rollout_fn)
@@ -106,3 +109,39 @@ def test_collect_play_replaces_diverged_episodes(monkeypatch):
   c.data.play_steps = 8 * T  # 3 of 8 diverged: more than 2 and 10 %
   with pytest.raises(RuntimeError, match="pick_place play episodes so far diverged"):
     collect.collect_play(env, c, jax.random.PRNGKey(0))
+
+
+@pytest.mark.slow  # three MJX rollout compiles, 90 s on two CPU cores
+def test_one_collect_program_reproduces_each_controllers_own_rollout():
+  """The collect stage's one rollout (a per-env flag picks the expert or the play controller) gives
+  bit for bit what each controller's own rollout gives from the same keys, cut to its own length,
+  and the demos and the play data run on one compiled program. (No rendering: it does not depend on
+  the controller, and it triples the compiles.)"""
+  env = sim_env.Env(tasks.get_task("push"), image_size=(16, 16), max_episode_steps=6, render=False)
+  c = wm_config.base_config(variant="tiny")
+  c.sim.num_envs, c.data.play_episode_steps, c.data.play_steps = 8, 9, 5 * 9
+  prog = collect.program(env, c)
+  assert (prog.num_steps, prog.batch) == (9, 8)  # the longer episode; the demos' batch
+  rng = jax.random.PRNGKey(3)
+  play_alone = expert.rollout_fn(
+      env, lambda _: sim_play.play_controller(env, p_hold_orientation=c.data.play_hold_orientation), 9)
+  expert_alone = expert.rollout_fn(env, lambda _: expert.expert_controller(env, collect.expert_noise(c)), 6)
+  # play: 5 episodes in one batch of 8 (3 padded), with the keys batches of 5 gave them; the reference
+  # runs the same 8 keys (a batch of another width rounds differently: 1e-8 m in the poses on CPU)
+  keys = expert.run_batches(lambda k, _: {"key": k}, rng, 5, 5)["key"]
+  assert np.array_equal(np.asarray(collect.batch_keys(rng, 5, 5)), keys)
+  got = collect.run_program(prog, collect.batch_keys(rng, 5, 5), True, 9)
+  want = jax.tree.map(lambda x: np.asarray(x)[:5], play_alone(jnp.concatenate([keys, jnp.repeat(keys[-1:], 3, 0)]), None))
+  _assert_same(got, want, (5, 9))
+  # expert: a batch of 8 cut to its 6 steps
+  got = collect.run_program(prog, collect.batch_keys(rng, 8, 8), False, 6)
+  _assert_same(got, expert.run_batches(expert_alone, rng, 8, 8), (8, 6))
+  assert not np.array_equal(got["action"][:5], want["action"][:, :6])  # the flag did pick another controller
+  assert prog.fn._cache_size() == 1  # both phases, one compile
+
+
+def _assert_same(got, want, shape):
+  assert jax.tree.structure(got) == jax.tree.structure(want)
+  for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(want), jax.tree.leaves(got)):
+    assert y.shape[:2] == shape, (path, y.shape)
+    np.testing.assert_array_equal(y, x, err_msg=jax.tree_util.keystr(path))

@@ -7,13 +7,26 @@ simulation diverged (a non-finite pose, action or sim_state: MJX blew up, e.g. a
 half-closed fingers spinning up within a few steps, seen in pick_place's play data) is dropped and
 counted; play episodes are topped up with fresh keys; more than `MAX_DIVERGED` and
 `MAX_DIVERGED_FRACTION` of them diverged is an error (the scene's physics is unstable under play).
+
+Demos and play come from one compiled program (`program`): a rollout whose per-env flag picks the
+expert or the play controller, as long as the longer of the two episodes, in batches of the demos'
+size; each episode is cut back to its own length. One MJX rollout compile for the stage instead of
+two (the play rollout's compile was 24 s of the tiny collect's 52 s on two CPU cores, BENCHMARKS.md);
+the extra steps and padded envs cost far less. Each env keeps the key it had with a program of its
+own (`batch_keys`), so the episodes are the same bit for bit where the batch width is too (CPU: 8 envs
+either way); where play ran in narrower batches (gpu sizes: 30 play envs, now in batches of 256)
+they are equal up to the rounding a batch's width changes.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from typing import Callable
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 
 from wmdagger_jax.data import episodes as wm_episodes
 from wmdagger_jax.sim import expert as sim_expert
@@ -39,13 +52,67 @@ def _with_bar(fn, bar):
   return call
 
 
-def collect_demos(env, config, rng, *, log=None, progress=None) -> tuple[list[dict], dict]:
+@dataclasses.dataclass(frozen=True)
+class Program:
+  """The stage's one rollout: fn(keys [batch], is_play bool [batch]) -> trajectory of num_steps steps."""
+  fn: Callable
+  num_steps: int
+  batch: int
+
+
+def collect_controller(env, config) -> Callable:
+  """controller(is_play) -> (init, act) for `expert.rollout_fn`: both controllers step every env
+  (their states carried side by side, each from the same key as alone), the flag picks the action."""
+  def controller(is_play):
+    expert_init, expert_act = sim_expert.expert_controller(env, expert_noise(config))
+    play_init, play_act = sim_play.play_controller(env, p_hold_orientation=config.data.play_hold_orientation)
+
+    def init(rng, s):
+      return {"expert": expert_init(rng, s), "play": play_init(rng, s)}
+
+    def act(s, c):
+      a_expert, c_expert = expert_act(s, c["expert"])
+      a_play, c_play = play_act(s, c["play"])
+      return jnp.where(is_play, a_play, a_expert), {"expert": c_expert, "play": c_play}
+    return init, act
+  return controller
+
+
+def program(env, config) -> Program:
+  """The jitted rollout that collects both the demos and the play data of `config` on `env`."""
+  num_steps = max(env.max_episode_steps, config.data.play_episode_steps)
+  return Program(sim_expert.rollout_fn(env, collect_controller(env, config), num_steps), num_steps,
+                 sim_expert.safe_batch(min(config.sim.num_envs, 256)))
+
+
+def batch_keys(rng, num_envs: int, key_batch: int) -> jax.Array:
+  """Keys [num_envs]: env i of batch b = i // key_batch gets split(fold_in(rng, b), key_batch)[i % key_batch],
+  the keys `expert.run_batches(fn, rng, num_envs, key_batch)` gives."""
+  return jnp.concatenate([jax.random.split(jax.random.fold_in(rng, b), key_batch)[:min(key_batch, num_envs - start)]
+                          for b, start in enumerate(range(0, num_envs, key_batch))])
+
+
+def run_program(prog: Program, keys, is_play: bool, num_steps: int, call=None) -> dict:
+  """prog over keys [N] in batches of prog.batch (the last padded), cut to num_steps; numpy out."""
+  call = call or prog.fn
+  outs = []
+  for start in range(0, len(keys), prog.batch):
+    k = keys[start:start + prog.batch]
+    n = len(k)
+    if n < prog.batch:
+      k = jnp.concatenate([k, jnp.repeat(k[-1:], prog.batch - n, 0)])
+    out = call(k, jnp.full((prog.batch,), is_play))
+    outs.append(jax.tree.map(lambda x: np.asarray(x)[:n, :num_steps], out))
+  return jax.tree.map(lambda *xs: np.concatenate(xs), *outs)
+
+
+def collect_demos(env, config, rng, *, log=None, progress=None, prog: Program | None = None) -> tuple[list[dict], dict]:
   """Successful expert episodes (exactly data.num_demos) and stats {attempted, succeeded}.
   progress: optional tqdm-like `progress(total=, desc=)`; its bar counts kept demos (the first batch
-  includes the rollout's compilation, tens of seconds on CPU)."""
-  want, B = config.data.num_demos, sim_expert.safe_batch(min(config.sim.num_envs, 256))
-  fn = sim_expert.rollout_fn(env, lambda _: sim_expert.expert_controller(env, expert_noise(config)),
-                         env.max_episode_steps)
+  includes the rollout's compilation, tens of seconds on CPU). prog: the stage's `program` (built
+  here if not given)."""
+  prog = prog or program(env, config)
+  want, B = config.data.num_demos, prog.batch
   kept, attempted, succeeded, diverged, b = [], 0, 0, 0, 0
   bar = progress(total=want, desc="expert demos") if progress is not None else None
   while len(kept) < want:
@@ -53,7 +120,7 @@ def collect_demos(env, config, rng, *, log=None, progress=None) -> tuple[list[di
       raise RuntimeError(f"the {env.task.name} expert succeeded in only {succeeded}/{attempted} episodes; "
                          f"cannot collect data.num_demos={want} (sim.max_episode_steps="
                          f"{env.max_episode_steps} too short, or sim.demo_noise too large?)")
-    traj = sim_expert.run_batches(fn, jax.random.fold_in(rng, b), B, B)
+    traj = run_program(prog, batch_keys(jax.random.fold_in(rng, b), B, B), False, env.max_episode_steps)
     eps = sim_expert.to_episodes(env, traj, source="expert", meta={"batch": b})
     ok = [e for e in eps if wm_episodes.is_finite(e)]
     diverged += len(eps) - len(ok)
@@ -71,21 +138,24 @@ def collect_demos(env, config, rng, *, log=None, progress=None) -> tuple[list[di
   return kept[:want], {"attempted": attempted, "succeeded": succeeded, "diverged": diverged}
 
 
-def collect_play(env, config, rng, *, progress=None) -> tuple[list[dict], int]:
-  """(play episodes, how many diverged and were replaced by episodes from fresh keys)."""
+def collect_play(env, config, rng, *, progress=None, prog: Program | None = None) -> tuple[list[dict], int]:
+  """(play episodes, how many diverged and were replaced by episodes from fresh keys). prog: the
+  stage's `program` (built here if not given). Env i's key is the one batches of
+  min(episodes, sim.num_envs, 256) envs give (the play data of the two-program collect)."""
   d = config.data
   n = math.ceil(d.play_steps / d.play_episode_steps)
   if n == 0:
     return [], 0
-  fn = sim_expert.rollout_fn(env, lambda _: sim_play.play_controller(env, p_hold_orientation=d.play_hold_orientation),
-                         d.play_episode_steps)
-  B = sim_expert.safe_batch(min(n, config.sim.num_envs, 256))
+  prog = prog or program(env, config)
+  B = prog.batch
+  key_batch = sim_expert.safe_batch(min(n, config.sim.num_envs, 256))
   bar = progress(total=math.ceil(n / B), desc="play batches") if progress is not None else None
+  call = _with_bar(prog.fn, bar)
   kept, diverged, extra = [], 0, 0
   try:
     todo, key = n, rng
     while todo > 0:
-      traj = sim_expert.run_batches(_with_bar(fn, bar), key, todo, B)
+      traj = run_program(prog, batch_keys(key, todo, key_batch), True, d.play_episode_steps, call)
       eps = sim_expert.to_episodes(env, traj, source="play", only_success=False)
       ok = [e for e in eps if wm_episodes.is_finite(e)]
       diverged += len(eps) - len(ok)

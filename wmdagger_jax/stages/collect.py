@@ -8,8 +8,8 @@ Outputs (out_dir):
   videos/demo_<i>.mp4|gif   the first few demos
   collect.json  counts, the expert's success rate over every attempted episode, timings
 
-The episodes come from sim/collect.py (diverged simulations dropped and counted: `demos_diverged`,
-`play_diverged`).
+The episodes come from sim/collect.py, one compiled rollout for both (diverged simulations dropped
+and counted: `demos_diverged`, `play_diverged`).
 """
 
 from __future__ import annotations
@@ -45,10 +45,11 @@ def run(ctx) -> dict:
   t0 = time.time()
   env = sim_env.make_env(c.sim, render=True)
   rng = jax.random.fold_in(jax.random.PRNGKey(c.seed), 7)
-  demos, stats = collect.collect_demos(env, c, jax.random.fold_in(rng, 0),
-                               log=lambda step, m: ctx.log.write("collect", step, m), progress=ctx.progress)
+  prog = collect.program(env, c)  # one compiled rollout for the demos and the play data
+  demos, stats = collect.collect_demos(env, c, jax.random.fold_in(rng, 0), prog=prog,
+                                       log=lambda step, m: ctx.log.write("collect", step, m), progress=ctx.progress)
   t_demo = time.time() - t0
-  play, play_diverged = collect.collect_play(env, c, jax.random.fold_in(rng, 1), progress=ctx.progress)
+  play, play_diverged = collect.collect_play(env, c, jax.random.fold_in(rng, 1), progress=ctx.progress, prog=prog)
   t_play = time.time() - t0 - t_demo
   if ctx.is_main:
     _write(out / rundir.DEMOS, demos)
