@@ -129,12 +129,12 @@ def test_one_collect_program_reproduces_each_controllers_own_rollout():
   # play: 5 episodes in one batch of 8 (3 padded), with the keys batches of 5 gave them; the reference
   # runs the same 8 keys (a batch of another width rounds differently: 1e-8 m in the poses on CPU)
   keys = expert.run_batches(lambda k, _: {"key": k}, rng, 5, 5)["key"]
-  assert np.array_equal(np.asarray(collect.batch_keys(rng, 5, 5)), keys)
-  got = collect.run_program(prog, collect.batch_keys(rng, 5, 5), True, 9)
+  assert np.array_equal(np.asarray(expert.batch_keys(rng, 5, 5)), keys)
+  got = collect.run_program(prog, expert.batch_keys(rng, 5, 5), True, 9)
   want = jax.tree.map(lambda x: np.asarray(x)[:5], play_alone(jnp.concatenate([keys, jnp.repeat(keys[-1:], 3, 0)]), None))
   _assert_same(got, want, (5, 9))
   # expert: a batch of 8 cut to its 6 steps
-  got = collect.run_program(prog, collect.batch_keys(rng, 8, 8), False, 6)
+  got = collect.run_program(prog, expert.batch_keys(rng, 8, 8), False, 6)
   _assert_same(got, expert.run_batches(expert_alone, rng, 8, 8), (8, 6))
   assert not np.array_equal(got["action"][:5], want["action"][:, :6])  # the flag did pick another controller
   assert prog.fn._cache_size() == 1  # both phases, one compile

@@ -13,7 +13,7 @@ expert or the play controller, as long as the longer of the two episodes, in bat
 size; each episode is cut back to its own length. One MJX rollout compile for the stage instead of
 two (the play rollout's compile was 24 s of the tiny collect's 52 s on two CPU cores, BENCHMARKS.md);
 the extra steps and padded envs cost far less. Each env keeps the key it had with a program of its
-own (`batch_keys`), so the episodes are the same bit for bit where the batch width is too (CPU: 8 envs
+own (`expert.batch_keys`), so the episodes are the same bit for bit where the batch width is too (CPU: 8 envs
 either way); where play ran in narrower batches (gpu sizes: 30 play envs, now in batches of 256)
 they are equal up to the rounding a batch's width changes.
 """
@@ -85,25 +85,11 @@ def program(env, config) -> Program:
                  sim_expert.safe_batch(min(config.sim.num_envs, 256)))
 
 
-def batch_keys(rng, num_envs: int, key_batch: int) -> jax.Array:
-  """Keys [num_envs]: env i of batch b = i // key_batch gets split(fold_in(rng, b), key_batch)[i % key_batch],
-  the keys `expert.run_batches(fn, rng, num_envs, key_batch)` gives."""
-  return jnp.concatenate([jax.random.split(jax.random.fold_in(rng, b), key_batch)[:min(key_batch, num_envs - start)]
-                          for b, start in enumerate(range(0, num_envs, key_batch))])
-
-
 def run_program(prog: Program, keys, is_play: bool, num_steps: int, call=None) -> dict:
-  """prog over keys [N] in batches of prog.batch (the last padded), cut to num_steps; numpy out."""
-  call = call or prog.fn
-  outs = []
-  for start in range(0, len(keys), prog.batch):
-    k = keys[start:start + prog.batch]
-    n = len(k)
-    if n < prog.batch:
-      k = jnp.concatenate([k, jnp.repeat(k[-1:], prog.batch - n, 0)])
-    out = call(k, jnp.full((prog.batch,), is_play))
-    outs.append(jax.tree.map(lambda x: np.asarray(x)[:n, :num_steps], out))
-  return jax.tree.map(lambda *xs: np.concatenate(xs), *outs)
+  """prog (or `call`, prog.fn wrapped) over keys [N] in batches of prog.batch, every env with the
+  flag is_play, cut to num_steps; numpy out."""
+  traj = sim_expert.run_keys(call or prog.fn, keys, prog.batch, np.full(len(keys), is_play))
+  return jax.tree.map(lambda x: x[:, :num_steps], traj)
 
 
 def collect_demos(env, config, rng, *, log=None, progress=None, prog: Program | None = None) -> tuple[list[dict], dict]:
@@ -120,7 +106,7 @@ def collect_demos(env, config, rng, *, log=None, progress=None, prog: Program | 
       raise RuntimeError(f"the {env.task.name} expert succeeded in only {succeeded}/{attempted} episodes; "
                          f"cannot collect data.num_demos={want} (sim.max_episode_steps="
                          f"{env.max_episode_steps} too short, or sim.demo_noise too large?)")
-    traj = run_program(prog, batch_keys(jax.random.fold_in(rng, b), B, B), False, env.max_episode_steps)
+    traj = run_program(prog, sim_expert.batch_keys(jax.random.fold_in(rng, b), B, B), False, env.max_episode_steps)
     eps = sim_expert.to_episodes(env, traj, source="expert", meta={"batch": b})
     ok = [e for e in eps if wm_episodes.is_finite(e)]
     diverged += len(eps) - len(ok)
@@ -155,7 +141,7 @@ def collect_play(env, config, rng, *, progress=None, prog: Program | None = None
   try:
     todo, key = n, rng
     while todo > 0:
-      traj = run_program(prog, batch_keys(key, todo, key_batch), True, d.play_episode_steps, call)
+      traj = run_program(prog, sim_expert.batch_keys(key, todo, key_batch), True, d.play_episode_steps, call)
       eps = sim_expert.to_episodes(env, traj, source="play", only_success=False)
       ok = [e for e in eps if wm_episodes.is_finite(e)]
       diverged += len(eps) - len(ok)

@@ -88,16 +88,29 @@ def rollout_fn(env, controller, num_steps: int, *, perturb: float = 0.0) -> Call
   return jax.jit(jax.vmap(one))
 
 
-def run_batches(fn, rng, num_envs: int, batch_size: int, arg=None) -> dict:
-  """Calls a `rollout_fn` over ceil(num_envs / batch_size) batches (keys fold_in(rng, i)); numpy out."""
+def batch_keys(rng, num_envs: int, key_batch: int) -> jax.Array:
+  """Keys [num_envs] in batches of key_batch: env i of batch b = i // key_batch gets
+  split(fold_in(rng, b), key_batch)[i % key_batch]."""
+  return jnp.concatenate([jax.random.split(jax.random.fold_in(rng, b), key_batch)[:min(key_batch, num_envs - start)]
+                          for b, start in enumerate(range(0, num_envs, key_batch))])
+
+
+def run_keys(fn, keys, batch_size: int, arg=None) -> dict:
+  """Calls a `rollout_fn` on keys [N] (and the per-env arg tree) in batches of batch_size, the last
+  padded with copies of its last env; numpy out [N, ...]."""
   outs = []
-  for b, start in enumerate(range(0, num_envs, batch_size)):
-    n = min(batch_size, num_envs - start)
-    keys = jax.random.split(jax.random.fold_in(rng, b), batch_size)
+  for start in range(0, len(keys), batch_size):
+    n = min(batch_size, len(keys) - start)
+    k = keys[start:start + n]
+    k = jnp.concatenate([k, jnp.repeat(k[-1:], batch_size - n, 0)]) if n < batch_size else k
     a = None if arg is None else jax.tree.map(lambda x: _pad(x[start:start + n], batch_size), arg)
-    out = jax.tree.map(lambda x: np.asarray(x)[:n], fn(keys, a))
-    outs.append(out)
+    outs.append(jax.tree.map(lambda x: np.asarray(x)[:n], fn(k, a)))
   return jax.tree.map(lambda *xs: np.concatenate(xs), *outs)
+
+
+def run_batches(fn, rng, num_envs: int, batch_size: int, arg=None) -> dict:
+  """Calls a `rollout_fn` over ceil(num_envs / batch_size) batches (keys `batch_keys`); numpy out."""
+  return run_keys(fn, batch_keys(rng, num_envs, batch_size), batch_size, arg)
 
 
 def _pad(x, n):
