@@ -3,6 +3,7 @@
 Compiles a handful of programs once per module on few envs (docs/simulation.md: CPU compile ~10-60 s).
 """
 
+import ctypes.util
 import os
 
 import jax
@@ -102,6 +103,10 @@ def test_render_matches_mujoco_renderer(env):
   """Same camera, same state: depth and segmentation against mujoco.Renderer (OSMesa)."""
   os.environ.setdefault("MUJOCO_GL", "osmesa")
   os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+  # Without the library, mujoco.Renderer's GLContext fails half-built and its __del__ raises later
+  # (pytest's unraisable-exception warning): skip before building one.
+  if os.environ["MUJOCO_GL"] == "osmesa" and ctypes.util.find_library("OSMesa") is None:
+    pytest.skip("mujoco.Renderer unavailable: no libOSMesa on this machine")
   try:
     r = mujoco.Renderer(env.mj_model, H, W)
   except Exception as e:  # no GL here: nothing to compare with
@@ -112,13 +117,18 @@ def test_render_matches_mujoco_renderer(env):
   mj, d = env.mj_model, mujoco.MjData(env.mj_model)
   d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = sim["qpos"], sim["mocap_pos"], sim["mocap_quat"]
   mujoco.mj_forward(mj, d)
-  r.update_scene(d, camera="eye")
-  r.enable_depth_rendering()
-  depth_ref = r.render().copy()
-  r.disable_depth_rendering()
-  r.enable_segmentation_rendering()
-  seg_ref = r.render()[..., 0].copy()  # geom ids (objtype in [..., 1])
-  r.disable_segmentation_rendering()
+  try:
+    r.update_scene(d, camera="eye")
+    r.enable_depth_rendering()
+    depth_ref = r.render().copy()
+    r.disable_depth_rendering()
+    r.enable_segmentation_rendering()
+    seg_ref = r.render()[..., 0].copy()  # geom ids (objtype in [..., 1])
+    r.disable_segmentation_rendering()
+  finally:
+    # freed here, in the test, so that its GL context is not left to the garbage collector (whose
+    # GLContext.__del__ after OSMesa's teardown was pytest's unraisable-exception warning)
+    r.close()
   depth = np.asarray(out["depth"])
   seg = np.asarray(out["segmentation"])
   hit = seg >= 0
