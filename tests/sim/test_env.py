@@ -126,9 +126,7 @@ def test_render_matches_mujoco_renderer(env):
     seg_ref = r.render()[..., 0].copy()  # geom ids (objtype in [..., 1])
     r.disable_segmentation_rendering()
   finally:
-    # freed here, in the test, so that its GL context is not left to the garbage collector (whose
-    # GLContext.__del__ after OSMesa's teardown was pytest's unraisable-exception warning)
-    r.close()
+    r.close()  # its GL context freed here, not left to the garbage collector
   depth = np.asarray(out["depth"])
   seg = np.asarray(out["segmentation"])
   hit = seg >= 0
