@@ -95,8 +95,12 @@ def test_nan_guard_keeps_state_and_stops(tmp_path):
 def test_resume_matches_uninterrupted(tmp_path):
   opt, _ = make_optimizer(0.05, 12, 2, weight_decay=0.01)
   step = make_train_step(_loss, opt, ema_decay=0.8)
-  run = lambda n, d: train_loop(state=create_train_state(_params(), opt), train_step=step, get_batch=_data,
-                                num_steps=n, rng=jax.random.key(3), checkpointer=Checkpointer(d), checkpoint_every=3)
+
+  def run(n, d):
+    with Checkpointer(d) as ck:
+      return train_loop(state=create_train_state(_params(), opt), train_step=step, get_batch=_data, num_steps=n,
+                        rng=jax.random.key(3), checkpointer=ck, checkpoint_every=3)
+
   full = run(12, tmp_path / "a")
   run(7, tmp_path / "b")           # "interrupted" after 7 steps (checkpointed at 3, 6, 7)
   resumed = run(12, tmp_path / "b")  # restores step 7 and continues with the same data order and rngs

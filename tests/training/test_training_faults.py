@@ -55,7 +55,8 @@ def test_stop_signal_finishes_the_step_checkpoints_and_resumes_bit_exactly(tmp_p
                                                 rf"step 5; its checkpoint is in .*b; re-run") as e:
     _run(12, tmp_path / "b", batch)
   assert e.value.step == 5 and e.value.signum == sig and signal.getsignal(sig) is before
-  assert Checkpointer(tmp_path / "b").all_steps() == [3, 5]
+  with Checkpointer(tmp_path / "b") as ck:
+    assert ck.all_steps() == [3, 5]
   _equal(_run(12, tmp_path / "b"), full)
 
 
@@ -80,6 +81,11 @@ def _damage(step_dir):
       f.write_bytes(f.read_bytes()[:10])
 
 
+# Restoring a damaged checkpoint fails inside orbax's asyncio restore (tensorstore: "Requested byte
+# range ... is not valid"); afterwards a callback reaches an asyncio loop already closed
+# (call_soon_threadsafe: "Event loop is closed"), which Python reports as unraisable, outside our code.
+# The fallback itself is what is tested.
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_damaged_latest_checkpoint_falls_back_and_is_set_aside(tmp_path, caplog):
   full = _run(12, tmp_path / "a")
   _run(6, tmp_path / "b")  # checkpoints 3 and 6
@@ -88,7 +94,8 @@ def test_damaged_latest_checkpoint_falls_back_and_is_set_aside(tmp_path, caplog)
     resumed = _run(12, tmp_path / "b")
   _equal(resumed, full)  # resumed from step 3, the same data order: the same weights
   assert any("checkpoint step 6" in r.getMessage() and "falling back" in r.getMessage() for r in caplog.records)
-  assert (tmp_path / "b.damaged" / "6").is_dir() and Checkpointer(tmp_path / "b").all_steps() == [9, 12]
+  with Checkpointer(tmp_path / "b") as ck:
+    assert (tmp_path / "b.damaged" / "6").is_dir() and ck.all_steps() == [9, 12]
   # every checkpoint damaged: training starts again (and says so)
   _run(6, tmp_path / "c")
   for s in ("3", "6"):
@@ -179,7 +186,8 @@ def test_cli_sigterm_checkpoints_exits_nonzero_and_resumes(tmp_path):
   assert proc.returncode == 128 + signal.SIGTERM, out[-2000:] + err[-3000:]
   assert "stopped: SIGTERM received: training stopped after step" in err
   stopped = int(err.split("training stopped after step ")[1].split(";")[0])
-  assert 6 <= stopped < 400 and stopped in Checkpointer(wd / "tokenizer.partial" / "checkpoints").all_steps()
+  with Checkpointer(wd / "tokenizer.partial" / "checkpoints") as ck:
+    assert 6 <= stopped < 400 and stopped in ck.all_steps()
   again = subprocess.run([sys.executable, "-m", "wmdagger_jax.train", *args], cwd=ROOT, env=env,
                          capture_output=True, text=True, timeout=1200)
   assert again.returncode == 0, again.stderr[-3000:]

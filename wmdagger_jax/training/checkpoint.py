@@ -137,6 +137,12 @@ class Checkpointer:
         raise self._disk_full(self._saving, e) from None
       raise
 
+  def __enter__(self) -> "Checkpointer":
+    return self
+
+  def __exit__(self, *exc) -> None:
+    self.close()
+
   def close(self) -> None:
     try:
       self.wait()
