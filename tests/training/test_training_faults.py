@@ -30,12 +30,9 @@ STEP = make_train_step(_loss, OPT, ema_decay=0.8, ema_bias_correction=True)
 
 
 def _run(n, d, get_batch=_data, every=3):
-  ck = Checkpointer(d)
-  try:
+  with Checkpointer(d) as ck:
     return train_loop(state=create_train_state(_params(), OPT), train_step=STEP, get_batch=get_batch, num_steps=n,
                       rng=jax.random.key(3), checkpointer=ck, checkpoint_every=every)
-  finally:
-    ck.close()
 
 
 def _equal(a, b):

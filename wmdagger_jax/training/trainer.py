@@ -115,13 +115,11 @@ def fit(model: nnx.Module, make_loss: Callable[[Any], Callable], batches: loader
     if log is not None:
       log(step, values)
 
-  ckpt = checkpoint.Checkpointer(pathlib.Path(checkpoint_dir), max_to_keep=2)  # 2: a damaged latest falls back
-  try:
+  # max_to_keep=2: a damaged latest falls back
+  with checkpoint.Checkpointer(pathlib.Path(checkpoint_dir), max_to_keep=2) as ckpt:
     train_state = loop.train_loop(state=train_state, train_step=step_fn, get_batch=get_batch, num_steps=fc.steps,
                                   rng=rng, checkpointer=ckpt, checkpoint_every=fc.checkpoint_every, log=on_log,
                                   log_every=log_every, hooks=hooks, progress=progress, meta=meta)
-  finally:
-    ckpt.close()
   ema = jax.device_get(train_state.ema_params)
   if params_dir is not None:
     params.save_params(params_dir, ema)  # every process (orbax coordinates)
