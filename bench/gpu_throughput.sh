@@ -3,10 +3,11 @@
 # timeout, every line appended to $OUT/bench.log as it is printed (a call stopped at its limit still
 # returns what finished). Stops starting new benchmarks SECONDS after it began.
 #   bash bench/gpu_throughput.sh SECONDS [TAG ...]
-# TAGs pick benchmarks and their order (default: all but policy_latency, in this order): wm, wm_xla, dinov2, policy,
-# sim, wm_b128, wm_d4, wm_sample, wm_w768; policy_latency is policy without the evaluate harness.
+# TAGs pick benchmarks and their order (default: all but policy_latency and wm_attn, in this order): wm, wm_xla,
+# dinov2, policy, sim, wm_b128, wm_d4, wm_sample, wm_w768; policy_latency is policy without the evaluate
+# harness; wm_attn times JAX's attention, models/layers.xla_attention and cuDNN's in turn in one process.
 # The world-model rows are the pipeline's gpu size (384 x 8, patch 2, 1152 tokens a clip, batch 64)
-# under variants: XLA vs cuDNN attention, batch 128, depth 4 (per-layer vs fixed cost), width 768.
+# under variants: JAX's default (XLA) vs layers.xla_attention vs cuDNN attention, batch 128, depth 4 (per-layer vs fixed cost), width 768.
 set -u
 LIMIT=${1:?usage: bash bench/gpu_throughput.sh SECONDS [TAG ...]}
 OUT=${OUT:-/tmp/gpu_throughput_out}
@@ -20,13 +21,14 @@ b() {  # b SECONDS ARGS...: one benchmark, skipped when the deadline is near
   (( t > left )) && t=$left
   echo "== $(date -u +%H:%M:%S) python -m wmdagger_jax.bench $*" | tee -a "$LOG"
   local s=$(date +%s)
-  timeout "$t" python -m wmdagger_jax.bench "$@" 2>&1 | grep --line-buffered -E '^(device|train|sample|\{)|Error' \
+  timeout "$t" python -m wmdagger_jax.bench "$@" 2>&1 | grep --line-buffered -E '^(device|train|sample|round|\{)|Error' \
     | tee -a "$LOG"
   echo "   (${PIPESTATUS[0]}: $(( $(date +%s) - s )) s)" | tee -a "$LOG"
 }
 declare -A B=(
   [wm]="90 world_model --size gpu --skip-sample --steps 40"
   [wm_xla]="90 world_model --size gpu --skip-sample --steps 40 --attention-impl xla"
+  [wm_attn]="240 world_model --size gpu --skip-sample --steps 40 --attention-impl jax,xla,cudnn --rounds 2"
   [dinov2]="60 dinov2 --batch 512 --dtype bfloat16 float32"
   [policy]="150 policy --config push:gpu --batch 256 --episodes 256"
   [policy_latency]="60 policy --config push:gpu --batch 256"

@@ -42,3 +42,28 @@ def test_bench_sim_dinov2_synthesis_commands_run(capsys):
   assert [d["dtype"] for d in dino] == ["float32", "bfloat16"] and all(d["images_per_s"] > 0 for d in dino)
   out = bench.main(["synthesis", "--config", "push:tiny", "--num_clips", "8"])
   assert out and json.dumps(out)
+
+
+def test_bench_world_model_compares_attention_implementations(capsys, monkeypatch):
+  """--attention-impl jax,xla times each in turn for --rounds rounds in one process ("jax" reaching the
+  DiT as None, JAX's own default) and reports each one's median step and its ratio to the first; an
+  unknown implementation is refused before anything is built. (bench_train is replaced by a recorder:
+  each real call compiles a train step, about 10 s on a CPU.)"""
+  calls = []
+  fake_ms = {None: [30.0, 10.0, 20.0], "xla": [5.0, 9.0, 7.0]}
+
+  def fake_train(size, steps, attention_impl, **kw):
+    calls.append((size, steps, attention_impl, kw["image_size"]))
+    return {"step_ms": fake_ms[attention_impl][sum(c[2] == attention_impl for c in calls) - 1]}
+
+  monkeypatch.setattr(bench, "bench_train", fake_train)
+  res = bench.main(["world_model", "--size", "tiny", "--skip-sample", "--steps", "3", "--image-size", "16",
+                    "--attention-impl", "jax,xla", "--rounds", "3"])
+  assert calls == [("tiny", 3, impl, 16) for _ in range(3) for impl in (None, "xla")]
+  assert res["step_ms"] == {"jax": [30.0, 10.0, 20.0], "xla": [5.0, 9.0, 7.0]}
+  assert res["median_step_ms"] == {"jax": 20.0, "xla": 7.0}
+  assert res["ratio_to_jax"] == {"jax": 1.0, "xla": pytest.approx(0.35)}
+  assert "round 2 xla: step_ms 7.0" in capsys.readouterr().out
+  with pytest.raises(SystemExit):
+    bench.main(["world_model", "--attention-impl", "jax,flash"])
+  assert "expected one or more of jax, xla, cudnn, auto" in capsys.readouterr().err

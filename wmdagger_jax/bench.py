@@ -1,6 +1,6 @@
 """Benchmarks, one command each, printing the device and one JSON line per figure:
 
-  python -m wmdagger_jax.bench world_model --size tiny|gpu [--image-size 64] [--attention-impl cudnn]
+  python -m wmdagger_jax.bench world_model --size tiny|gpu [--image-size 64] [--attention-impl cudnn|xla,jax]
   python -m wmdagger_jax.bench synthesis   --config push:gpu --num_clips 1500   (synthesis + filter)
   python -m wmdagger_jax.bench sim         --task push --envs 1024 4096 --image 64 --steps 50
   python -m wmdagger_jax.bench policy      --config push:gpu [--batch 256]
@@ -314,12 +314,50 @@ def _main_other(argv):
   return res
 
 
+ATTENTION_IMPLS = ("jax", "xla", "cudnn", "auto")
+
+
+def _attention_impls(text: str) -> list[str]:
+  names = [t.strip() for t in text.split(",") if t.strip()]
+  bad = [n for n in names if n not in ATTENTION_IMPLS]
+  if not names or bad:
+    raise argparse.ArgumentTypeError(f"{text!r}: expected one or more of {', '.join(ATTENTION_IMPLS)}, comma-separated")
+  return names
+
+
+def _impl_arg(name: str):
+  return None if name == "jax" else name  # DiTSpec.attention_impl: None is JAX's own default
+
+
+def _compare_attention(a, overrides) -> dict:
+  """Train steps of each --attention-impl variant, timed in turn for --rounds rounds in this process
+  (each round compiles anew): the median step per variant and its ratio to the first variant's."""
+  times = {name: [] for name in a.attention_impl}
+  for r in range(a.rounds):
+    for name in a.attention_impl:
+      out = bench_train(a.size, steps=a.steps, image_size=a.image_size, attention_impl=_impl_arg(name),
+                        attention=a.attention, overrides=overrides or None)
+      times[name].append(out["step_ms"])
+      print(f"round {r} {name}: step_ms {out['step_ms']:.1f}", flush=True)
+  med = {name: float(np.median(v)) for name, v in times.items()}
+  first = a.attention_impl[0]
+  res = {"size": a.size, "device": getattr(jax.devices()[0], "device_kind", jax.devices()[0].platform),
+         "rounds": a.rounds, "step_ms": times, "median_step_ms": med,
+         "ratio_to_" + first: {name: med[name] / med[first] for name in med}}
+  print(json.dumps(res))
+  return res
+
+
 def _main_world_model(argv):
   ap = argparse.ArgumentParser(prog="python -m wmdagger_jax.bench")
   ap.add_argument("what", choices=["world_model"])
   ap.add_argument("--size", choices=list(SIZES), default="tiny")
   ap.add_argument("--image-size", type=int, default=None, help="override the image side (pixels)")
-  ap.add_argument("--attention-impl", default=None, choices=[None, "xla", "cudnn"])
+  ap.add_argument("--attention-impl", default="jax", type=_attention_impls, metavar="IMPL[,IMPL...]",
+                  help=f"one of {', '.join(ATTENTION_IMPLS)} (jax: jax.nn.dot_product_attention's default; xla: "
+                  "models/layers.xla_attention, the pipeline's off cuDNN; auto: the pipeline's choice), or "
+                  "several, comma-separated: each timed in turn for --rounds rounds, with ratios to the first")
+  ap.add_argument("--rounds", type=int, default=1, help="rounds over the --attention-impl variants (train only)")
   ap.add_argument("--attention", default="full", choices=["full", "factorized"])
   ap.add_argument("--steps", type=int, default=20)
   ap.add_argument("--skip-sample", action="store_true")
@@ -335,7 +373,9 @@ def _main_world_model(argv):
       raise SystemExit(f"--set {kv!r}: expected KEY=INTEGER") from None
   dev = jax.devices()[0]
   print(f"device: {dev.platform} {getattr(dev, 'device_kind', '')} x{jax.device_count()}, jax {jax.__version__}")
-  kw = dict(image_size=a.image_size, attention_impl=a.attention_impl, attention=a.attention,
+  if len(a.attention_impl) > 1:
+    return _compare_attention(a, overrides)
+  kw = dict(image_size=a.image_size, attention_impl=_impl_arg(a.attention_impl[0]), attention=a.attention,
             overrides=overrides or None)
   res = {"size": a.size, "device": getattr(dev, "device_kind", dev.platform), **{k: v for k, v in kw.items() if v}}
   res["train"] = bench_train(a.size, steps=a.steps, **kw)

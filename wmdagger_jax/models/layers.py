@@ -72,10 +72,10 @@ def _cudnn_works(head_dim: int, dtype) -> bool:
 
 
 def attention_implementation(implementation: str | None, dtype, head_dim: int = 64) -> str | None:
-  """The `jax.nn.dot_product_attention` implementation for a requested one: "auto" is cuDNN's fused
-  flash attention on a GPU backend for 16-bit inputs when it runs here (`_cudnn_works`; it
-  materialises no N x N score matrix) and XLA's otherwise; None / "xla" / "cudnn" are passed through
-  (None: JAX's own default, XLA today)."""
+  """The attention implementation for a requested one: "auto" is cuDNN's fused flash attention on a
+  GPU backend for 16-bit inputs when it runs here (`_cudnn_works`; it materialises no N x N score
+  matrix) and "xla" (`xla_attention`) otherwise; None / "xla" / "cudnn" are passed through (None:
+  `jax.nn.dot_product_attention`'s own default, its XLA path today)."""
   if implementation == "cudnn" and jax.default_backend() != "gpu":
     return "xla"  # a model saved on a GPU with cuDNN attention, loaded where there is none
   if implementation != "auto":
@@ -84,8 +84,32 @@ def attention_implementation(implementation: str | None, dtype, head_dim: int = 
   return "cudnn" if half and jax.default_backend() == "gpu" and _cudnn_works(head_dim, dtype) else "xla"
 
 
+def xla_attention(q, k, v):
+  """softmax(q k^T / sqrt(Dh)) v for q, k, v [B, N, H, Dh] -> [B, N, H, Dh], normalised after the
+  value product: exp(s - max s) v / sum exp(s - max s). Equal to `jax.nn.dot_product_attention`'s XLA
+  path up to rounding (tests/models/test_attention.py), with two fewer passes over the N x N scores
+  (no division of the N x N weights, none in its gradient); the max is a constant of the gradient (the
+  result does not depend on it). The scores, their exp and the row sums are float32 for 16-bit inputs;
+  the weights enter the value product in v's dtype, as in JAX's path. On 2 CPU cores the tiny DiT's
+  train step takes 0.86x the time of JAX's path (BENCHMARKS.md)."""
+  scale = q.shape[-1] ** -0.5
+  s = jnp.einsum("bnhd,bmhd->bhnm", q, k, preferred_element_type=jnp.float32) * scale
+  e = jnp.exp(s - jax.lax.stop_gradient(jnp.max(s, axis=-1, keepdims=True)))
+  out = jnp.einsum("bhnm,bmhd->bnhd", e.astype(v.dtype), v, preferred_element_type=jnp.float32)
+  denom = jnp.sum(e, axis=-1).transpose(0, 2, 1)[..., None]  # [B, N, H, 1]
+  return (out / denom).astype(q.dtype)
+
+
+def dot_product_attention(q, k, v, implementation: str | None):
+  """q, k, v [B, N, H, Dh] -> [B, N, H, Dh] through a resolved implementation (`attention_implementation`):
+  "xla" is `xla_attention`, the others (None, "cudnn") `jax.nn.dot_product_attention`'s."""
+  if implementation == "xla":
+    return xla_attention(q, k, v)
+  return jax.nn.dot_product_attention(q, k, v, implementation=implementation)
+
+
 class Attention(nnx.Module):
-  """Multi-head self-attention through `jax.nn.dot_product_attention` (flash/cuDNN where available,
+  """Multi-head self-attention through `dot_product_attention` (cuDNN's flash attention where available,
   `attention_implementation`).
 
   x [B, N, D] -> [B, N, D]. q/k are RMS-normalised per head (QK-norm, stable in bf16).
@@ -108,7 +132,7 @@ class Attention(nnx.Module):
     q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]  # [B, N, H, Dh]
     q, k = self.q_norm(q), self.k_norm(k)
     impl = attention_implementation(self.implementation, q.dtype, self.head_dim)
-    out = jax.nn.dot_product_attention(q, k, v.astype(q.dtype), implementation=impl)
+    out = dot_product_attention(q, k, v.astype(q.dtype), impl)
     return self.proj(out.reshape(b, n, -1))
 
 
