@@ -48,3 +48,46 @@ def test_validate_report_names_the_field():
   rep["methods"]["bc"]["success_rate"] = 0.99
   with pytest.raises(ValueError, match="methods.bc"):
     report.validate_report(rep)
+
+
+def _row(text, start):
+  return next(l for l in text.splitlines() if l.startswith(start))
+
+
+def test_paper_numbers_beside_ours(tmp_path):
+  """A 5-shot push report: the main table's "Paper (%)" column holds the paper's 5-shot numbers (blank for
+  a method it did not report), the ablations (reported at 20 demos only) have none; the demos sweep
+  gets a paper row under each method over the union of both shot counts; the plot draws them."""
+  rep = synthetic_report()
+  rep["num_demos"] = 5
+  rep["sweeps"]["demos"] = {m: [p for p in pts if p["x"] in (1, 3, 5)] for m, pts in rep["sweeps"]["demos"].items()}
+  _, md = report.write_report(rep, tmp_path / "a")
+  text = md.read_text()
+  assert _row(text, "| Method | Success (%)").endswith("| Paper (%) |")
+  assert _row(text, "| Standard BC |").endswith("| 26.7 |") and _row(text, "| WM-DAgger (ours) |").endswith("| 93.3 |")
+  assert _row(text, "| DAgger (oracle expert) |").endswith("| |")
+  lines = text.splitlines()
+  note = next(i for i, l in enumerate(lines) if "the WM-DAgger paper reports on its real robot (push, 5 demos;" in l)
+  assert lines[note - 1] == "" and lines[note - 2].startswith("| ")  # a blank line ends the table before it
+  abl = text[text.index("**Ablations**"):text.index("**Success (%) vs")]
+  assert "Paper" not in abl
+  sweep = text[text.index("**Success (%) vs"):]
+  assert _row(sweep, "| Method |") == "| Method | 1-shot | 3-shot | 5-shot | 10-shot | 20-shot |"
+  assert _row(sweep, "| Standard BC, paper |") == "| Standard BC, paper | 6.7 | 20.0 | 26.7 | 30.0 | 30.0 |"
+  ours = _row(sweep, "| Standard BC |").split("|")[2:-1]
+  assert all(c.strip() for c in ours[:3]) and not any(c.strip() for c in ours[3:])  # 10, 20: not run
+  assert "DMD" not in sweep  # no paper row for a method the sweep did not run
+  rep["num_demos"] = 20
+  _, md = report.write_report(rep, tmp_path / "b")
+  abl = md.read_text()[md.read_text().index("**Ablations**"):]
+  assert _row(abl, "| w/o Filter |").endswith("| 66.7 |") and _row(abl, "| WM-DAgger (ours) |").endswith("| 96.7 |")
+
+
+def test_sweep_plot_draws_the_paper_curves(tmp_path):
+  import cv2
+  from wmdagger_jax import paper, plots
+  sweep = synthetic_report()["sweeps"]["demos"]
+  plain = plots.plot_sweep("demos", sweep, tmp_path / "plain.png", xlabel="demos")
+  ref = plots.plot_sweep("demos", sweep, tmp_path / "ref.png", xlabel="demos", paper=paper.PUSH_DEMOS)
+  a, b = cv2.imread(str(plain)), cv2.imread(str(ref))
+  assert a.shape == b.shape and (a != b).any(axis=-1).mean() > 0.01  # two more curves and legend rows

@@ -46,26 +46,36 @@ def plot_comparison(methods: dict, path, order: Iterable[str], label: Callable[[
   return path
 
 
-def plot_sweep(axis: str, sweep: dict, path, *, xlabel: str, label: Callable[[str], str] = str) -> pathlib.Path:
+def plot_sweep(axis: str, sweep: dict, path, *, xlabel: str, label: Callable[[str], str] = str,
+               paper: dict | None = None) -> pathlib.Path:
   """Success vs the sweep's x with Wilson 95% intervals as error bars, one line per method (label(m)
-  in the legend); x on a log axis for the demos and samples sweeps."""
+  in the legend); x on a log axis for the demos and samples sweeps. paper: {method: {x: %}} (paper.py),
+  drawn dashed in the method's colour for the methods of the sweep."""
   import matplotlib  # lazy: matplotlib's import is slow
   from matplotlib.figure import Figure
   fig = Figure(figsize=(5, 3.5), dpi=120)
   ax = fig.subplots()
+  ticks = set()
   for m, pts in sweep.items():
     pts = sorted(pts, key=lambda p: p["x"])
     x = np.array([p["x"] for p in pts], float)
     y = np.array([p["success_rate"] for p in pts]) * 100
     lo = y - np.array([p["ci95"][0] for p in pts]) * 100
     hi = np.array([p["ci95"][1] for p in pts]) * 100 - y
-    ax.errorbar(x, y, yerr=[lo, hi], marker="o", capsize=3, label=label(m))
+    line = ax.errorbar(x, y, yerr=[lo, hi], marker="o", capsize=3, label=label(m))
+    ticks |= {p["x"] for p in pts}
+    ref = (paper or {}).get(m)
+    if ref:
+      xr = sorted(ref)
+      ax.plot(xr, [ref[v] for v in xr], linestyle="--", marker="s", markersize=3, alpha=0.7,
+              color=line.lines[0].get_color(), label=f"{label(m)}, paper")
+      ticks |= set(xr)
   ax.set_xlabel(xlabel)
   ax.set_ylabel("Success rate (%)")
   ax.set_ylim(-2, 102)
   if axis in ("demos", "samples"):
     ax.set_xscale("log")
-    ax.set_xticks(sorted({p["x"] for pts in sweep.values() for p in pts}))
+    ax.set_xticks(sorted(ticks))
     ax.get_xaxis().set_major_formatter(matplotlib.ticker.ScalarFormatter())
   ax.grid(alpha=0.3)
   ax.legend(fontsize=8)

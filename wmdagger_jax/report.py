@@ -2,7 +2,7 @@
 paper's, a bar chart of the main comparison and plots of sweeps with 95% intervals, links to videos).
 
 report.json:
-  {"task", "variant", "num_episodes",
+  {"task", "variant", "name", "num_demos", "objects", "num_episodes", "eval_seed",
    "methods": {method: {"success_rate", "ci95": [lo, hi], "successes", "n_episodes", "train": {...}}},
    "stages": {stage: summary of its _stage.json} (tokenizer, world_model, synthesize, filter, ...),
    "sweeps": {"demos" | "samples" | ...: {method: [{"x", "success_rate", "ci95", "n_episodes"}]}},
@@ -24,7 +24,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from wmdagger_jax import methods as methods_registry
-from wmdagger_jax import plots, stats, video, workdir
+from wmdagger_jax import paper, plots, stats, video, workdir
 from wmdagger_jax.aggregation import synthesis
 from wmdagger_jax.rundir import RunDir
 
@@ -63,23 +63,43 @@ def _ci(e) -> str:
   return f"[{_pct(e['ci95'][0])}, {_pct(e['ci95'][1])}]"
 
 
-def success_table(methods: dict, order: Iterable[str], title: str) -> list[str]:
+def _paper_note(setting: str) -> str:
+  return (f"Paper: the success rates the WM-DAgger paper reports on its real robot ({setting}; "
+          "docs/paper_numbers.md), beside ours for comparison, not measured here.")
+
+
+def success_table(methods: dict, order: Iterable[str], title: str, paper: tuple[dict, str] = ({}, "")) -> list[str]:
+  """A table of the methods in `order` (the main table: also those of no table); paper: ({method: %},
+  setting) of paper.reference, a "Paper (%)" column when any row has a paper value."""
   rows = [m for m in order if m in methods] + [m for m in methods if m not in order and title.startswith("Success")]
   if not rows:
     return []
-  out = [f"**{title}**", "", "| Method | Success (%) | 95% CI (Wilson) | Episodes | Training data |",
-         "|---|---:|---:|---:|---|"]
+  ref, setting = paper
+  with_paper = any(m in ref for m in rows)
+  extra = (" Paper (%) |", "---:|") if with_paper else ("", "")
+  out = [f"**{title}**", "", "| Method | Success (%) | 95% CI (Wilson) | Episodes | Training data |" + extra[0],
+         "|---|---:|---:|---:|---|" + extra[1]]
   for m in rows:
     e = methods[m]
     train = e.get("train", {})
     data = ", ".join(f"{k} {v}" for k, v in train.items() if k in ("demos", "virtual", "expert_labels", "rendered"))
-    out.append(f"| {methods_registry.label(m)} | {_pct(e['success_rate'])} | {_ci(e)} | {e['n_episodes']} | {data} |")
-  return out + [""]
+    cell = (f" {ref[m]:.1f} |" if m in ref else " |") if with_paper else ""
+    out.append(f"| {methods_registry.label(m)} | {_pct(e['success_rate'])} | {_ci(e)} | {e['n_episodes']} | {data} |"
+               + cell)
+  return out + (["", _paper_note(setting)] if with_paper else []) + [""]  # a blank line ends the table
 
 
-def sweep_table(axis: str, sweep: dict) -> list[str]:
-  """Methods as rows, the sweep's x values as columns (the paper's Table 1 / Table 2 layout)."""
-  xs = sorted({p["x"] for pts in sweep.values() for p in pts}, key=lambda x: (isinstance(x, str), x))
+def _sort_x(xs):
+  return sorted(xs, key=lambda x: (isinstance(x, str), x))
+
+
+def sweep_table(axis: str, sweep: dict, paper: tuple[dict, str] = ({}, "")) -> list[str]:
+  """Methods as rows, the sweep's x values as columns (the paper's Table 1 / Table 2 layout); paper:
+  ({method: {x: %}}, setting) of paper.sweep_reference: under each method the paper reports, a row of
+  its numbers, over the union of both x values (a blank cell: not run, or not reported)."""
+  ref, setting = paper
+  ref = {m: v for m, v in ref.items() if m in sweep}
+  xs = _sort_x({p["x"] for pts in sweep.values() for p in pts} | {x for v in ref.values() for x in v})
   unit = {"demos": "-shot"}.get(axis, "")
   out = [f"**Success (%) vs {SWEEP_AXES.get(axis, axis).lower()}** (95% CI in brackets)", "",
          "| Method | " + " | ".join(f"{x}{unit}" for x in xs) + " |", "|---|" + "---:|" * len(xs)]
@@ -87,7 +107,10 @@ def sweep_table(axis: str, sweep: dict) -> list[str]:
     by_x = {p["x"]: p for p in pts}
     cells = [f"{_pct(by_x[x]['success_rate'])} {_ci(by_x[x])}" if x in by_x else "" for x in xs]
     out.append(f"| {methods_registry.label(m)} | " + " | ".join(cells) + " |")
-  return out + [""]
+    if m in ref:
+      out.append(f"| {methods_registry.label(m)}, paper | "
+                 + " | ".join(f"{ref[m][x]:.1f}" if x in ref[m] else "" for x in xs) + " |")
+  return out + (["", _paper_note(setting)] if ref else []) + [""]
 
 
 FIDELITY_LABELS = {"world_model": "EAC-WM (ours)", "copy_pivot": "copy of I_m (no generation)",
@@ -152,21 +175,28 @@ def render_markdown(report: dict, out_dir) -> str:
     lines += [f"Closed-loop evaluation in the simulator: {n} episodes per method from the same fixed initial "
               "states (eval.seed); success rates with Wilson 95% intervals.", ""]
   main = methods_registry.in_table("main")
-  lines += success_table(methods, main, "Success rates")
+  task, objects = report.get("task", ""), report.get("objects") or "seen"
+  ref = paper.reference(task, report.get("num_demos"), objects)
+  lines += success_table(methods, main, "Success rates", paper=ref)
   if methods:
     rel = pathlib.Path("plots") / "success_rates.png"
     plots.plot_comparison(methods, out_dir / rel, main, methods_registry.label)
     lines += [f"![success rates with 95% intervals]({rel.as_posix()})", ""]
   ablation = methods_registry.in_table("ablation")
   if any(m in methods and methods_registry.REGISTRY[m].table == "ablation" for m in ablation):
-    lines += success_table(methods, ablation, "Ablations")
+    # the paper's column only where it reports the ablations themselves (push, 20 demos)
+    abl_ref = ref if any(m in ref[0] and methods_registry.REGISTRY[m].table == "ablation" for m in ablation) \
+        else ({}, "")
+    lines += success_table(methods, ablation, "Ablations", paper=abl_ref)
   for axis, sweep in (report.get("sweeps") or {}).items():
     if not sweep:
       continue
-    lines += sweep_table(axis, sweep)
+    sweep_ref = paper.sweep_reference(axis, task, objects)
+    lines += sweep_table(axis, sweep, paper=sweep_ref)
     if all(isinstance(p["x"], (int, float)) for pts in sweep.values() for p in pts):
       rel = pathlib.Path("plots") / f"success_vs_{axis}.png"
-      plots.plot_sweep(axis, sweep, out_dir / rel, xlabel=SWEEP_AXES.get(axis, axis), label=methods_registry.label)
+      plots.plot_sweep(axis, sweep, out_dir / rel, xlabel=SWEEP_AXES.get(axis, axis), label=methods_registry.label,
+                       paper=sweep_ref[0])
       lines += [f"![success vs {axis}]({rel.as_posix()})", ""]
   lines += fidelity_section(report.get("fidelity"), out_dir)
   stages = report.get("stages") or {}
@@ -300,6 +330,7 @@ def build_report(config, root, out_dir, log_clip=None) -> dict:
   videos = {"rollouts": media["rollouts"], "synthesis": [], "figures": media["figures"]}
   videos["synthesis"] += synthesis_videos(run.root, out_dir, config.eval.num_videos, log_clip=log_clip)
   return {"task": config.sim.task, "variant": config.variant, "name": config.name,
+          "num_demos": int(config.data.num_demos), "objects": str(config.sim.objects),
           "num_episodes": results.get("num_episodes"), "eval_seed": results.get("seed"),
           "methods": methods, "stages": stages, "fidelity": load_fidelity(run), "sweeps": load_sweeps(run.root),
           "videos": videos}
