@@ -66,4 +66,6 @@ def test_sweep_reference_axes():
   samples, note = paper.sweep_reference("samples", "push")
   assert samples == {"wm_dagger": {300: 46.7, 900: 63.3, 1500: 96.7, 3000: 96.7}} and "20 demos" in note
   tasks, _ = paper.sweep_reference("task", "push")
-  assert tasks["wm_dagger"] == {"push": 96.7, "pick_place": 84.4, "insert": 73.3, "fold": 46.7}
+  assert tasks["wm_dagger"] == {"push": 96.7, "pick_place": 84.4, "pick_place_unseen": 70.0, "insert": 73.3,
+                                "fold": 46.7}
+  assert tasks["bc"]["pick_place_unseen"] == round((0.0 + 10.0) / 2, 1)

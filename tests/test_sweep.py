@@ -17,8 +17,8 @@ def _swept_keys(sw) -> set:
 @pytest.mark.parametrize("variant", wm_configs.VARIANTS)
 def test_a_task_cell_is_that_tasks_own_config_but_for_the_swept_keys(variant):
   sw = wm_configs.load(f"sweeps/tasks:{variant}", sweep=True)
-  assert set(sw.points) == set(sim_tasks.TASKS)
-  for task in sw.points:
+  assert set(sw.points) == set(sim_tasks.TASKS) | {"pick_place_unseen"}
+  for task in sim_tasks.TASKS:
     cell = wm_config.flatten(sweep.cell_config(sw, task))
     own = wm_config.flatten(wm_configs.load(f"{task}:{variant}"))
     differ = {k for k in own if cell[k] != own[k]}
@@ -39,3 +39,19 @@ def test_other_sweeps_start_every_cell_from_their_base(name):
       cell = wm_config.flatten(sweep.cell_config(sw, point))
       assert {k for k in base if cell[k] != base[k]} <= _swept_keys(sw)
       assert cell[sw.key] == point
+
+
+@pytest.mark.parametrize("variant", wm_configs.VARIANTS)
+def test_the_unseen_objects_cell_shares_all_but_the_evaluation_with_pick_place(variant):
+  """pick_place_unseen (the paper's unseen-object columns) is pick_place's cell with eval.objects=unseen:
+  trained on the seen objects (every stage before evaluate has pick_place's fingerprint, so the sweep
+  links them), evaluated on the unseen ones."""
+  from wmdagger_jax import pipeline
+  sw = wm_configs.load(f"sweeps/tasks:{variant}", sweep=True)
+  seen, unseen = sweep.cell_config(sw, "pick_place"), sweep.cell_config(sw, "pick_place_unseen")
+  a, b = wm_config.flatten(seen), wm_config.flatten(unseen)
+  assert {k for k in a if a[k] != b[k]} == {"eval.objects"}
+  assert (b["sim.objects"], b["eval.objects"], wm_config.eval_objects(unseen)) == ("seen", "unseen", "unseen")
+  specs = pipeline.registered_stages()
+  fa, fb = pipeline.fingerprints(seen, specs), pipeline.fingerprints(unseen, specs)
+  assert {s for s in fa if fa[s] != fb[s]} == {"evaluate", "report"}

@@ -81,11 +81,13 @@ def sweep_reference(axis: str, task: str, objects: str = "seen") -> tuple[dict[s
     return {m: dict(v) for m, v in PUSH_DEMOS.items()}, "push"
   if axis == "samples" and task == "push":
     return {m: dict(v) for m, v in PUSH_SAMPLES.items()}, f"push, {TASK_DEMOS} demos"
-  if axis == "task":
+  if axis == "task":  # the points of configs/sweeps/tasks.py (pick_place_unseen: evaluated on O4-O5)
     per_task = {t: task_reference(t, objects)[0] for t in ("push", "pick_place", "insert", "fold")}
+    per_task["pick_place_unseen"] = _pick_place("unseen")
     out: dict[str, dict] = {}
     for t, ref in per_task.items():
       for m, v in ref.items():
         out.setdefault(m, {})[t] = v
-    return out, f"{TASK_DEMOS} demos per task; pick-and-place: {_objects_note(objects)}"
+    return out, (f"{TASK_DEMOS} demos per task; pick-and-place: {_objects_note(objects)}, pick_place_unseen: "
+                 f"{_objects_note('unseen')}")
   return {}, ""

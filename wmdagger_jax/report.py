@@ -2,7 +2,8 @@
 paper's, a bar chart of the main comparison and plots of sweeps with 95% intervals, links to videos).
 
 report.json:
-  {"task", "variant", "name", "num_demos", "objects", "num_episodes", "eval_seed",
+  {"task", "variant", "name", "num_demos", "objects" (pick_place's evaluation object set, else null),
+   "num_episodes", "eval_seed",
    "methods": {method: {"success_rate", "ci95": [lo, hi], "successes", "n_episodes", "train": {...}}},
    "stages": {stage: summary of its _stage.json} (tokenizer, world_model, synthesize, filter, ...),
    "sweeps": {"demos" | "samples" | ...: {method: [{"x", "success_rate", "ci95", "n_episodes"}]}},
@@ -23,6 +24,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from wmdagger_jax import config as wm_config
 from wmdagger_jax import methods as methods_registry
 from wmdagger_jax import paper, plots, stats, video, workdir
 from wmdagger_jax.aggregation import synthesis
@@ -330,7 +332,7 @@ def build_report(config, root, out_dir, log_clip=None) -> dict:
   videos = {"rollouts": media["rollouts"], "synthesis": [], "figures": media["figures"]}
   videos["synthesis"] += synthesis_videos(run.root, out_dir, config.eval.num_videos, log_clip=log_clip)
   return {"task": config.sim.task, "variant": config.variant, "name": config.name,
-          "num_demos": int(config.data.num_demos), "objects": str(config.sim.objects),
+          "num_demos": int(config.data.num_demos), "objects": wm_config.eval_objects(config),
           "num_episodes": results.get("num_episodes"), "eval_seed": results.get("seed"),
           "methods": methods, "stages": stages, "fidelity": load_fidelity(run), "sweeps": load_sweeps(run.root),
           "videos": videos}

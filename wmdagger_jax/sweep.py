@@ -6,7 +6,9 @@ A sweep file's `get_config(variant)` returns {base (a packaged run-config name o
 (a name: "demos", "samples", ...), key (dotted config key), points (tuple of values), overrides (a
 nested dict like the run config, e.g. {"eval": {"methods": "bc,wm_dagger"}}, applied to every cell),
 and optionally bases ({point: config name or file}: the config a point's cell starts from instead of
-base, e.g. each task's own config in a sweep over sim.task)}. Cell v runs in
+base, e.g. each task's own config in a sweep over sim.task) and settings ({point: a nested dict like
+overrides}: set instead of `key = point` for that point, e.g. the tasks sweep's pick_place_unseen: sim.task=pick_place
+with eval.objects=unseen)}. Cell v runs in
 WORKDIR/sweeps/<axis>/<v>/ with its base config, the overrides and `key = v`. Before it runs, each stage
 directory of the base run (WORKDIR) or of an earlier cell whose fingerprint equals the cell's is
 linked into the cell, so the pipeline skips it: a samples sweep trains the tokenizer and the world
@@ -42,9 +44,11 @@ def base_config(sweep, point=None):
 
 def cell_config(sweep, point):
   """The locked, validated config of the cell of `point`: its base config (base_config), the sweep's
-  overrides, then `sweep.key = point`."""
+  overrides, then `sweep.key = point` (or the point's `settings`, when the sweep gives it some)."""
   overrides = wm_config.flatten(sweep.overrides) if "overrides" in sweep else {}
-  return with_overrides(base_config(sweep, point), {**overrides, sweep.key: point})
+  settings = wm_config.flatten(sweep.settings[str(point)]) if "settings" in sweep and str(point) in sweep.settings \
+      else {sweep.key: point}
+  return with_overrides(base_config(sweep, point), {**overrides, **settings})
 
 
 def with_overrides(config, overrides: dict):

@@ -80,3 +80,23 @@ def test_data_prefetch_is_gone_and_every_key_is_read_somewhere():
         read.add(node.value)
   unread = [name for name, key in keys.declared().items() if key.name not in read]
   assert not unread, unread
+
+
+def test_eval_objects_is_pick_places_evaluation_object_set():
+  """eval.objects: 'same' follows sim.objects; another set applies to pick_place only (a clear error on
+  another task, before any work); the task built for the evaluation holds that set's objects."""
+  from wmdagger_jax.sim import env as sim_env
+  from wmdagger_jax.sim.tasks import pick_place
+  c = wm_configs.load("pick_place:tiny")
+  assert wm_config.eval_objects(c) == "seen"
+  c.eval.objects = "unseen"
+  wm_config.validate_config(c)
+  assert wm_config.eval_objects(c) == "unseen"
+  task = sim_env.make_task(c.sim, objects=wm_config.eval_objects(c))
+  assert sorted(task.objects.tolist()) == sorted(pick_place.UNSEEN)
+  assert sorted(sim_env.make_task(c.sim).objects.tolist()) == sorted(pick_place.SEEN)  # collect's: the demos'
+  p = wm_configs.load("push:tiny")
+  assert wm_config.eval_objects(p) is None
+  p.eval.objects = "unseen"
+  with pytest.raises(wm_config.ConfigError, match="eval.objects other than 'same' needs sim.task='pick_place'"):
+    wm_config.validate_config(p)

@@ -145,3 +145,20 @@ def _assert_same(got, want, shape):
   for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(want), jax.tree.leaves(got)):
     assert y.shape[:2] == shape, (path, y.shape)
     np.testing.assert_array_equal(y, x, err_msg=jax.tree_util.keystr(path))
+
+
+def test_the_evaluate_stage_builds_its_env_with_eval_objects(monkeypatch):
+  """stages/evaluate.sim_harness passes eval.objects (resolved: config.eval_objects) to the env it builds,
+  the collect stage's env keeps sim.objects."""
+  from wmdagger_jax import configs as wm_configs
+  from wmdagger_jax.sim import env as sim_env
+  from wmdagger_jax.stages import evaluate as evaluate_stage
+  seen = []
+  monkeypatch.setattr(sim_env, "make_env", lambda config_sim, *a, **kw: seen.append(kw.get("objects")))
+  c = wm_configs.load("pick_place:tiny")
+  c.eval.objects = "unseen"
+  evaluate_stage.sim_harness(c)
+  c.eval.objects = "same"
+  evaluate_stage.sim_harness(c)
+  evaluate_stage.sim_harness(wm_configs.load("push:tiny"))
+  assert seen == ["unseen", "seen", None]

@@ -85,6 +85,8 @@ def _relations() -> tuple[tuple[str, Callable[[Any], bool]], ...]:
        lambda c: c.data.play_episode_steps > c.data.context_frames + c.data.future_frames),
       ("run.rerun must name only stages that run.stages selects",
        lambda c: set(rerun_stages(c)) <= set(selected_stages(c))),
+      ("eval.objects other than 'same' needs sim.task='pick_place' (the one task with object sets)",
+       lambda c: c.eval.objects == "same" or c.sim.task == "pick_place"),
   )
 
 
@@ -182,6 +184,14 @@ def rerun_stages(config) -> tuple[str, ...]:
   """The stages `run.rerun` names (built again though complete), in pipeline order."""
   wanted = {s.strip() for s in config.run.rerun.split(",") if s.strip()}
   return tuple(s for s in STAGES if s in wanted)
+
+
+def eval_objects(config) -> str | None:
+  """pick_place's object set of the evaluation episodes: eval.objects, or sim.objects (the demos' and
+  play's) for 'same'; None for the other tasks."""
+  if config.sim.task != "pick_place":
+    return None
+  return config.sim.objects if config.eval.objects == "same" else config.eval.objects
 
 
 def methods(config) -> tuple[str, ...]:

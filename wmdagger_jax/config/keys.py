@@ -208,6 +208,9 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
         K("batch_size", 256, r.positive_int, "episodes stepped together (CPU: keep <= 256)", tiny=16),
         K("seed", 12345, r.nonneg_int, "initial states shared by every method"),
         K("num_videos", 4, r.nonneg_int, tiny=2),
+        K("objects", "same", r.one_of("same", "seen", "unseen", "all"),
+          "pick_place's object set in the evaluation episodes: 'same' (sim.objects, the demos' and play's) "
+          "or another: 'unseen' with sim.objects='seen' is the paper's unseen-object columns (O4-O5)"),
     ),
     "run": (
         K("stages", "all", r.all_or_csv_of(STAGES), "'all' or a comma-separated subset of the stages"),

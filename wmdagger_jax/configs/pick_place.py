@@ -1,5 +1,6 @@
 """Pick and place (the paper's Task 2): grasp one of 3 seen object variants and drop it into a bin.
-(Evaluate on the 2 unseen variants with --config.sim.objects=unseen.)
+(Evaluate on the 2 unseen variants, trained on the seen ones as in the paper, with
+--config.eval.objects=unseen; --config.sim.objects=unseen would collect the demos and play with them.)
 
   # two CPU cores, minutes:
   python -m wmdagger_jax.train --config pick_place:tiny

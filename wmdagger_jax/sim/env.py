@@ -289,17 +289,20 @@ def workspace_box(task, workspace=WORKSPACE) -> np.ndarray:
   return box
 
 
-def make_task(config_sim, task_name: str | None = None):
-  """The `Task` of the `sim` config section (config_sim.task unless task_name; pick_place's objects)."""
+def make_task(config_sim, task_name: str | None = None, objects: str | None = None):
+  """The `Task` of the `sim` config section (config_sim.task unless task_name; pick_place's objects:
+  config_sim.objects unless `objects`, e.g. the evaluation's eval.objects)."""
   name = task_name or config_sim.task
-  task_kw = {"objects": config_sim.objects} if name == "pick_place" and "objects" in config_sim else {}
+  objects = objects or (config_sim.objects if "objects" in config_sim else None)
+  task_kw = {"objects": objects} if name == "pick_place" and objects else {}
   return sim_tasks.get_task(name, **task_kw)
 
 
-def make_env(config_sim, task_name: str | None = None, **overrides) -> Env:
-  """Env from the `sim` config section (image_size, fovy_deg, control_dt, substeps, max_episode_steps)."""
+def make_env(config_sim, task_name: str | None = None, *, objects: str | None = None, **overrides) -> Env:
+  """Env from the `sim` config section (image_size, fovy_deg, control_dt, substeps, max_episode_steps);
+  objects: pick_place's object set instead of config_sim.objects (make_task)."""
   kw: dict[str, Any] = dict(image_size=tuple(config_sim.image_size), fovy_deg=config_sim.fovy_deg,
                             control_dt=config_sim.control_dt, substeps=config_sim.substeps,
                             max_episode_steps=config_sim.max_episode_steps)
   kw.update(overrides)
-  return Env(make_task(config_sim, task_name), **kw)
+  return Env(make_task(config_sim, task_name, objects), **kw)

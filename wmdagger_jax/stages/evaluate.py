@@ -1,7 +1,8 @@
 """Stage `evaluate`: closed-loop success of every trained policy in the simulator.
 
 Each method's policy (policy/<method>/, `training.policy.load_policy`) acts in `eval.num_episodes`
-episodes of the task, stepped `eval.batch_size` at a time by the sim's vectorised harness
+episodes of the task (pick_place's with the object set `config.eval_objects`: the paper's unseen
+objects with eval.objects=unseen), stepped `eval.batch_size` at a time by the sim's vectorised harness
 (`wmdagger_jax.sim.evaluate.evaluate`: the policy inside the jitted rollout, each chunk's first
 `policy.execute_steps` actions executed, then re-planning). The initial states come from `eval.seed`
 alone, so every method meets the same episodes. Success rates get Wilson 95% intervals.
@@ -38,7 +39,7 @@ def sim_harness(config, progress=None) -> Callable:
   compiled closed-loop rollout (`sim.evaluate` caches it per env and policy signature): one MJX
   compile for the whole stage instead of two per method. progress: an optional tqdm-like
   `progress(iterable, total=, desc=)` for a bar over each method's batches."""
-  env = sim_env.make_env(config.sim, render=True)
+  env = sim_env.make_env(config.sim, render=True, objects=wm_config.eval_objects(config))
 
   def harness(policy, *, num_episodes, seed, batch_size, num_videos):
     prog = None

@@ -3,7 +3,9 @@
   python -m wmdagger_jax.sweep --sweep sweeps/tasks:gpu --workdir runs/tasks_gpu
 
 Each task's cell starts from that task's own config (`bases`: its name, episode length, ...), then
-the overrides; the base run (WORKDIR) is push's.
+the overrides; the base run (WORKDIR) is push's. pick_place_unseen is the paper's unseen-object
+column: pick_place trained on its seen objects (the pick_place cell's stages, linked) and evaluated on
+the unseen ones (eval.objects=unseen): only its evaluation runs anew.
 """
 
 import ml_collections
@@ -19,7 +21,10 @@ def get_config(arg=None):
   c.variant = variant
   c.axis = "task"
   c.key = "sim.task"
-  c.points = tuple(sim_tasks.TASKS)
-  c.bases = {task: task for task in c.points}  # the packaged config of each task (wmdagger_jax/configs/)
+  tasks = tuple(sim_tasks.TASKS)
+  c.points = tasks[:tasks.index("pick_place") + 1] + ("pick_place_unseen",) + tasks[tasks.index("pick_place") + 1:]
+  # the packaged config of each task (wmdagger_jax/configs/)
+  c.bases = {**{task: task for task in tasks}, "pick_place_unseen": "pick_place"}
+  c.settings = {"pick_place_unseen": {"sim": {"task": "pick_place"}, "eval": {"objects": "unseen"}}}
   c.overrides = {"eval": {"methods": "bc,dmd,wm_dagger" if variant == "gpu" else "bc,wm_dagger"}}
   return c
