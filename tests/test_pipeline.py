@@ -219,3 +219,23 @@ def test_world_model_window_sizes_do_not_invalidate_collect_or_the_tokenizer():
   other = cfg.copy_and_resolve_references()
   other.data.play_hold_orientation = 0.0 if cfg.data.play_hold_orientation else 0.5  # collect reads it
   assert pipeline.fingerprints(other, specs)["tokenizer"] != base["tokenizer"]
+
+
+def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it():
+  """eval.objects (added after runs existed; inert 'same'): a config without the key, as an earlier run's,
+  and one with it at 'same' fingerprint every stage alike, the saved section omits it, and any other
+  value changes the evaluate stage's fingerprint (and only the stages from evaluate on)."""
+  specs = pipeline.registered_stages()
+  cfg = wm_config.base_config("pick_place", "tiny")
+  assert wm_config.keys.inert_values()["eval.objects"] == "same" and cfg.eval.objects == "same"
+  before = cfg.copy_and_resolve_references()
+  before.unlock()
+  del before.eval["objects"]
+  assert "objects" not in before.eval
+  assert pipeline.fingerprints(before, specs) == pipeline.fingerprints(cfg, specs)
+  assert "objects" not in pipeline._section_values(cfg, specs["evaluate"])["eval"]
+  unseen = cfg.copy_and_resolve_references()
+  unseen.eval.objects = "unseen"
+  a, b = pipeline.fingerprints(cfg, specs), pipeline.fingerprints(unseen, specs)
+  assert {s for s in a if a[s] != b[s]} == {"evaluate", "report"}
+  assert pipeline._section_values(unseen, specs["evaluate"])["eval"]["objects"] == "unseen"

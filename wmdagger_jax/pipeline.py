@@ -133,10 +133,17 @@ class StageContext:
 
 
 def _section_values(config, spec: StageSpec) -> dict[str, Any]:
+  """The stage's config sections as saved in its _stage.json and fingerprinted; a key at its inert value
+  (config/keys.py Key.inert: a key added later, set to "as before") is left out, so that runs made
+  before the key existed keep their fingerprints."""
+  inert = wm_config.keys.inert_values()
   out = {}
   for sec in spec.sections:
     value = config[sec]
-    out[sec] = value.to_dict() if hasattr(value, "to_dict") else value
+    value = value.to_dict() if hasattr(value, "to_dict") else value
+    if isinstance(value, dict):
+      value = {k: v for k, v in value.items() if f"{sec}.{k}" not in inert or v != inert[f"{sec}.{k}"]}
+    out[sec] = value
   return out
 
 

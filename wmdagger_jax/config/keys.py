@@ -26,13 +26,16 @@ _SAME = object()
 @dataclasses.dataclass(frozen=True)
 class Key:
   """One config key: name within its section, default (or default(task)), rule(value) -> (ok,
-  expected), the tiny variant's value (when it differs) and what it means."""
+  expected), the tiny variant's value (when it differs), what it means, and `inert`: for a key added
+  after runs existed, its value that means "as before the key": at that value the key is left out of
+  the stages' fingerprints (pipeline.py), so adding it leaves every earlier run's stages complete."""
 
   name: str
   default: Any
   rule: Callable[[Any], tuple[bool, str]]
   doc: str = ""
   tiny: Any = _SAME
+  inert: Any = _SAME
 
   def value(self, task: str, variant: str):
     if variant == "tiny" and self.tiny is not _SAME:
@@ -40,8 +43,8 @@ class Key:
     return self.default(task) if callable(self.default) else self.default
 
 
-def K(name, default, rule, doc="", *, tiny=_SAME) -> Key:
-  return Key(name, default, rule, doc, tiny)
+def K(name, default, rule, doc="", *, tiny=_SAME, inert=_SAME) -> Key:
+  return Key(name, default, rule, doc, tiny, inert)
 
 
 # Section "" holds the top-level keys. Order = the order of config.json.
@@ -210,7 +213,8 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
         K("num_videos", 4, r.nonneg_int, tiny=2),
         K("objects", "same", r.one_of("same", "seen", "unseen", "all"),
           "pick_place's object set in the evaluation episodes: 'same' (sim.objects, the demos' and play's) "
-          "or another: 'unseen' with sim.objects='seen' is the paper's unseen-object columns (O4-O5)"),
+          "or another: 'unseen' with sim.objects='seen' is the paper's unseen-object columns (O4-O5)",
+          inert="same"),
     ),
     "run": (
         K("stages", "all", r.all_or_csv_of(STAGES), "'all' or a comma-separated subset of the stages"),
@@ -237,3 +241,8 @@ def dotted(section: str, key: Key) -> str:
 def declared() -> dict[str, Key]:
   """{dotted name: Key} of every key."""
   return {dotted(s, k): k for s, keys in SECTIONS.items() for k in keys}
+
+
+def inert_values() -> dict[str, Any]:
+  """{dotted name: inert value} of the keys that have one (Key.inert)."""
+  return {path: k.inert for path, k in declared().items() if k.inert is not _SAME}
