@@ -217,3 +217,44 @@ def test_psnr_ssim_against_bruteforce():
   luma = lambda u: (u[0] / 255.0) @ np.array([0.299, 0.587, 0.114])
   np.testing.assert_allclose(s, _ssim_bruteforce(luma(b), luma(a)), rtol=1e-4)
   assert float(ssim(a / 255.0, a / 255.0)) == pytest.approx(1.0, abs=1e-6)
+
+
+def test_context_noise_augmentation_noises_each_context_frame_to_its_own_lambda():
+  """flow_training_loss(context_noise=c): each clip's p context frames are (1 - l) x + l eps with their own
+  l uniform in [0, c], the DiT receives those l as the context frames' lambdas, and the target frames'
+  draws (lambda, noise) are the ones of the run without it; c = 0 is that run exactly."""
+  from wmdagger_jax.models.world_model import flow_training_loss
+  b, p, t = 64, 2, 5
+  r = np.random.default_rng(0)
+  lat = jnp.asarray(r.normal(size=(b, t, 2, 2, 3)), jnp.float32)
+  cond = jnp.zeros((b, t, 2, 2, 7), jnp.float32)
+  seen = {}
+
+  def fake_dit(name):
+    def dit(z, cond, lam_frames, drop):
+      seen[name] = (np.asarray(z), np.asarray(lam_frames))
+      return jnp.zeros_like(z)
+    return dit
+
+  key = jax.random.key(11)
+  l0 = flow_training_loss(fake_dit("off"), lat, cond, key, context_frames=p)[0]
+  l_zero = flow_training_loss(fake_dit("zero"), lat, cond, key, context_frames=p, context_noise=0.0)[0]
+  _, m = flow_training_loss(fake_dit("on"), lat, cond, key, context_frames=p, context_noise=0.4)
+  assert float(l0) == float(l_zero) and "context_lambda_mean" not in flow_training_loss(
+      fake_dit("x"), lat, cond, key, context_frames=p)[1]
+  np.testing.assert_array_equal(seen["zero"][0], seen["off"][0])
+  z_off, lam_off = seen["off"]
+  z_on, lam_on = seen["on"]
+  np.testing.assert_array_equal(lam_off[:, :p], 0.0)
+  np.testing.assert_array_equal(z_off[:, :p], np.asarray(lat[:, :p]))  # clean context without it
+  np.testing.assert_array_equal(z_on[:, p:], z_off[:, p:])  # the targets' draws are unchanged
+  np.testing.assert_array_equal(lam_on[:, p:], lam_off[:, p:])
+  lc = lam_on[:, :p]
+  assert lc.min() >= 0.0 and lc.max() <= 0.4 and lc.std() > 0.05 and (lc[:, 0] != lc[:, 1]).all()
+  assert abs(float(m["context_lambda_mean"]) - lc.mean()) < 1e-6
+  # the context is the interpolation at those lambdas, against the noise of the same key (numpy formula)
+  k_lam, k_eps = jax.random.split(jax.random.fold_in(key, 5))
+  eps = np.asarray(jax.random.normal(k_eps, lat[:, :p].shape, lat.dtype))
+  want = (1.0 - lc[..., None, None, None]) * np.asarray(lat[:, :p]) + lc[..., None, None, None] * eps
+  np.testing.assert_allclose(z_on[:, :p], want, rtol=1e-6, atol=1e-6)
+  np.testing.assert_allclose(lc, 0.4 * np.asarray(jax.random.uniform(k_lam, (b, p))), rtol=1e-6)

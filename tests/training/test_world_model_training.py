@@ -57,7 +57,7 @@ def test_device_gathered_batch_gives_the_host_gathered_loss(tiny_wm):
   grid = np.stack([np.arange(i, i + 3) for i in range(20)])  # 20 windows of 3 frames over 22 latents
   win = LatentWindows(r.normal(size=(22, 4, 4, 4)).astype(np.float32), grid, make_actions(20, 3), None, np.zeros(20))
   cfg = ml_collections.ConfigDict(dict(timestep_sampling="logit_normal", logit_mean=0.0, logit_std=1.0,
-                                       loss_weighting="none", cond_dropout=0.0))
+                                       loss_weighting="none", cond_dropout=0.0, context_noise=0.0))
   cam, he = sp.make_camera(16), jnp.eye(4)
   rows = np.array([3, 17, 0, 9], np.int32)
   batch = {"rows": jnp.asarray(rows), **device_windows(win, parallel.make_mesh())}
@@ -73,6 +73,14 @@ def test_device_gathered_batch_gives_the_host_gathered_loss(tiny_wm):
   np.testing.assert_allclose(float(got), float(ref), rtol=1e-6)
   other, _ = loss(params["dit"], {**batch, "rows": jnp.asarray(rows[::-1])}, jax.random.key(4))
   assert abs(float(other) - float(got)) > 1e-4  # the rows choose the windows
+  # world_model.context_noise reaches the loss: the host-gathered loss with the same context noise
+  noisy_cfg = ml_collections.ConfigDict({**cfg.to_dict(), "context_noise": 0.5})
+  noisy, m = jax.jit(make_loss_fn(wm, graphdef, cam, he, noisy_cfg))(params["dit"], batch, jax.random.key(4))
+  cond = wm.scaled_conditions(jnp.asarray(win.actions[rows]), cam, he)
+  ref_noisy = flow_training_loss(wm.dit(params["dit"]), jnp.asarray(win.latents[win.grid[rows]]), cond,
+                                 jax.random.key(4), context_frames=1, context_noise=0.5)[0]
+  np.testing.assert_allclose(float(noisy), float(ref_noisy), rtol=1e-5)
+  assert abs(float(noisy) - float(got)) > 1e-5 and 0.0 < float(m["context_lambda_mean"]) <= 0.5
 
 
 @pytest.mark.slow

@@ -137,6 +137,10 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
         K("loss_weighting", "none", r.one_of("none", "logit_normal"), "w(lambda)"),
         K("sampler", "euler", r.one_of("euler", "heun")),
         K("sample_steps", 8, r.positive_int),
+        K("context_noise", 0.0, r.in_range(0.0, 1.0),
+          "training only: each context frame noised to a lambda uniform in [0, this], the DiT told it "
+          "(context-noise augmentation, GameNGen / DIAMOND); sampling keeps the context clean; 0 = the paper",
+          inert=0.0),
         K("cond_dropout", 0.0, r.in_range(0.0, 0.5),
           "classifier-free guidance: train with the condition dropped for this fraction of clips"),
         K("guidance", 1.0, r.in_range(0.0, 10.0), "sample with v = v_null + guidance (v_cond - v_null); 1 = none"),

@@ -133,12 +133,16 @@ def condition_scale(spec: WorldModelSpec, actions, camera, hand_eye, batch: int 
 
 
 def flow_training_loss(dit: VideoDiT, latents, cond, rng, *, context_frames: int, timestep_sampling="logit_normal",
-                       logit_mean=0.0, logit_std=1.0, loss_weighting="none", cond_dropout: float = 0.0):
+                       logit_mean=0.0, logit_std=1.0, loss_weighting="none", cond_dropout: float = 0.0,
+                       context_noise: float = 0.0):
   """Rectified-flow loss of the DiT on normalised latents [B, T, h, w, C] and scaled cond [B, T, h, w, 7].
 
-  One lambda per clip for the q target frames; context frames stay clean with lambda = 0 and carry no
-  loss. cond_dropout: the probability that a clip's ray map is dropped (the DiT's null condition), so
-  that it can be sampled with classifier-free guidance. Returns (scalar loss, metrics).
+  One lambda per clip for the q target frames; context frames carry no loss and stay clean with
+  lambda = 0, unless context_noise > 0: then each context frame is noised to its own lambda, uniform
+  in [0, context_noise], and the DiT is given that lambda (context-noise augmentation, as GameNGen and
+  DIAMOND train against relying on the context's exact pixels; sampling keeps the context at 0).
+  cond_dropout: the probability that a clip's ray map is dropped (the DiT's null condition), so that it
+  can be sampled with classifier-free guidance. Returns (scalar loss, metrics).
   """
   p = context_frames
   b, t = latents.shape[:2]
@@ -147,14 +151,21 @@ def flow_training_loss(dit: VideoDiT, latents, cond, rng, *, context_frames: int
   if cond_dropout > 0:  # its own key: without dropout every other draw is as before
     drop = jax.random.bernoulli(jax.random.fold_in(rng, 3), cond_dropout, (b,)).astype(jnp.float32)
   lam = flow.sample_timesteps(r_lam, (b,), timestep_sampling, logit_mean, logit_std)  # [B]
-  x_tgt = latents[:, p:]
+  x_ctx, x_tgt = latents[:, :p], latents[:, p:]
   eps = jax.random.normal(r_eps, x_tgt.shape, x_tgt.dtype)
-  z = jnp.concatenate([latents[:, :p], flow.interpolate(x_tgt, eps, lam)], axis=1)
-  lam_frames = jnp.concatenate([jnp.zeros((b, p)), jnp.broadcast_to(lam[:, None], (b, t - p))], axis=1)
+  lam_ctx = jnp.zeros((b, p))
+  metrics = {}
+  if context_noise > 0:  # its own keys (as cond_dropout's): without it every other draw is as before
+    k_lam, k_eps = jax.random.split(jax.random.fold_in(rng, 5))
+    lam_ctx = context_noise * jax.random.uniform(k_lam, (b, p))
+    x_ctx = flow.interpolate(x_ctx, jax.random.normal(k_eps, x_ctx.shape, x_ctx.dtype), lam_ctx)
+    metrics["context_lambda_mean"] = lam_ctx.mean()
+  z = jnp.concatenate([x_ctx, flow.interpolate(x_tgt, eps, lam)], axis=1)
+  lam_frames = jnp.concatenate([lam_ctx, jnp.broadcast_to(lam[:, None], (b, t - p))], axis=1)
   v = dit(z, cond, lam_frames, drop)
   per = flow.flow_loss(v[:, p:], x_tgt, eps, flow.loss_weight(lam, loss_weighting, logit_mean, logit_std))
   loss = per.mean()
-  return loss, {"loss": loss, "lambda_mean": lam.mean()}
+  return loss, {"loss": loss, "lambda_mean": lam.mean(), **metrics}
 
 
 class WorldModel:

@@ -79,7 +79,7 @@ def make_loss_fn(wm: WorldModel, graphdef, camera, hand_eye, cfg):
     return flow_training_loss(nnx.merge(graphdef, params), latents, cond, rng,
                               context_frames=wm.spec.context_frames, timestep_sampling=cfg.timestep_sampling,
                               logit_mean=cfg.logit_mean, logit_std=cfg.logit_std, loss_weighting=cfg.loss_weighting,
-                              cond_dropout=cfg.cond_dropout)
+                              cond_dropout=cfg.cond_dropout, context_noise=cfg.context_noise)
   return loss_fn
 
 
