@@ -73,14 +73,22 @@ def test_device_gathered_batch_gives_the_host_gathered_loss(tiny_wm):
   np.testing.assert_allclose(float(got), float(ref), rtol=1e-6)
   other, _ = loss(params["dit"], {**batch, "rows": jnp.asarray(rows[::-1])}, jax.random.key(4))
   assert abs(float(other) - float(got)) > 1e-4  # the rows choose the windows
-  # world_model.context_noise reaches the loss: the host-gathered loss with the same context noise
-  noisy_cfg = ml_collections.ConfigDict({**cfg.to_dict(), "context_noise": 0.5})
-  noisy, m = jax.jit(make_loss_fn(wm, graphdef, cam, he, noisy_cfg))(params["dit"], batch, jax.random.key(4))
-  cond = wm.scaled_conditions(jnp.asarray(win.actions[rows]), cam, he)
-  ref_noisy = flow_training_loss(wm.dit(params["dit"]), jnp.asarray(win.latents[win.grid[rows]]), cond,
-                                 jax.random.key(4), context_frames=1, context_noise=0.5)[0]
-  np.testing.assert_allclose(float(noisy), float(ref_noisy), rtol=1e-5)
-  assert abs(float(noisy) - float(got)) > 1e-5 and 0.0 < float(m["context_lambda_mean"]) <= 0.5
+
+
+def test_loss_fn_passes_the_world_model_sections_settings(monkeypatch, tiny_wm):
+  """make_loss_fn hands the world_model section's loss settings (context_noise among them) to
+  flow_training_loss, whose behaviour tests/models/test_world_model.py checks."""
+  from wmdagger_jax.training import world_model as wm_training
+  wm, params = tiny_wm
+  seen = {}
+  monkeypatch.setattr(wm_training, "flow_training_loss", lambda *a, **kw: seen.update(kw) or (0.0, {}))
+  cfg = ml_collections.ConfigDict(dict(timestep_sampling="uniform", logit_mean=0.5, logit_std=2.0,
+                                       loss_weighting="logit_normal", cond_dropout=0.1, context_noise=0.3))
+  win = LatentWindows(np.zeros((3, 4, 4, 4), np.float32), np.array([[0, 1, 2]]), make_actions(1, 3), None,
+                      np.zeros(1))
+  batch = {"rows": jnp.asarray([0], jnp.int32), **device_windows(win, parallel.make_mesh())}
+  make_loss_fn(wm, wm._dit_def, sp.make_camera(16), jnp.eye(4), cfg)(params["dit"], batch, jax.random.key(0))
+  assert {k: seen[k] for k in cfg} == cfg.to_dict() and seen["context_frames"] == wm.spec.context_frames
 
 
 @pytest.mark.slow
