@@ -329,7 +329,7 @@ def _impl_arg(name: str):
   return None if name == "jax" else name  # DiTSpec.attention_impl: None is JAX's own default
 
 
-def _compare_attention(a, overrides) -> dict:
+def _compare_attention(a, overrides, device: str) -> dict:
   """Train steps of each --attention-impl variant, timed in turn for --rounds rounds in this process
   (each round compiles anew): the median step per variant and its ratio to the first variant's."""
   times = {name: [] for name in a.attention_impl}
@@ -341,8 +341,7 @@ def _compare_attention(a, overrides) -> dict:
       print(f"round {r} {name}: step_ms {out['step_ms']:.1f}", flush=True)
   med = {name: float(np.median(v)) for name, v in times.items()}
   first = a.attention_impl[0]
-  res = {"size": a.size, "device": getattr(jax.devices()[0], "device_kind", jax.devices()[0].platform),
-         "rounds": a.rounds, "step_ms": times, "median_step_ms": med,
+  res = {"size": a.size, "device": device, "rounds": a.rounds, "step_ms": times, "median_step_ms": med,
          "ratio_to_" + first: {name: med[name] / med[first] for name in med}}
   print(json.dumps(res))
   return res
@@ -373,11 +372,12 @@ def _main_world_model(argv):
       raise SystemExit(f"--set {kv!r}: expected KEY=INTEGER") from None
   dev = jax.devices()[0]
   print(f"device: {dev.platform} {getattr(dev, 'device_kind', '')} x{jax.device_count()}, jax {jax.__version__}")
+  device = getattr(dev, "device_kind", dev.platform)
   if len(a.attention_impl) > 1:
-    return _compare_attention(a, overrides)
+    return _compare_attention(a, overrides, device)
   kw = dict(image_size=a.image_size, attention_impl=_impl_arg(a.attention_impl[0]), attention=a.attention,
             overrides=overrides or None)
-  res = {"size": a.size, "device": getattr(dev, "device_kind", dev.platform), **{k: v for k, v in kw.items() if v}}
+  res = {"size": a.size, "device": device, **{k: v for k, v in kw.items() if v}}
   res["train"] = bench_train(a.size, steps=a.steps, **kw)
   print("train:", json.dumps(res["train"]))
   if not a.skip_sample:

@@ -62,12 +62,8 @@ def reference(task: str, num_demos: int | None, objects: str = "seen") -> tuple[
   """{method: %} the paper reports for a run of `task` with `num_demos` demos (the main methods and, on
   push, the ablations), and the setting they were reported in: on push the paper's shot count when it
   has that one (Table 1; its ablations are at 20 demos only), else every task's 20 demos."""
-  if task == "push" and num_demos in PUSH_DEMOS["bc"]:
-    ref = {m: v[num_demos] for m, v in PUSH_DEMOS.items()}
-    note = f"push, {num_demos} demos"
-    if num_demos == TASK_DEMOS:
-      ref.update(PUSH_ABLATIONS)
-    return ref, note
+  if task == "push" and num_demos in PUSH_DEMOS["bc"] and num_demos != TASK_DEMOS:
+    return {m: v[num_demos] for m, v in PUSH_DEMOS.items()}, f"push, {num_demos} demos"
   ref, note = task_reference(task, objects)
   if task == "push":
     ref.update(PUSH_ABLATIONS)

@@ -91,17 +91,14 @@ def success_table(methods: dict, order: Iterable[str], title: str, paper: tuple[
   return out + (["", _paper_note(setting)] if with_paper else []) + [""]  # a blank line ends the table
 
 
-def _sort_x(xs):
-  return sorted(xs, key=lambda x: (isinstance(x, str), x))
-
-
 def sweep_table(axis: str, sweep: dict, paper: tuple[dict, str] = ({}, "")) -> list[str]:
   """Methods as rows, the sweep's x values as columns (the paper's Table 1 / Table 2 layout); paper:
   ({method: {x: %}}, setting) of paper.sweep_reference: under each method the paper reports, a row of
   its numbers, over the union of both x values (a blank cell: not run, or not reported)."""
   ref, setting = paper
   ref = {m: v for m, v in ref.items() if m in sweep}
-  xs = _sort_x({p["x"] for pts in sweep.values() for p in pts} | {x for v in ref.values() for x in v})
+  xs = sorted({p["x"] for pts in sweep.values() for p in pts} | {x for v in ref.values() for x in v},
+              key=lambda x: (isinstance(x, str), x))
   unit = {"demos": "-shot"}.get(axis, "")
   out = [f"**Success (%) vs {SWEEP_AXES.get(axis, axis).lower()}** (95% CI in brackets)", "",
          "| Method | " + " | ".join(f"{x}{unit}" for x in xs) + " |", "|---|" + "---:|" * len(xs)]
