@@ -58,6 +58,10 @@ def test_training_sets_of_each_method(stage_workdir):
   # the kept clips are the filter's
   kept_clips = sorted(e["meta"]["clip"] for e in wm[3:])
   assert kept_clips == list(np.flatnonzero(keep))
+  ok, f_ok = training_set("oracle_wm_kept")  # the diagnostic: the simulator's frames of the kept clips
+  assert f_ok["virtual"] == keep.sum() and [e["meta"]["clip"] for e in ok[3:]] == list(np.flatnonzero(keep))
+  for e in ok[3:]:
+    np.testing.assert_array_equal(e["image"][:2], true[e["meta"]["clip"], 2:])
   cp, f_cp = training_set("copy_pivot")  # the diagnostic: every recovery frame is the real I_m
   for r in range(6):
     np.testing.assert_array_equal(cp[3 + r]["image"][:2], np.stack([demos[plan.episode[r]]["image"][plan.pivot[r]]] * 2))

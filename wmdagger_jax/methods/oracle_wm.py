@@ -1,5 +1,5 @@
 """oracle_wm: WM-DAgger's synthesised recovery clips with the simulator's own frames, a perfect world
-model (the upper bound of WM-DAgger), and two diagnostics of the frames with the same clips and labels.
+model (the upper bound of WM-DAgger), and three diagnostics of the frames with the same clips and labels.
 
 The same corrective plans (synthesize/plan.npz) replayed in the simulator from the demo's saved state
 at each pivot m with the same 2k actions: the synthesize stage stores these frames as `true_frames`
@@ -8,7 +8,10 @@ perfect model needs none. The diagnostics (not rows of the paper's tables):
   oracle_wm_roundtrip  the simulator's frames through the tokenizer's round trip decode(encode(x)):
                        the blur of the latent space alone, with the true dynamics;
   copy_pivot           every recovery frame replaced by the real pivot frame I_m: what the labels are
-                       worth without any displacement in the frames (a world model must beat this).
+                       worth without any displacement in the frames (a world model must beat this);
+  oracle_wm_kept       the simulator's frames of only the clips WM-DAgger's filter kept: what the
+                       filter's selection (how many clips, which ones) costs with perfect frames, apart
+                       from the world model's frames.
 """
 
 from __future__ import annotations
@@ -18,9 +21,10 @@ import numpy as np
 from wmdagger_jax.methods.base import Inputs, Method
 
 
-def _with_frames(inputs: Inputs, frames: np.ndarray, oracle: str) -> tuple[list, dict]:
-  """D ∪ every clip's recovery phase with `frames` [N, 2k, H, W, 3]; meta.oracle says whose frames."""
-  virtual = inputs.run.clips(inputs.config, inputs.demos, frames)
+def _with_frames(inputs: Inputs, frames: np.ndarray, oracle: str, kept_only: bool = False) -> tuple[list, dict]:
+  """D ∪ every clip's recovery phase (kept_only: of the clips the filter kept) with `frames`
+  [N, 2k, H, W, 3]; meta.oracle says whose frames."""
+  virtual = inputs.run.clips(inputs.config, inputs.demos, frames, kept_only=kept_only)
   for ep in virtual:
     ep["meta"]["oracle"] = oracle
   return list(inputs.demos) + virtual, inputs.facts(virtual)
@@ -28,6 +32,11 @@ def _with_frames(inputs: Inputs, frames: np.ndarray, oracle: str) -> tuple[list,
 
 def simulator(inputs: Inputs) -> tuple[list, dict]:
   return _with_frames(inputs, inputs.run.true_frames(inputs.config, inputs.demos), "simulator")
+
+
+def simulator_kept(inputs: Inputs) -> tuple[list, dict]:
+  return _with_frames(inputs, inputs.run.true_frames(inputs.config, inputs.demos), "simulator, filter's clips",
+                      kept_only=True)
 
 
 def simulator_roundtrip(inputs: Inputs) -> tuple[list, dict]:
@@ -51,4 +60,6 @@ METHODS = (
            build=simulator_roundtrip, help="diagnostic: oracle_wm's frames through the tokenizer's round trip"),
     Method("copy_pivot", label="Recovery frames = I_m (diagnostic)", table="diagnostic", build=pivot_copies,
            help="diagnostic: every recovery frame replaced by the real pivot frame I_m"),
+    Method("oracle_wm_kept", label="Oracle WM, the filter's clips only (diagnostic)", table="diagnostic",
+           build=simulator_kept, help="diagnostic: oracle_wm's frames of only the clips WM-DAgger's filter kept"),
 )
