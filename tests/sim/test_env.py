@@ -11,6 +11,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from mujoco import mjx
+from sim_cases import INPUT_KEYS, reset_inputs
 
 from wmdagger_jax import geometry
 from wmdagger_jax.sim import env as sim_env
@@ -49,34 +51,45 @@ def test_expert_succeeds_fast(expert_traj):
   assert expert_traj["success"][:, -1].sum() >= B - 1
 
 
-def test_hand_follows_action_and_camera_matches_geometry(env, expert_traj):
+@pytest.fixture(scope="module")
+def replay(env):
+  """jit(env.replay_from), one compile for the tests that replay STEPS - 15 actions from a saved state."""
+  return jax.jit(env.replay_from)
+
+
+def test_hand_follows_action_and_camera_matches_geometry(env, expert_traj, replay):
   """After the gripper settles, obs pose == commanded action pose, and the env camera pose ==
-  geometry.camera_pose(action_to_matrix(action), hand_eye)."""
+  geometry.camera_pose(action_to_matrix(pose), hand_eye) == MuJoCo's camera of the same state.
+  (Settling: the action of step 20 held from step 20's state by the replay program test_replay_from
+  compiles, env.step inside; the cameras: step 20's saved state, kinematics only.)"""
   a = expert_traj["action"][0, 20].copy()
-  # jitted: op by op, mjx.forward inside state_from_sim takes ~90 s on 2 CPU cores (~5 s compiled)
-  s = jax.jit(env.state_from_sim)({k: v[0, 20] for k, v in expert_traj["sim_state"].items()})
-  step = jax.jit(env.step)
-  for _ in range(6):
-    s = step(s, a)
-  pose = np.asarray(s.obs["pose"])
+  sim = {k: v[0, 20] for k, v in expert_traj["sim_state"].items()}
+  fr = replay(sim, np.repeat(a[None], STEPS - 15, 0))
+  pose = np.asarray(fr["pose"])[5]  # after 6 steps of a
   np.testing.assert_allclose(pose[:3], a[:3], atol=1.5e-3)
   assert abs(abs(np.dot(pose[3:], a[3:7] / np.linalg.norm(a[3:7]))) - 1) < 1e-4
-  T_env = np.asarray(env.camera_pose(s.data))
+  settled = geometry.camera_pose(geometry.action_to_matrix(jnp.asarray(np.append(pose, a[7]))), jnp.asarray(env.hand_eye))
   T_geo = np.asarray(geometry.camera_pose(geometry.action_to_matrix(jnp.asarray(a)), jnp.asarray(env.hand_eye)))
-  np.testing.assert_allclose(T_env, T_geo, atol=2e-3)
+  np.testing.assert_allclose(np.asarray(settled), T_geo, atol=2e-3)
+  # env.camera_pose of a state (its kinematics) against geometry's of its observed pose
+  d = mjx.make_data(env.model).replace(**{k: jnp.asarray(sim[k]) for k in INPUT_KEYS})
+  T_env = np.asarray(jax.jit(lambda d: env.camera_pose(mjx.kinematics(env.model, d)))(d))
+  pose20 = jnp.asarray(np.append(expert_traj["pose"][0, 20], 0.0))
+  np.testing.assert_allclose(T_env, np.asarray(geometry.camera_pose(geometry.action_to_matrix(pose20),
+                                                                     jnp.asarray(env.hand_eye))), atol=1e-4)
   # and MuJoCo's own camera (mujoco.mj_forward of the same state) agrees, axes flipped to OpenCV
   mj, d = env.mj_model, mujoco.MjData(env.mj_model)
-  d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = np.asarray(s.data.qpos), np.asarray(s.data.mocap_pos), np.asarray(s.data.mocap_quat)
+  d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = sim["qpos"], sim["mocap_pos"], sim["mocap_quat"]
   mujoco.mj_forward(mj, d)
   R_cv = d.cam_xmat[env.cam_id].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0])
   np.testing.assert_allclose(R_cv, T_env[:3, :3], atol=1e-4)
   np.testing.assert_allclose(d.cam_xpos[env.cam_id], T_env[:3, 3], atol=1e-4)
 
 
-def test_replay_from_reproduces_episode(env, expert_traj):
+def test_replay_from_reproduces_episode(env, expert_traj, replay):
   m, b = 15, 1
   sim = {k: v[b, m] for k, v in expert_traj["sim_state"].items()}
-  fr = jax.jit(env.replay_from)(sim, expert_traj["action"][b, m:])
+  fr = replay(sim, expert_traj["action"][b, m:])
   np.testing.assert_allclose(np.asarray(fr["pose"])[:-1], expert_traj["pose"][b, m + 1:], atol=2e-4)
   diff = np.abs(np.asarray(fr["image"])[:-1].astype(int) - expert_traj["image"][b, m + 1:].astype(int))
   assert (diff > 8).mean() < 0.002
@@ -85,17 +98,16 @@ def test_replay_from_reproduces_episode(env, expert_traj):
 
 def test_success_predicate_hand_placed(env):
   task = env.task
-  s = jax.jit(env.reset)(jax.random.PRNGKey(0))
-  goal = np.asarray(s.info["task"]["goal"])
-  pred = jax.jit(lambda d: task.success(env, mujoco_forward(env, d), s.info["task"]))
+  data, info = reset_inputs(env, jax.random.PRNGKey(0))  # no constraint solve: pred runs mjx.forward
+  goal = np.asarray(info["goal"])
+  pred = jax.jit(lambda d: task.success(env, mujoco_forward(env, d), info))
   for offset, want in [((0, 0), True), ((0.03, -0.02), True), ((0.045, 0), False), ((0, -0.06), False),
                        ((0.2, 0.1), False)]:
-    d = task.place(env, s.data, jnp.asarray(goal + np.array(offset)), 0.3)
+    d = task.place(env, data, jnp.asarray(goal + np.array(offset)), 0.3)
     assert bool(pred(d)) == want, (offset, want)
 
 
 def mujoco_forward(env, d):
-  from mujoco import mjx
   return mjx.forward(env.model, d)
 
 
