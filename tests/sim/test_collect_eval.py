@@ -37,8 +37,8 @@ def test_evaluate_hold_policy_fails_with_fixed_initial_states():
   assert out["videos"].shape == (1, 7, 16, 16, 3)
   # the same seed gives the same initial states whatever the batching (episode i <- (seed, i))
   keys = sim_eval.episode_keys(5, 3)
-  s = jax.jit(jax.vmap(env.reset))(keys)
-  np.testing.assert_array_equal(np.asarray(s.obs["image"][0]), out["videos"][0, 0])
+  first = jax.jit(lambda k: jax.vmap(env.reset)(k).obs["image"])(keys)  # the frames alone: no constraint solve
+  np.testing.assert_array_equal(np.asarray(first[0]), out["videos"][0, 0])
   # the episode's first frame is the hold policy's only view: it stays (gripper closed, hand still)
   assert np.abs(out["videos"][0, -1].astype(int) - out["videos"][0, 0].astype(int)).mean() < 8
 
