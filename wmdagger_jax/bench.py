@@ -54,7 +54,7 @@ SIZES = {
     "gpu128": dict(image_size=128, downsample=8, latent_channels=8, base_channels=64, patch_size=2,
                    hidden_size=512, depth=12, num_heads=8, mlp_ratio=4.0, context_frames=2, future_frames=8,
                    batch_size=64, sample_batch=256, deviation_steps=8, sample_steps=8, dtype="bfloat16"),
-    "tiny": dict(image_size=64, downsample=4, latent_channels=4, base_channels=16, patch_size=2, hidden_size=128,
+    "tiny": dict(image_size=64, downsample=4, latent_channels=4, base_channels=16, patch_size=4, hidden_size=128,
                  depth=4, num_heads=4, mlp_ratio=4.0, context_frames=2, future_frames=4, batch_size=16,
                  sample_batch=32, deviation_steps=4, sample_steps=8, dtype="float32"),
 }
