@@ -103,8 +103,7 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
     ),
     "world_model": (
         K("use_play_data", True, r.boolean, "False = the 'w/o play data' ablation"),
-        K("patch_size", 2, r.positive_int, "latent patch side",
-          tiny=4),
+        K("patch_size", 2, r.positive_int, "latent patch side", tiny=4),
         K("hidden_size", 384, r.positive_int, tiny=128),
         K("depth", 8, r.positive_int, tiny=4),
         K("num_heads", 6, r.positive_int, tiny=4),
