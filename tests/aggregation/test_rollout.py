@@ -232,3 +232,40 @@ def test_auto_divergence_threshold_is_the_tokenizer_ceiling_minus_the_margin():
   assert ceiling == pytest.approx(20 * np.log10(255 / 8), abs=1e-6) and thr == pytest.approx(ceiling - 6.0)
   f.divergence = "absolute"
   assert fidelity.divergence_threshold(f, frames, None) == (22.0, None)
+
+
+def test_change_fidelity_measures_how_much_of_the_true_change_a_frame_carries():
+  """change_fidelity: the truth carries all its change (gain 1, cosine 1), copies of I_m none (gain 0),
+  I_m + half the change half (0.5, cosine 1), I_m - the change -1; a random source against a brute-force
+  loop over clips; the recovery entries pool frames k+1..2k; recovery_fidelity scores only those."""
+  r = np.random.default_rng(0)
+  n, two_k, hw = 5, 4, 6
+  m = r.integers(80, 170, (n, hw, hw, 3)).astype(np.uint8)
+  delta = 2 * r.integers(-20, 21, (n, two_k, hw, hw, 3))
+  delta[:, 0] = 0  # a frame that did not move: its entries are None
+  true = (m[:, None] + delta).astype(np.uint8)
+  half = (m[:, None] + delta // 2).astype(np.uint8)
+  back = (m[:, None] - delta).astype(np.uint8)
+  copy = np.repeat(m[:, None], two_k, 1)
+  f = lambda x: fidelity.change_fidelity(x, true, m)  # noqa: E731
+  assert f(true)["change_gain_per_frame"] == [None, 1.0, 1.0, 1.0] and f(true)["recovery_change_cosine"] == 1.0
+  assert f(copy)["change_gain_per_frame"] == [None, 0.0, 0.0, 0.0] and f(copy)["recovery_change_gain"] == 0.0
+  np.testing.assert_allclose(f(half)["change_gain_per_frame"][1:], 0.5)
+  np.testing.assert_allclose(f(half)["recovery_change_cosine"], 1.0)
+  np.testing.assert_allclose(f(back)["recovery_change_gain"], -1.0)
+  noisy = r.integers(0, 256, true.shape).astype(np.uint8)
+  got = f(noisy)
+  c = noisy.astype(float) - m[:, None].astype(float)
+  t = true.astype(float) - m[:, None].astype(float)
+  for j in range(1, two_k):
+    dots = [float(np.sum(c[i, j] * t[i, j])) for i in range(n)]
+    tts = [float(np.sum(t[i, j] ** 2)) for i in range(n)]
+    cos = [dots[i] / np.sqrt(tts[i] * float(np.sum(c[i, j] ** 2))) for i in range(n)]
+    assert got["change_gain_per_frame"][j] == pytest.approx(sum(dots) / sum(tts), abs=1e-4)
+    assert got["change_cosine_per_frame"][j] == pytest.approx(np.mean(cos), abs=1e-4)
+  rec = [j for j in range(two_k // 2, two_k)]
+  pooled = sum(float(np.sum(c[:, j] * t[:, j])) for j in rec) / sum(float(np.sum(t[:, j] ** 2)) for j in rec)
+  assert got["recovery_change_gain"] == pytest.approx(pooled, rel=1e-6)
+  rf = fidelity.recovery_fidelity(noisy, true, m)
+  assert rf["change_gain_per_frame"][:2] == [None, None] and rf["recovery_change_gain"] == pytest.approx(pooled, rel=1e-6)
+  assert "change_gain_per_frame" not in fidelity.fidelity(noisy, true)

@@ -11,7 +11,8 @@ world-model fidelity (an absolute 22 dB marks every clip of an early world model
 leaving precision/recall/AUROC undefined).
 
 `ground_truth(...)` is filter.json's "ground_truth": world-model fidelity per frame index (PSNR/SSIM
-of Î_j vs the simulator's frame, for every frame source), and for each candidate encoder
+of Î_j vs the simulator's frame, and how much of the frame's true change from I_m it carries,
+`change_fidelity`, for every frame source), and for each candidate encoder
 (`filter.candidates`) precision/recall of rejecting truly divergent clips, the AUROC of the
 similarity at ranking them and its Spearman correlation with the terminal PSNR.
 """
@@ -57,30 +58,69 @@ def auroc(score, positive) -> float | None:
   return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
-def fidelity(frames, true_frames) -> dict:
+def change_fidelity(frames, true_frames, pivot_frames, frame_indices=None) -> dict:
+  """How much of each frame's true change from the pivot frame I_m a source's frame carries, per frame
+  index j (all of them, or `frame_indices`): with c = Î_j - I_m and t = I_j - I_m (the simulator's),
+    change_gain    sum_n <c, t> / sum_n |t|^2, the least-squares slope of the frames' change on the true
+                   change: 0 for copies of I_m, 1 for the truth, below 1 for a frame that moves too
+                   little or blurs what moves;
+    change_cosine  the mean over clips (where |t| > 0) of cos(c, t): whether it moves the right way.
+  Pooled over the recovery frames j = k+1..2k (of those given) too. PSNR does not tell these apart: a
+  frame that stays near I_m scores well wherever the true change is small. frames and true_frames
+  [N, 2k, H, W, 3] uint8, pivot_frames [N, H, W, 3]."""
+  k = true_frames.shape[1] // 2
+  js = range(true_frames.shape[1]) if frame_indices is None else list(frame_indices)
+  m = np.asarray(pivot_frames, np.float32).reshape(len(pivot_frames), -1)
+  gain, cos, num, den, cs = {}, {}, 0.0, 0.0, []
+  for j in js:
+    c = np.asarray(frames[:, j], np.float32).reshape(len(m), -1) - m
+    t = np.asarray(true_frames[:, j], np.float32).reshape(len(m), -1) - m
+    dot, tt, cc = (c * t).sum(1, dtype=np.float64), (t * t).sum(1, dtype=np.float64), (c * c).sum(1, dtype=np.float64)
+    moved = tt > 0
+    gain[j] = float(dot.sum() / tt.sum()) if tt.sum() > 0 else None
+    cj = dot[moved] / np.sqrt(np.maximum(tt[moved] * cc[moved], 1e-12))
+    cos[j] = float(cj.mean()) if len(cj) else None
+    if j >= k:
+      num, den = num + dot.sum(), den + tt.sum()
+      cs.append(cj)
+  per = lambda d: [None if d.get(j) is None else round(d[j], 4) for j in range(true_frames.shape[1])]  # noqa: E731
+  cs = np.concatenate(cs) if cs else np.zeros(0)
+  return {"change_gain_per_frame": per(gain), "change_cosine_per_frame": per(cos),
+          "recovery_change_gain": float(num / den) if den > 0 else None,
+          "recovery_change_cosine": float(cs.mean()) if len(cs) else None}
+
+
+def fidelity(frames, true_frames, pivot_frames=None) -> dict:
   """Per frame index j = 1..2k: mean PSNR (dB) and SSIM of frames [N, 2k, H, W, 3] vs the simulator's
   true_frames (same shape); plus the means over the recovery phase j = k+1..2k (the frames D_virtual
-  keeps) and over the deviation phase j = 1..k."""
+  keeps) and over the deviation phase j = 1..k; with the pivot frames I_m [N, H, W, 3],
+  `change_fidelity`'s entries too."""
   k = frames.shape[1] // 2
   ps = rollout.psnr(frames, true_frames)  # [N, 2k]
   ss = np.asarray([float(ssim(jnp.asarray(frames[:, j], np.float32) / 255.0,
                               jnp.asarray(true_frames[:, j], np.float32) / 255.0))
                    for j in range(frames.shape[1])])
-  return {"psnr_per_frame": ps.mean(0).round(3).tolist(), "ssim_per_frame": ss.round(4).tolist(),
-          "terminal_psnr_mean": float(ps[:, -1].mean()), "recovery_psnr_mean": float(ps[:, k:].mean()),
-          "recovery_ssim_mean": float(ss[k:].mean()), "deviation_psnr_mean": float(ps[:, :k].mean())}
+  out = {"psnr_per_frame": ps.mean(0).round(3).tolist(), "ssim_per_frame": ss.round(4).tolist(),
+         "terminal_psnr_mean": float(ps[:, -1].mean()), "recovery_psnr_mean": float(ps[:, k:].mean()),
+         "recovery_ssim_mean": float(ss[k:].mean()), "deviation_psnr_mean": float(ps[:, :k].mean())}
+  if pivot_frames is not None:
+    out.update(change_fidelity(frames, true_frames, pivot_frames))
+  return out
 
 
-def recovery_fidelity(frames, true_frames) -> dict:
+def recovery_fidelity(frames, true_frames, pivot_frames=None) -> dict:
   """`fidelity` of the recovery frames frames[:, k:] alone against true_frames [N, 2k, H, W, 3] (the
   deviation entries None: for a source that makes no deviation frames, the DMD-style generator)."""
   k = frames.shape[1] // 2
   ps = rollout.psnr(frames[:, k:], true_frames[:, k:])  # [N, k]
   ss = [float(ssim(jnp.asarray(frames[:, j], np.float32) / 255.0,
                    jnp.asarray(true_frames[:, j], np.float32) / 255.0)) for j in range(k, 2 * k)]
-  return {"psnr_per_frame": [None] * k + ps.mean(0).round(3).tolist(),
-          "ssim_per_frame": [None] * k + np.round(ss, 4).tolist(), "terminal_psnr_mean": float(ps[:, -1].mean()),
-          "recovery_psnr_mean": float(ps.mean()), "recovery_ssim_mean": float(np.mean(ss))}
+  out = {"psnr_per_frame": [None] * k + ps.mean(0).round(3).tolist(),
+         "ssim_per_frame": [None] * k + np.round(ss, 4).tolist(), "terminal_psnr_mean": float(ps[:, -1].mean()),
+         "recovery_psnr_mean": float(ps.mean()), "recovery_ssim_mean": float(np.mean(ss))}
+  if pivot_frames is not None:
+    out.update(change_fidelity(frames, true_frames, pivot_frames, range(k, 2 * k)))
+  return out
 
 
 def fidelity_sources(frames, true_frames, pivot_frames, wm_bundle=None, batch: int = 256) -> dict:
@@ -91,12 +131,13 @@ def fidelity_sources(frames, true_frames, pivot_frames, wm_bundle=None, batch: i
     tokenizer    the tokenizer's round trip decode(encode(true frame)): the ceiling of any world model
                  in this latent space (needs wm_bundle).
   The DMD-style generator's frames are scored by `recovery_fidelity` (baselines/dmd.py)."""
-  out = {"world_model": fidelity(frames, true_frames),
-         "copy_pivot": fidelity(np.broadcast_to(pivot_frames[:, None], true_frames.shape), true_frames)}
+  out = {"world_model": fidelity(frames, true_frames, pivot_frames),
+         "copy_pivot": fidelity(np.broadcast_to(pivot_frames[:, None], true_frames.shape), true_frames, pivot_frames)}
   if wm_bundle is not None:
     wm, params = wm_bundle()
     flat = true_frames.reshape((-1,) + true_frames.shape[2:])
-    out["tokenizer"] = fidelity(wm.reconstruct(params, flat, batch).reshape(true_frames.shape), true_frames)
+    out["tokenizer"] = fidelity(wm.reconstruct(params, flat, batch).reshape(true_frames.shape), true_frames,
+                                pivot_frames)
   return out
 
 
@@ -181,6 +222,8 @@ def summary_of(gt: dict) -> dict:
               "psnr_frame_1": fid["psnr_per_frame"][0], "psnr_frame_2k": fid["psnr_per_frame"][-1],
               "ssim_frame_1": fid["ssim_per_frame"][0], "ssim_frame_2k": fid["ssim_per_frame"][-1],
               **{f"recovery_psnr_{name}": round(v["recovery_psnr_mean"], 3) for name, v in fid["sources"].items()},
+              **{f"recovery_change_gain_{name}": round(v["recovery_change_gain"], 4)
+                 for name, v in fid["sources"].items() if v.get("recovery_change_gain") is not None},
               "truly_divergent": gt["num_truly_divergent"], "divergence_psnr": round(gt["divergence_psnr"], 3),
               **{name: {k: c[k] for k in ("precision", "recall", "auroc_good", "spearman_sim_psnr") if k in c}
                  for name, c in gt["candidates"].items() if "skipped" not in c}}}

@@ -121,7 +121,8 @@ def training_set(inputs) -> tuple[list[dict], dict]:
                                     seed=config.seed + 17)
   shards = run.shards(config.synthesis.shard_size)
   if "true_frames" in shards:
-    workdir.write_json(gdir / FIDELITY_FILE, fidelity.recovery_fidelity(frames, shards["true_frames"]))
+    pivots = frames[:, 0]  # the deviation entries are I_m itself (generate_recovery_frames)
+    workdir.write_json(gdir / FIDELITY_FILE, fidelity.recovery_fidelity(frames, shards["true_frames"], pivots))
   eps = virtual.virtual_episodes(demos, plan, frames, continuation=config.synthesis.continuation_steps,
                                  similarity=0.0, encoder="none (dmd: unfiltered)")
   for ep in eps:
