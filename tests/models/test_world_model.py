@@ -258,3 +258,80 @@ def test_context_noise_augmentation_noises_each_context_frame_to_its_own_lambda(
   want = (1.0 - lc[..., None, None, None]) * np.asarray(lat[:, :p]) + lc[..., None, None, None] * eps
   np.testing.assert_allclose(z_on[:, :p], want, rtol=1e-6, atol=1e-6)
   np.testing.assert_allclose(lc, 0.4 * np.asarray(jax.random.uniform(k_lam, (b, p))), rtol=1e-6)
+
+
+def test_residual_target_tokens_and_their_inverse():
+  """world_model.target="residual": the DiT's targets are (z_{p+j} - z_{p-1}) / s (numpy), from_target
+  inverts it from the context, "frame" is the latents themselves, and residual_scale is the RMS of the
+  differences over the windows it is given (numpy brute force)."""
+  from wmdagger_jax.models.world_model import from_target, residual_scale, to_target
+  r = np.random.default_rng(3)
+  lat = r.normal(size=(4, 5, 2, 3, 4)).astype(np.float32)
+  p, s = 2, 0.37
+  res = np.asarray(to_target(jnp.asarray(lat), p, "residual", s))
+  np.testing.assert_allclose(res, (lat[:, p:] - lat[:, p - 1:p]) / s, rtol=1e-6, atol=1e-6)
+  np.testing.assert_allclose(np.asarray(from_target(jnp.asarray(res), jnp.asarray(lat[:, :p]), "residual", s)),
+                             lat[:, p:], rtol=1e-5, atol=1e-5)
+  np.testing.assert_array_equal(np.asarray(to_target(jnp.asarray(lat), p, "frame", s)), lat[:, p:])
+  np.testing.assert_array_equal(np.asarray(from_target(jnp.asarray(lat[:, p:]), jnp.asarray(lat[:, :p]))), lat[:, p:])
+  flat = r.normal(size=(30, 2, 2, 3)).astype(np.float32)
+  grid = np.stack([np.arange(i, i + 5) for i in range(26)])
+  rows = np.array([0, 7, 7, 25])
+  diffs = [flat[grid[n, j]] - flat[grid[n, p - 1]] for n in rows for j in range(p, 5)]
+  np.testing.assert_allclose(residual_scale(flat, grid, p, rows), np.sqrt(np.mean(np.square(diffs))), rtol=1e-6)
+  np.testing.assert_allclose(residual_scale(flat, grid, p),
+                             np.sqrt(np.mean(np.square([flat[g[j]] - flat[g[p - 1]] for g in grid
+                                                        for j in range(p, 5)]))), rtol=1e-6)
+
+
+def test_residual_target_in_the_flow_loss_and_the_sampler(tiny_wm):
+  """flow_training_loss(target="residual") noises the residual tokens with the frame run's draws
+  (z = (1 - l) x + l eps, x the residual over s), the context unchanged; and a residual world model
+  whose velocity is zero returns anchor + s * (the initial noise) for every target frame."""
+  from wmdagger_jax.models.world_model import flow_training_loss
+  b, p, t, s = 16, 2, 5, 0.5
+  r = np.random.default_rng(1)
+  lat = jnp.asarray(r.normal(size=(b, t, 2, 2, 3)), jnp.float32)
+  cond = jnp.zeros((b, t, 2, 2, 7), jnp.float32)
+  seen = {}
+
+  def fake_dit(name):
+    def dit(z, cond, lam_frames, drop):
+      seen[name] = (np.asarray(z), np.asarray(lam_frames))
+      return jnp.zeros_like(z)
+    return dit
+
+  key = jax.random.key(2)
+  l_frame = flow_training_loss(fake_dit("frame"), lat, cond, key, context_frames=p)[0]
+  l_res = flow_training_loss(fake_dit("res"), lat, cond, key, context_frames=p, target="residual", residual_scale=s)[0]
+  (z_f, lam), (z_r, lam_r) = seen["frame"], seen["res"]
+  np.testing.assert_array_equal(lam, lam_r)
+  np.testing.assert_array_equal(z_r[:, :p], np.asarray(lat[:, :p]))
+  x, x_res = np.asarray(lat[:, p:]), (np.asarray(lat[:, p:]) - np.asarray(lat[:, p - 1:p])) / s
+  l = lam[:, p:][..., None, None, None]
+  eps = (z_f[:, p:] - (1 - l) * x) / l  # the frame run's noise
+  np.testing.assert_allclose(z_r[:, p:], (1 - l) * x_res + l * eps, rtol=1e-4, atol=1e-4)
+  assert abs(float(l_res) - float(l_frame)) > 1e-3  # the zero velocity's loss is against another target
+
+  wm, params = tiny_wm
+  spec = dataclasses.replace(wm.spec, target="residual", residual_scale=0.25)
+  res_wm = WorldModel(spec, wm.latent_stats, wm.cond_scale)
+  zero = jax.tree.map(jnp.zeros_like, params["dit"])  # zero output layers: zero velocity
+  ctx = jnp.asarray(r.normal(size=(3, spec.context_frames, 4, 4, 4)), jnp.float32)
+  c = jnp.zeros((3, spec.context_frames + spec.future_frames, 4, 4, 7), jnp.float32)
+  got = np.asarray(res_wm.sample_latents(zero, ctx, c, jax.random.key(5), 4, "euler"))
+  z1 = np.asarray(jax.random.normal(jax.random.key(5), (3, spec.future_frames, 4, 4, 4)))
+  np.testing.assert_allclose(got, np.asarray(ctx[:, -1:]) + 0.25 * z1, rtol=1e-5, atol=1e-5)
+  frame_got = np.asarray(wm.sample_latents(zero, ctx, c, jax.random.key(5), 4, "euler"))
+  np.testing.assert_allclose(frame_got, z1, rtol=1e-5, atol=1e-5)
+
+
+def test_spec_round_trip_keeps_the_target_and_reads_older_specs():
+  from wmdagger_jax.models.world_model import WorldModelSpec
+  spec = dataclasses.replace(make_spec(p=1, q=2, size=16), target="residual", residual_scale=0.31)
+  assert WorldModelSpec.from_dict(spec.to_dict()) == spec
+  old = spec.to_dict()
+  del old["target"], old["residual_scale"]
+  assert WorldModelSpec.from_dict(old).target == "frame" and WorldModelSpec.from_dict(old).residual_scale == 1.0
+  with pytest.raises(ValueError, match="world_model.target='delta'"):
+    dataclasses.replace(spec, target="delta")

@@ -118,6 +118,10 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
         K("condition_source", "pose", r.one_of("pose", "action"),
           "the [t, q, g] placing each frame's camera: 'pose' (the frame's own) or 'action' (action[i], one "
           "step ahead of its image)"),
+        K("target", "frame", r.one_of("frame", "residual"),
+          "the DiT's target tokens: 'frame' (the frames' latents, the paper) or 'residual' (their difference "
+          "from the last context frame's latent, over its RMS on the training windows: zero = copy the anchor)",
+          inert="frame"),
         K("cond_injection", "concat", r.one_of("concat", "add", "both"),
           "'concat' (channels), 'add' (after patch embedding) or 'both'"),
         K("attention", "full", r.one_of("full", "factorized"), "spatio-temporal or factorized attention"),

@@ -45,6 +45,7 @@ from wmdagger_jax.models.dit import DiTSpec, VideoDiT
 from wmdagger_jax.models.tokenizer import VAE, LatentStats, TokenizerSpec, to_pixels, to_uint8
 
 COND_CHANNELS = 7
+TARGETS = ("frame", "residual")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +62,17 @@ class WorldModelSpec:
   condition_frame: str = "world"
   condition_source: str = "pose"
   ray_shift: str = "unit"
+  # what the DiT's target tokens are (`TARGETS`): "frame", the frames' latents (the paper), or "residual",
+  # their difference from the last context frame's latent divided by residual_scale (the RMS of those
+  # differences on the training windows, measured when training starts), so that zero is "copy the anchor"
+  target: str = "frame"
+  residual_scale: float = 1.0
+
+  def __post_init__(self):
+    if self.target not in TARGETS:
+      raise ValueError(f"world_model.target={self.target!r}; expected one of {TARGETS}")
+    if not self.residual_scale > 0:
+      raise ValueError(f"residual_scale={self.residual_scale} must be > 0")
 
   def to_dict(self) -> dict:
     """JSON-able fields (world_model.json's "spec"); `from_dict` inverts it."""
@@ -70,8 +82,9 @@ class WorldModelSpec:
   @classmethod
   def from_dict(cls, d: dict) -> "WorldModelSpec":
     """From `to_dict`'s output; world models saved before condition_source / ray_shift existed paired
-    frame i with action[i] and normalised the ray shift (the paper's)."""
-    d = {"condition_source": "action", "ray_shift": "unit", **d}
+    frame i with action[i] and normalised the ray shift (the paper's); those saved before `target`
+    existed predicted the frames' latents."""
+    d = {"condition_source": "action", "ray_shift": "unit", "target": "frame", "residual_scale": 1.0, **d}
     return cls(**{**d, "image_size": tuple(d["image_size"]), "tokenizer": TokenizerSpec.from_dict(d["tokenizer"]),
                   "dit": DiTSpec.from_dict(d["dit"])})
 
@@ -96,7 +109,7 @@ class WorldModelSpec:
                   cond_injection=wm.cond_injection, attention=wm.attention, dtype=wm.dtype,
                   attention_impl=wm.attention_impl, null_condition=wm.cond_dropout > 0)
     return cls(data.context_frames, data.future_frames, image_size, tok, dit, wm.condition, wm.condition_frame,
-               wm.condition_source, wm.ray_shift)
+               wm.condition_source, wm.ray_shift, wm.target)
 
 
 CONDITION_SOURCES = ("pose", "action")
@@ -110,6 +123,38 @@ def frame_actions(pose, gripper, action, source: str):
   if source == "action":
     return np.asarray(action, np.float32)
   raise ValueError(f"world_model.condition_source={source!r}; expected one of {CONDITION_SOURCES}")
+
+
+def to_target(latents, context_frames: int, target: str = "frame", scale: float = 1.0):
+  """The DiT's target tokens for windows of normalised latents [B, T, h, w, C] (`TARGETS`): the q
+  frames' latents [B, q, ...] ("frame"), or their difference from the last context frame's latent
+  divided by `scale` ("residual")."""
+  x = latents[:, context_frames:]
+  if target == "residual":
+    x = (x - latents[:, context_frames - 1:context_frames]) / scale
+  return x
+
+
+def from_target(x, context_latents, target: str = "frame", scale: float = 1.0):
+  """`to_target`'s inverse: the q frames' latents from target tokens x [B, q, ...] and the clean
+  context latents [B, p, ...]."""
+  if target == "residual":
+    x = context_latents[:, -1:] + scale * x
+  return x
+
+
+def residual_scale(latents, grid, context_frames: int, rows=None) -> float:
+  """RMS of the target frames' latent differences from the last context frame over windows `rows` of
+  flat normalised latents [M, h, w, C] indexed by grid [N, T] (floored at 1e-3): the stored
+  residual_scale."""
+  rows = np.arange(len(grid)) if rows is None else np.asarray(rows)
+  sq, n = 0.0, 0
+  for i in range(0, len(rows), 256):
+    g = grid[rows[i:i + 256]]
+    d = np.asarray(latents[g[:, context_frames:]], np.float64) - np.asarray(latents[g[:, context_frames - 1:context_frames]], np.float64)
+    sq += float(np.sum(d * d))
+    n += d.size
+  return max(float(np.sqrt(sq / max(n, 1))), 1e-3)
 
 
 def conditions(spec: WorldModelSpec, actions, camera, hand_eye):
@@ -134,7 +179,7 @@ def condition_scale(spec: WorldModelSpec, actions, camera, hand_eye, batch: int 
 
 def flow_training_loss(dit: VideoDiT, latents, cond, rng, *, context_frames: int, timestep_sampling="logit_normal",
                        logit_mean=0.0, logit_std=1.0, loss_weighting="none", cond_dropout: float = 0.0,
-                       context_noise: float = 0.0):
+                       context_noise: float = 0.0, target: str = "frame", residual_scale: float = 1.0):
   """Rectified-flow loss of the DiT on normalised latents [B, T, h, w, C] and scaled cond [B, T, h, w, 7].
 
   One lambda per clip for the q target frames; context frames carry no loss and stay clean with
@@ -142,7 +187,8 @@ def flow_training_loss(dit: VideoDiT, latents, cond, rng, *, context_frames: int
   in [0, context_noise], and the DiT is given that lambda (context-noise augmentation, as GameNGen and
   DIAMOND train against relying on the context's exact pixels; sampling keeps the context at 0).
   cond_dropout: the probability that a clip's ray map is dropped (the DiT's null condition), so that it
-  can be sampled with classifier-free guidance. Returns (scalar loss, metrics).
+  can be sampled with classifier-free guidance. target / residual_scale: what the target tokens are
+  (`to_target`; the context frames are latents either way). Returns (scalar loss, metrics).
   """
   p = context_frames
   b, t = latents.shape[:2]
@@ -151,7 +197,7 @@ def flow_training_loss(dit: VideoDiT, latents, cond, rng, *, context_frames: int
   if cond_dropout > 0:  # its own key: without dropout every other draw is as before
     drop = jax.random.bernoulli(jax.random.fold_in(rng, 3), cond_dropout, (b,)).astype(jnp.float32)
   lam = flow.sample_timesteps(r_lam, (b,), timestep_sampling, logit_mean, logit_std)  # [B]
-  x_ctx, x_tgt = latents[:, :p], latents[:, p:]
+  x_ctx, x_tgt = latents[:, :p], to_target(latents, p, target, residual_scale)
   eps = jax.random.normal(r_eps, x_tgt.shape, x_tgt.dtype)
   lam_ctx = jnp.zeros((b, p))
   metrics = {}
@@ -227,7 +273,8 @@ class WorldModel:
 
   def sample_latents(self, dit_params, context_latents, cond, rng, num_steps: int, sampler: str,
                      guidance: float = 1.0):
-    """Generates q target latents [B, q, h, w, C] given clean context latents [B, p, h, w, C].
+    """Generates q target latents [B, q, h, w, C] given clean context latents [B, p, h, w, C] (the
+    flow runs on the DiT's target tokens, spec.target; the frames' latents are returned either way).
 
     guidance w != 1: classifier-free guidance on the ray map, v = v_null + w (v_cond - v_null), both
     velocities from one call on the doubled batch (needs a DiT trained with cond_dropout > 0)."""
@@ -250,7 +297,8 @@ class WorldModel:
       v_cond, v_null = v[:b], v[b:]
       return v_null + guidance * (v_cond - v_null)
 
-    return flow.sample(velocity, z1, num_steps, sampler)
+    x = flow.sample(velocity, z1, num_steps, sampler)
+    return from_target(x, context_latents, self.spec.target, self.spec.residual_scale)
 
   # -- public jitted entry points ----------------------------------------------------------------
   def _check(self, context_frames, actions, min_actions):

@@ -29,7 +29,7 @@ from wmdagger_jax.data import windows as wlib
 from wmdagger_jax.models.dit import VideoDiT
 from wmdagger_jax.models.tokenizer import LatentStats
 from wmdagger_jax.models.world_model import (WorldModel, WorldModelSpec, condition_scale, flow_training_loss,
-                                             frame_actions, window_psnr_ssim)
+                                             frame_actions, residual_scale, to_target, window_psnr_ssim)
 from wmdagger_jax.training import params as params_lib
 from wmdagger_jax.training import trainer
 from wmdagger_jax.training.tokenizer import encode_frames, load_tokenizer
@@ -79,7 +79,8 @@ def make_loss_fn(wm: WorldModel, graphdef, camera, hand_eye, cfg):
     return flow_training_loss(nnx.merge(graphdef, params), latents, cond, rng,
                               context_frames=wm.spec.context_frames, timestep_sampling=cfg.timestep_sampling,
                               logit_mean=cfg.logit_mean, logit_std=cfg.logit_std, loss_weighting=cfg.loss_weighting,
-                              cond_dropout=cfg.cond_dropout, context_noise=cfg.context_noise)
+                              cond_dropout=cfg.cond_dropout, context_noise=cfg.context_noise,
+                              target=wm.spec.target, residual_scale=wm.spec.residual_scale)
   return loss_fn
 
 
@@ -147,7 +148,7 @@ def flow_loss_gap(wm: WorldModel, params, win: LatentWindows, rows: np.ndarray, 
   @jax.jit
   def loss(a, lam, key):
     cond = wm.scaled_conditions(a, camera, hand_eye)
-    x = lat[:, p:]
+    x = to_target(lat, p, wm.spec.target, wm.spec.residual_scale)
     eps = jax.random.normal(key, x.shape)
     z = jnp.concatenate([lat[:, :p], flow.interpolate(x, eps, jnp.full((len(rows),), lam))], axis=1)
     lam_frames = jnp.concatenate([jnp.zeros((len(rows), p)), jnp.full((len(rows), x.shape[1]), lam)], axis=1)
@@ -195,7 +196,10 @@ def train_world_model(config, episodes, tokenizer_dir, out_dir, *, log: Callable
   train_rows, held_rows = np.flatnonzero(~held), np.flatnonzero(held)
   if len(held_rows) == 0:
     held_rows = train_rows
-  cond_scale = condition_scale(spec, win.actions[train_rows[:: max(1, len(train_rows) // 512)]], camera, hand_eye)
+  some_rows = train_rows[:: max(1, len(train_rows) // 512)]
+  cond_scale = condition_scale(spec, win.actions[some_rows], camera, hand_eye)
+  if spec.target == "residual":
+    spec = dataclasses.replace(spec, residual_scale=residual_scale(win.latents, win.grid, p, some_rows))
   wm = WorldModel(spec, stats, cond_scale)
   dit = params_lib.init_module(lambda: VideoDiT(spec.dit, rngs=nnx.Rngs(config.seed)))  # one compile, same values
   vae_params = jax.device_put(nnx.state(vae, nnx.Param), parallel.replicated(mesh))
