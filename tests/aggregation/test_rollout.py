@@ -4,6 +4,8 @@ renderer is both an oracle world model and the ground-truth simulator."""
 
 import json
 
+import cv2
+
 import jax
 import jax.numpy as jnp
 import ml_collections
@@ -237,7 +239,9 @@ def test_auto_divergence_threshold_is_the_tokenizer_ceiling_minus_the_margin():
 def test_change_fidelity_measures_how_much_of_the_true_change_a_frame_carries():
   """change_fidelity: the truth carries all its change (gain 1, cosine 1), copies of I_m none (gain 0),
   I_m + half the change half (0.5, cosine 1), I_m - the change -1; a random source against a brute-force
-  loop over clips; the recovery entries pool frames k+1..2k; recovery_fidelity scores only those."""
+  loop over clips (unblurred, sigma=0); the recovery entries pool frames k+1..2k; recovery_fidelity scores
+  only those; with the default blur a blurred copy of I_m carries almost nothing of a shift and a blurred
+  truth almost all of it."""
   r = np.random.default_rng(0)
   n, two_k, hw = 5, 4, 6
   m = r.integers(80, 170, (n, hw, hw, 3)).astype(np.uint8)
@@ -247,7 +251,7 @@ def test_change_fidelity_measures_how_much_of_the_true_change_a_frame_carries():
   half = (m[:, None] + delta // 2).astype(np.uint8)
   back = (m[:, None] - delta).astype(np.uint8)
   copy = np.repeat(m[:, None], two_k, 1)
-  f = lambda x: fidelity.change_fidelity(x, true, m)  # noqa: E731
+  f = lambda x: fidelity.change_fidelity(x, true, m, sigma=0)  # noqa: E731
   assert f(true)["change_gain_per_frame"] == [None, 1.0, 1.0, 1.0] and f(true)["recovery_change_cosine"] == 1.0
   assert f(copy)["change_gain_per_frame"] == [None, 0.0, 0.0, 0.0] and f(copy)["recovery_change_gain"] == 0.0
   np.testing.assert_allclose(f(half)["change_gain_per_frame"][1:], 0.5)
@@ -266,6 +270,19 @@ def test_change_fidelity_measures_how_much_of_the_true_change_a_frame_carries():
   rec = [j for j in range(two_k // 2, two_k)]
   pooled = sum(float(np.sum(c[:, j] * t[:, j])) for j in rec) / sum(float(np.sum(t[:, j] ** 2)) for j in rec)
   assert got["recovery_change_gain"] == pytest.approx(pooled, rel=1e-6)
+  assert fidelity.change_fidelity(half, true, m)["recovery_change_gain"] == pytest.approx(0.5, abs=1e-4)  # linear
   rf = fidelity.recovery_fidelity(noisy, true, m)
-  assert rf["change_gain_per_frame"][:2] == [None, None] and rf["recovery_change_gain"] == pytest.approx(pooled, rel=1e-6)
+  assert rf["change_gain_per_frame"][:2] == [None, None]
+  assert rf["recovery_change_gain"] == pytest.approx(fidelity.change_fidelity(noisy, true, m)["recovery_change_gain"])
   assert "change_gain_per_frame" not in fidelity.fidelity(noisy, true)
+  # a textured frame shifted 3 px: its blurred copy (cv2, 1.5 px) scores near 0 against the shift, the
+  # blurred shifted frame near 1, once the default blur (64 / 32 = 2 px) is applied to all three
+  tex = cv2.resize(r.integers(0, 256, (20, 20, 3)).astype(np.uint8), (80, 80), interpolation=cv2.INTER_CUBIC)
+  piv = tex[None, 8:72, 8:72]
+  shifted = np.stack([tex[8:72, 8 + d:72 + d] for d in (1, 2, 3, 3)])[None]
+  blur = lambda x: np.stack([cv2.GaussianBlur(np.ascontiguousarray(i), (0, 0), 1.5) for i in x])  # noqa: E731
+  copy_b = np.repeat(blur(piv)[:, None], 4, 1)
+  shift_b = blur(shifted[0])[None]
+  default = lambda x: fidelity.change_fidelity(x, shifted, piv)["recovery_change_gain"]  # noqa: E731
+  raw = lambda x: fidelity.change_fidelity(x, shifted, piv, sigma=0)["recovery_change_gain"]  # noqa: E731
+  assert default(copy_b) < 0.15 < raw(copy_b) and default(shift_b) > 0.85 > raw(shift_b)  # 0.12 / 0.19, 0.88 / 0.80

@@ -58,9 +58,12 @@ def auroc(score, positive) -> float | None:
   return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
-def change_fidelity(frames, true_frames, pivot_frames, frame_indices=None) -> dict:
+def change_fidelity(frames, true_frames, pivot_frames, frame_indices=None, sigma: float | None = None) -> dict:
   """How much of each frame's true change from the pivot frame I_m a source's frame carries, per frame
   index j (all of them, or `frame_indices`): with c = Î_j - I_m and t = I_j - I_m (the simulator's),
+  all three images first blurred by a Gaussian of `sigma` px (default H / 32: 2 px at 64 px; 0 = none),
+  so that a source's own blur does not count as change (on the tiny push run a copy of I_m blurred by
+  1.5 px scores 0.24 unblurred, 0.06 at 2 px; the truth blurred so 0.75 and 0.94),
     change_gain    sum_n <c, t> / sum_n |t|^2, the least-squares slope of the frames' change on the true
                    change: 0 for copies of I_m, 1 for the truth, below 1 for a frame that moves too
                    little or blurs what moves;
@@ -68,13 +71,17 @@ def change_fidelity(frames, true_frames, pivot_frames, frame_indices=None) -> di
   Pooled over the recovery frames j = k+1..2k (of those given) too. PSNR does not tell these apart: a
   frame that stays near I_m scores well wherever the true change is small. frames and true_frames
   [N, 2k, H, W, 3] uint8, pivot_frames [N, H, W, 3]."""
+  import cv2  # lazy, as the data readers' (its import is slow)
   k = true_frames.shape[1] // 2
   js = range(true_frames.shape[1]) if frame_indices is None else list(frame_indices)
-  m = np.asarray(pivot_frames, np.float32).reshape(len(pivot_frames), -1)
+  sigma = true_frames.shape[2] / 32 if sigma is None else float(sigma)
+  blur = lambda x: np.asarray(x, np.float32) if sigma <= 0 else np.stack(  # noqa: E731
+      [cv2.GaussianBlur(np.asarray(f, np.float32), (0, 0), sigma) for f in x])
+  m = blur(pivot_frames).reshape(len(pivot_frames), -1)
   gain, cos, num, den, cs = {}, {}, 0.0, 0.0, []
   for j in js:
-    c = np.asarray(frames[:, j], np.float32).reshape(len(m), -1) - m
-    t = np.asarray(true_frames[:, j], np.float32).reshape(len(m), -1) - m
+    c = blur(frames[:, j]).reshape(len(m), -1) - m
+    t = blur(true_frames[:, j]).reshape(len(m), -1) - m
     dot, tt, cc = (c * t).sum(1, dtype=np.float64), (t * t).sum(1, dtype=np.float64), (c * c).sum(1, dtype=np.float64)
     moved = tt > 0
     gain[j] = float(dot.sum() / tt.sum()) if tt.sum() > 0 else None
