@@ -151,7 +151,8 @@ def residual_scale(latents, grid, context_frames: int, rows=None) -> float:
   sq, n = 0.0, 0
   for i in range(0, len(rows), 256):
     g = grid[rows[i:i + 256]]
-    d = np.asarray(latents[g[:, context_frames:]], np.float64) - np.asarray(latents[g[:, context_frames - 1:context_frames]], np.float64)
+    anchor = np.asarray(latents[g[:, context_frames - 1:context_frames]], np.float64)
+    d = np.asarray(latents[g[:, context_frames:]], np.float64) - anchor
     sq += float(np.sum(d * d))
     n += d.size
   return max(float(np.sqrt(sq / max(n, 1))), 1e-3)
