@@ -2,6 +2,7 @@
 consistency, classifier-free guidance, attention choice, metrics."""
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -219,6 +220,14 @@ def test_psnr_ssim_against_bruteforce():
   assert float(ssim(a / 255.0, a / 255.0)) == pytest.approx(1.0, abs=1e-6)
 
 
+def recording_dit(seen: dict, name: str):
+  """A stand-in DiT for flow_training_loss: records (z, lam_frames) under seen[name], returns zero velocity."""
+  def dit(z, cond, lam_frames, drop):
+    seen[name] = (np.asarray(z), np.asarray(lam_frames))
+    return jnp.zeros_like(z)
+  return dit
+
+
 def test_context_noise_augmentation_noises_each_context_frame_to_its_own_lambda():
   """flow_training_loss(context_noise=c): each clip's p context frames are (1 - l) x + l eps with their own
   l uniform in [0, c], the DiT receives those l as the context frames' lambdas, and the target frames'
@@ -229,12 +238,7 @@ def test_context_noise_augmentation_noises_each_context_frame_to_its_own_lambda(
   lat = jnp.asarray(r.normal(size=(b, t, 2, 2, 3)), jnp.float32)
   cond = jnp.zeros((b, t, 2, 2, 7), jnp.float32)
   seen = {}
-
-  def fake_dit(name):
-    def dit(z, cond, lam_frames, drop):
-      seen[name] = (np.asarray(z), np.asarray(lam_frames))
-      return jnp.zeros_like(z)
-    return dit
+  fake_dit = functools.partial(recording_dit, seen)
 
   key = jax.random.key(11)
   l0 = flow_training_loss(fake_dit("off"), lat, cond, key, context_frames=p)[0]
@@ -294,12 +298,7 @@ def test_residual_target_in_the_flow_loss_and_the_sampler(tiny_wm):
   lat = jnp.asarray(r.normal(size=(b, t, 2, 2, 3)), jnp.float32)
   cond = jnp.zeros((b, t, 2, 2, 7), jnp.float32)
   seen = {}
-
-  def fake_dit(name):
-    def dit(z, cond, lam_frames, drop):
-      seen[name] = (np.asarray(z), np.asarray(lam_frames))
-      return jnp.zeros_like(z)
-    return dit
+  fake_dit = functools.partial(recording_dit, seen)
 
   key = jax.random.key(2)
   l_frame = flow_training_loss(fake_dit("frame"), lat, cond, key, context_frames=p)[0]
