@@ -251,7 +251,7 @@ def test_change_fidelity_measures_how_much_of_the_true_change_a_frame_carries():
   half = (m[:, None] + delta // 2).astype(np.uint8)
   back = (m[:, None] - delta).astype(np.uint8)
   copy = np.repeat(m[:, None], two_k, 1)
-  f = lambda x: fidelity.change_fidelity(x, true, m, sigma=0)  # noqa: E731
+  f = lambda x: fidelity.change_fidelity({"x": x}, true, m, sigma=0)["x"]  # noqa: E731
   assert f(true)["change_gain_per_frame"] == [None, 1.0, 1.0, 1.0] and f(true)["recovery_change_cosine"] == 1.0
   assert f(copy)["change_gain_per_frame"] == [None, 0.0, 0.0, 0.0] and f(copy)["recovery_change_gain"] == 0.0
   np.testing.assert_allclose(f(half)["change_gain_per_frame"][1:], 0.5)
@@ -270,11 +270,17 @@ def test_change_fidelity_measures_how_much_of_the_true_change_a_frame_carries():
   rec = [j for j in range(two_k // 2, two_k)]
   pooled = sum(float(np.sum(c[:, j] * t[:, j])) for j in rec) / sum(float(np.sum(t[:, j] ** 2)) for j in rec)
   assert got["recovery_change_gain"] == pytest.approx(pooled, rel=1e-6)
-  assert fidelity.change_fidelity(half, true, m)["recovery_change_gain"] == pytest.approx(0.5, abs=1e-4)  # linear
+  both = fidelity.change_fidelity({"half": half, "noisy": noisy}, true, m)  # blurred by default; one pass
+  assert both["half"]["recovery_change_gain"] == pytest.approx(0.5, abs=1e-4)  # linear
+  assert both["noisy"] == fidelity.change_fidelity({"noisy": noisy}, true, m)["noisy"]  # sources do not mix
   rf = fidelity.recovery_fidelity(noisy, true, m)
   assert rf["change_gain_per_frame"][:2] == [None, None]
-  assert rf["recovery_change_gain"] == pytest.approx(fidelity.change_fidelity(noisy, true, m)["recovery_change_gain"])
+  assert rf["recovery_change_gain"] == pytest.approx(both["noisy"]["recovery_change_gain"])
   assert "change_gain_per_frame" not in fidelity.fidelity(noisy, true)
+  src = fidelity.fidelity_sources(noisy, true, m)  # every source with its entries, copy_pivot's 0
+  assert src["world_model"]["recovery_change_gain"] == both["noisy"]["recovery_change_gain"]
+  assert src["copy_pivot"]["recovery_change_gain"] == 0.0 and src["world_model"]["psnr_per_frame"] == \
+      fidelity.fidelity(noisy, true)["psnr_per_frame"]
   # a textured frame shifted 3 px: its blurred copy (cv2, 1.5 px) scores near 0 against the shift, the
   # blurred shifted frame near 1, once the default blur (64 / 32 = 2 px) is applied to all three
   tex = cv2.resize(r.integers(0, 256, (20, 20, 3)).astype(np.uint8), (80, 80), interpolation=cv2.INTER_CUBIC)
@@ -283,6 +289,6 @@ def test_change_fidelity_measures_how_much_of_the_true_change_a_frame_carries():
   blur = lambda x: np.stack([cv2.GaussianBlur(np.ascontiguousarray(i), (0, 0), 1.5) for i in x])  # noqa: E731
   copy_b = np.repeat(blur(piv)[:, None], 4, 1)
   shift_b = blur(shifted[0])[None]
-  default = lambda x: fidelity.change_fidelity(x, shifted, piv)["recovery_change_gain"]  # noqa: E731
-  raw = lambda x: fidelity.change_fidelity(x, shifted, piv, sigma=0)["recovery_change_gain"]  # noqa: E731
+  default = lambda x: fidelity.change_fidelity({"x": x}, shifted, piv)["x"]["recovery_change_gain"]  # noqa: E731
+  raw = lambda x: fidelity.change_fidelity({"x": x}, shifted, piv, sigma=0)["x"]["recovery_change_gain"]  # noqa: E731
   assert default(copy_b) < 0.15 < raw(copy_b) and default(shift_b) > 0.85 > raw(shift_b)  # 0.12 / 0.19, 0.88 / 0.80

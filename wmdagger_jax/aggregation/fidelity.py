@@ -58,66 +58,72 @@ def auroc(score, positive) -> float | None:
   return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
-def change_fidelity(frames, true_frames, pivot_frames, frame_indices=None, sigma: float | None = None) -> dict:
-  """How much of each frame's true change from the pivot frame I_m a source's frame carries, per frame
-  index j (all of them, or `frame_indices`): with c = Î_j - I_m and t = I_j - I_m (the simulator's),
-  all three images first blurred by a Gaussian of `sigma` px (default H / 32: 2 px at 64 px; 0 = none),
-  so that a source's own blur does not count as change (on the tiny push run a copy of I_m blurred by
-  1.5 px scores 0.24 unblurred, 0.06 at 2 px; the truth blurred so 0.75 and 0.94),
+def change_fidelity(sources: dict, true_frames, pivot_frames, frame_indices=None,
+                    sigma: float | None = None) -> dict:
+  """How much of each frame's true change from the pivot frame I_m each source's frames carry, per
+  frame index j (all of them, or `frame_indices`): with c = Î_j - I_m and t = I_j - I_m (the
+  simulator's), all images first blurred by a Gaussian of `sigma` px (default H / 32: 2 px at 64 px;
+  0 = none), so that a source's own blur does not count as change (on the tiny push run a copy of I_m
+  blurred by 1.5 px scores 0.24 unblurred, 0.06 at 2 px; the truth blurred so 0.75 and 0.94),
     change_gain    sum_n <c, t> / sum_n |t|^2, the least-squares slope of the frames' change on the true
                    change: 0 for copies of I_m, 1 for the truth, below 1 for a frame that moves too
                    little or blurs what moves;
     change_cosine  the mean over clips (where |t| > 0) of cos(c, t): whether it moves the right way.
   Pooled over the recovery frames j = k+1..2k (of those given) too. PSNR does not tell these apart: a
-  frame that stays near I_m scores well wherever the true change is small. frames and true_frames
-  [N, 2k, H, W, 3] uint8, pivot_frames [N, H, W, 3]."""
+  frame that stays near I_m scores well wherever the true change is small. sources {name: frames
+  [N, 2k, H, W, 3] uint8}, true_frames likewise, pivot_frames [N, H, W, 3]; the truth and the pivots are
+  blurred once for all sources, one frame index at a time. Returns {name: entries}."""
   import cv2  # lazy, as the data readers' (its import is slow)
-  k = true_frames.shape[1] // 2
-  js = range(true_frames.shape[1]) if frame_indices is None else list(frame_indices)
+  two_k = true_frames.shape[1]
+  k = two_k // 2
+  js = range(two_k) if frame_indices is None else list(frame_indices)
   sigma = true_frames.shape[2] / 32 if sigma is None else float(sigma)
   blur = lambda x: np.asarray(x, np.float32) if sigma <= 0 else np.stack(  # noqa: E731
       [cv2.GaussianBlur(np.asarray(f, np.float32), (0, 0), sigma) for f in x])
   m = blur(pivot_frames).reshape(len(pivot_frames), -1)
-  gain, cos, num, den, cs = {}, {}, 0.0, 0.0, []
+  acc = {name: {"gain": {}, "cos": {}, "num": 0.0, "den": 0.0, "cs": []} for name in sources}
   for j in js:
-    c = blur(frames[:, j]).reshape(len(m), -1) - m
     t = blur(true_frames[:, j]).reshape(len(m), -1) - m
-    dot, tt, cc = (c * t).sum(1, dtype=np.float64), (t * t).sum(1, dtype=np.float64), (c * c).sum(1, dtype=np.float64)
+    tt = (t * t).sum(1, dtype=np.float64)
     moved = tt > 0
-    gain[j] = float(dot.sum() / tt.sum()) if tt.sum() > 0 else None
-    cj = dot[moved] / np.sqrt(np.maximum(tt[moved] * cc[moved], 1e-12))
-    cos[j] = float(cj.mean()) if len(cj) else None
-    if j >= k:
-      num, den = num + dot.sum(), den + tt.sum()
-      cs.append(cj)
-  per = lambda d: [None if d.get(j) is None else round(d[j], 4) for j in range(true_frames.shape[1])]  # noqa: E731
-  cs = np.concatenate(cs) if cs else np.zeros(0)
-  return {"change_gain_per_frame": per(gain), "change_cosine_per_frame": per(cos),
-          "recovery_change_gain": float(num / den) if den > 0 else None,
-          "recovery_change_cosine": float(cs.mean()) if len(cs) else None}
+    for name, frames in sources.items():
+      a = acc[name]
+      c = blur(frames[:, j]).reshape(len(m), -1) - m
+      dot, cc = (c * t).sum(1, dtype=np.float64), (c * c).sum(1, dtype=np.float64)
+      a["gain"][j] = float(dot.sum() / tt.sum()) if tt.sum() > 0 else None
+      cj = dot[moved] / np.sqrt(np.maximum(tt[moved] * cc[moved], 1e-12))
+      a["cos"][j] = float(cj.mean()) if len(cj) else None
+      if j >= k:
+        a["num"], a["den"] = a["num"] + dot.sum(), a["den"] + tt.sum()
+        a["cs"].append(cj)
+  per = lambda d: [None if d.get(j) is None else round(d[j], 4) for j in range(two_k)]  # noqa: E731
+  out = {}
+  for name, a in acc.items():
+    cs = np.concatenate(a["cs"]) if a["cs"] else np.zeros(0)
+    out[name] = {"change_gain_per_frame": per(a["gain"]), "change_cosine_per_frame": per(a["cos"]),
+                 "recovery_change_gain": float(a["num"] / a["den"]) if a["den"] > 0 else None,
+                 "recovery_change_cosine": float(cs.mean()) if len(cs) else None}
+  return out
 
 
-def fidelity(frames, true_frames, pivot_frames=None) -> dict:
+def fidelity(frames, true_frames) -> dict:
   """Per frame index j = 1..2k: mean PSNR (dB) and SSIM of frames [N, 2k, H, W, 3] vs the simulator's
   true_frames (same shape); plus the means over the recovery phase j = k+1..2k (the frames D_virtual
-  keeps) and over the deviation phase j = 1..k; with the pivot frames I_m [N, H, W, 3],
-  `change_fidelity`'s entries too."""
+  keeps) and over the deviation phase j = 1..k."""
   k = frames.shape[1] // 2
   ps = rollout.psnr(frames, true_frames)  # [N, 2k]
   ss = np.asarray([float(ssim(jnp.asarray(frames[:, j], np.float32) / 255.0,
                               jnp.asarray(true_frames[:, j], np.float32) / 255.0))
                    for j in range(frames.shape[1])])
-  out = {"psnr_per_frame": ps.mean(0).round(3).tolist(), "ssim_per_frame": ss.round(4).tolist(),
-         "terminal_psnr_mean": float(ps[:, -1].mean()), "recovery_psnr_mean": float(ps[:, k:].mean()),
-         "recovery_ssim_mean": float(ss[k:].mean()), "deviation_psnr_mean": float(ps[:, :k].mean())}
-  if pivot_frames is not None:
-    out.update(change_fidelity(frames, true_frames, pivot_frames))
-  return out
+  return {"psnr_per_frame": ps.mean(0).round(3).tolist(), "ssim_per_frame": ss.round(4).tolist(),
+          "terminal_psnr_mean": float(ps[:, -1].mean()), "recovery_psnr_mean": float(ps[:, k:].mean()),
+          "recovery_ssim_mean": float(ss[k:].mean()), "deviation_psnr_mean": float(ps[:, :k].mean())}
 
 
 def recovery_fidelity(frames, true_frames, pivot_frames=None) -> dict:
   """`fidelity` of the recovery frames frames[:, k:] alone against true_frames [N, 2k, H, W, 3] (the
-  deviation entries None: for a source that makes no deviation frames, the DMD-style generator)."""
+  deviation entries None: for a source that makes no deviation frames, the DMD-style generator); with
+  the pivot frames I_m [N, H, W, 3], `change_fidelity`'s entries of those frames too."""
   k = frames.shape[1] // 2
   ps = rollout.psnr(frames[:, k:], true_frames[:, k:])  # [N, k]
   ss = [float(ssim(jnp.asarray(frames[:, j], np.float32) / 255.0,
@@ -126,7 +132,7 @@ def recovery_fidelity(frames, true_frames, pivot_frames=None) -> dict:
          "ssim_per_frame": [None] * k + np.round(ss, 4).tolist(), "terminal_psnr_mean": float(ps[:, -1].mean()),
          "recovery_psnr_mean": float(ps.mean()), "recovery_ssim_mean": float(np.mean(ss))}
   if pivot_frames is not None:
-    out.update(change_fidelity(frames, true_frames, pivot_frames, range(k, 2 * k)))
+    out.update(change_fidelity({"frames": frames}, true_frames, pivot_frames, range(k, 2 * k))["frames"])
   return out
 
 
@@ -137,15 +143,15 @@ def fidelity_sources(frames, true_frames, pivot_frames, wm_bundle=None, batch: i
     copy_pivot   the real pivot frame I_m (pivot_frames [N, H, W, 3]) at every j: no generation at all;
     tokenizer    the tokenizer's round trip decode(encode(true frame)): the ceiling of any world model
                  in this latent space (needs wm_bundle).
-  The DMD-style generator's frames are scored by `recovery_fidelity` (baselines/dmd.py)."""
-  out = {"world_model": fidelity(frames, true_frames, pivot_frames),
-         "copy_pivot": fidelity(np.broadcast_to(pivot_frames[:, None], true_frames.shape), true_frames, pivot_frames)}
+  Each with `change_fidelity`'s entries (the truth and the pivots blurred once for all of them). The
+  DMD-style generator's frames are scored by `recovery_fidelity` (baselines/dmd.py)."""
+  sources = {"world_model": frames, "copy_pivot": np.broadcast_to(pivot_frames[:, None], true_frames.shape)}
   if wm_bundle is not None:
     wm, params = wm_bundle()
     flat = true_frames.reshape((-1,) + true_frames.shape[2:])
-    out["tokenizer"] = fidelity(wm.reconstruct(params, flat, batch).reshape(true_frames.shape), true_frames,
-                                pivot_frames)
-  return out
+    sources["tokenizer"] = wm.reconstruct(params, flat, batch).reshape(true_frames.shape)
+  change = change_fidelity(sources, true_frames, pivot_frames)
+  return {name: {**fidelity(f, true_frames), **change[name]} for name, f in sources.items()}
 
 
 def divergence_threshold(f, true_terminal, wm_bundle, batch: int = 256) -> tuple[float, float | None]:
