@@ -30,7 +30,7 @@ import jax
 import numpy as np
 
 from wmdagger_jax import rundir, workdir
-from wmdagger_jax.aggregation import fidelity, virtual
+from wmdagger_jax.aggregation import fidelity, rollout, virtual
 from wmdagger_jax.training import world_model as world_model_lib
 
 GENERATOR_DIR = rundir.DMD_GENERATOR_DIR
@@ -86,7 +86,7 @@ def generate_recovery_frames(wm, params, camera, hand_eye, demos, plan, *, batch
   generated from I_m alone (frames[:, :k] repeat I_m: virtual_episode never uses them)."""
   n, two_k = plan.actions.shape[:2]
   k = two_k // 2
-  src_img = np.stack([np.asarray(demos[plan.episode[r]]["image"][plan.pivot[r]]) for r in range(n)])
+  src_img = rollout.real_frames(demos, plan.episode, plan.pivot)
   src_pose = np.stack([np.concatenate([demos[plan.episode[r]]["pose"][plan.pivot[r]],
                                        [demos[plan.episode[r]]["gripper"][plan.pivot[r]]]])
                        for r in range(n)]).astype(np.float32)
