@@ -96,7 +96,7 @@ def main(argv=None) -> dict:
     keep, _ = filtering.filter_clips(sim, "mean")
     res[f"filter_{name}_s"] = round(time.time() - t0, 2)
   res["total_synthesis_plus_dinov2_filter_s"] = round(res["plan_s"] + res["wm_rollout_s"] + res["filter_dinov2_s"], 2)
-  print(json.dumps(res, indent=2))
+  print(json.dumps(res))  # one line, as every `python -m wmdagger_jax.bench` figure
   if args.out:
     with open(args.out, "w") as f:
       json.dump(res, f, indent=2)
