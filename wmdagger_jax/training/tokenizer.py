@@ -40,15 +40,21 @@ def load_tokenizer(stage_dir) -> tuple[VAE, LatentStats]:
 
 def encode_frames(model: VAE, frames_u8: np.ndarray, batch: int = 256) -> np.ndarray:
   """Posterior means [N, h, w, C] (un-normalised) of frames uint8 [N, H, W, 3], in batches."""
+  return _map_batches(model, lambda vae, x: vae.encode(to_pixels(x))[0], frames_u8, batch)
+
+
+def _map_batches(model: VAE, fn, frames_u8: np.ndarray, batch: int) -> np.ndarray:
+  """np.concatenate of jit(fn)(model, frames[i:i + batch]) over the frames; the last batch padded to
+  `batch` (one compiled shape) when there are more than `batch` frames."""
   graphdef, params = nnx.split(model)
-  fn = jax.jit(lambda p, x: nnx.merge(graphdef, p).encode(to_pixels(x))[0])
+  jfn = jax.jit(lambda p, x: fn(nnx.merge(graphdef, p), x))
   out = []
   for i in range(0, len(frames_u8), batch):
-    chunk = frames_u8[i:i + batch]
+    chunk = np.asarray(frames_u8[i:i + batch])
     n = len(chunk)
     if n < batch and len(frames_u8) > batch:  # keep one compiled shape
       chunk = np.concatenate([chunk, np.repeat(chunk[-1:], batch - n, 0)])
-    out.append(np.asarray(fn(params, chunk))[:n])
+    out.append(np.asarray(jfn(params, chunk))[:n])
   return np.concatenate(out)
 
 
