@@ -222,20 +222,21 @@ def test_world_model_window_sizes_do_not_invalidate_collect_or_the_tokenizer():
 
 
 def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it():
-  """eval.objects, world_model.context_noise and world_model.target (added after runs existed; inert
-  'same', 0 and 'frame'): a config without them, as an earlier run's, and one with them at those
+  """eval.objects, world_model.context_noise, world_model.target and policy.image_roundtrip (added after
+  runs existed; inert 'same', 0, 'frame' and False): a config without them, as an earlier run's, and one with them at those
   values fingerprint every stage alike, the saved section omits it, and any other value changes the
   evaluate stage's fingerprint (and only the stages from evaluate on)."""
   specs = pipeline.registered_stages()
   cfg = wm_config.base_config("pick_place", "tiny")
   assert wm_config.keys.inert_values() == {"eval.objects": "same", "world_model.context_noise": 0.0,
-                                           "world_model.target": "frame"}
+                                           "world_model.target": "frame", "policy.image_roundtrip": False}
   assert cfg.eval.objects == "same" and cfg.world_model.context_noise == 0.0 and cfg.world_model.target == "frame"
   before = cfg.copy_and_resolve_references()
   before.unlock()
   del before.eval["objects"]
   del before.world_model["context_noise"]
   del before.world_model["target"]
+  del before.policy["image_roundtrip"]
   assert "objects" not in before.eval and "context_noise" not in before.world_model
   assert pipeline.fingerprints(before, specs) == pipeline.fingerprints(cfg, specs)
   assert "objects" not in pipeline._section_values(cfg, specs["evaluate"])["eval"]
@@ -244,3 +245,7 @@ def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it(
   a, b = pipeline.fingerprints(cfg, specs), pipeline.fingerprints(unseen, specs)
   assert {s for s in a if a[s] != b[s]} == {"evaluate", "report"}
   assert pipeline._section_values(unseen, specs["evaluate"])["eval"]["objects"] == "unseen"
+  rt = cfg.copy_and_resolve_references()
+  rt.policy.image_roundtrip = True
+  a, b = pipeline.fingerprints(cfg, specs), pipeline.fingerprints(rt, specs)
+  assert {s for s in a if a[s] != b[s]} == {"policy", "evaluate", "report"}

@@ -3,6 +3,7 @@ save/load round trip, chunk execution, the flow head, the README's snippet."""
 
 import pathlib
 import re
+import shutil
 
 import chex
 import jax.numpy as jnp
@@ -11,9 +12,13 @@ import pytest
 from flax import nnx
 from policy_cases import make_episode, tiny_config
 
+from wmdagger_jax import workdir
 from wmdagger_jax.data import windows
 from wmdagger_jax.models import policy as pm
+from wmdagger_jax.models import tokenizer as tm
+from wmdagger_jax.training import params as params_lib
 from wmdagger_jax.training import policy as pt
+from wmdagger_jax.training import tokenizer as tt
 
 
 @pytest.fixture(scope="module")
@@ -108,3 +113,50 @@ def test_readme_snippet_loads_and_acts(trained):
   assert scope["chunk"].shape == (1, policy.horizon, 8)
   np.testing.assert_allclose(np.asarray(scope["chunk"]), np.asarray(policy.jitted(ep["image"][5:6], ep["pose"][5:6])),
                              atol=1e-5)
+
+
+def _random_tokenizer(path) -> tm.VAE:
+  """A randomly initialised tokenizer saved as the tokenizer stage saves one (tokenizer.json, params/)."""
+  spec = tm.TokenizerSpec(downsample=4, latent_channels=4, base_channels=8)
+  vae = params_lib.init_module(lambda: tm.VAE(spec, rngs=nnx.Rngs(3)))
+  params_lib.save_params(path / "params", nnx.state(vae, nnx.Param))
+  workdir.write_json(path / tt.META_FILE, {"spec": spec.to_dict(), "latent_stats": tm.LatentStats.identity(4).to_dict()})
+  return vae
+
+
+def _reference_round_trip(vae, images):
+  """decode(posterior mean of encode(x)) with the pixel scaling and uint8 rounding in numpy."""
+  x = np.asarray(images, np.float64) / 127.5 - 1.0
+  mean = vae.encode(jnp.asarray(x, jnp.float32))[0]
+  y = np.asarray(vae.decode(mean), np.float64)
+  return np.clip(np.round((y + 1.0) * 127.5), 0, 255).astype(np.uint8)
+
+
+def test_image_roundtrip_alike_in_training_and_when_acting(tmp_path):
+  r = np.random.default_rng(5)
+  eps = [make_episode(r), make_episode(r, T=9)]  # unequal lengths: the training pass splits one array back
+  vae = _random_tokenizer(tmp_path / "tok")
+  ref = [_reference_round_trip(vae, ep["image"]) for ep in eps]
+  host = tt.round_trip_frames(vae, eps[0]["image"], batch=5)  # batches of 5, the last one short
+  assert host.dtype == np.uint8 and host.shape == eps[0]["image"].shape
+  assert np.abs(host.astype(int) - ref[0]).max() <= 1 and np.mean(host != ref[0]) < 1e-3  # float rounding ties
+  assert np.abs(ref[0].astype(int) - eps[0]["image"]).mean() > 10  # a random VAE: the round trip matters
+
+  cfg = tiny_config(steps=20)
+  cfg.policy.image_roundtrip = True
+  with pytest.raises(ValueError, match="tokenizer_dir"):
+    pt.train_policy(eps, tmp_path / "no_tok", cfg, seed=0)
+  pt.train_policy(eps, tmp_path / "rt", cfg, seed=0, tokenizer_dir=tmp_path / "tok")
+  # the same training on the round-tripped images, the option off: the same weights
+  pt.train_policy([{**ep, "image": tt.round_trip_frames(vae, ep["image"])} for ep in eps], tmp_path / "plain",
+                  tiny_config(steps=20), seed=0)
+  shutil.rmtree(tmp_path / "tok")  # the policy carries its tokenizer
+  rt, plain = pt.load_policy(tmp_path / "rt"), pt.load_policy(tmp_path / "plain")
+  assert rt.meta["image_roundtrip"] and not plain.meta["image_roundtrip"]
+  chex.assert_trees_all_close(nnx.to_pure_dict(rt.params), nnx.to_pure_dict(plain.params), atol=1e-6)
+  assert rt.signature != plain.signature and set(rt.variables) == set(plain.variables) | {"tokenizer"}
+  # acting: the raw camera image through the round trip the training images went through first
+  img, pose = eps[1]["image"][:4], eps[1]["pose"][:4]
+  np.testing.assert_allclose(np.asarray(rt.jitted(img, pose)),
+                             np.asarray(plain.jitted(tt.round_trip_frames(vae, img), pose)), atol=1e-5)
+  assert np.abs(np.asarray(rt.jitted(img, pose)) - np.asarray(plain.jitted(img, pose))).max() > 1e-3

@@ -142,7 +142,7 @@ def training_set(inputs) -> tuple[list[dict], dict]:
     if not (pdir / policy_lib.META_FILE).exists():
       policy_lib.train_policy(data, pdir, config, seed=config.seed,
                               log=lambda s, v, r=r: inputs.log(f"policy.dagger_round{r}", s, v),
-                              progress=inputs.progress)
+                              progress=inputs.progress, tokenizer_dir=inputs.tokenizer_dir)
     policy = policy_lib.load_policy(pdir)
     new = collect_round(env, policy, config, r + 1)
     n_labels = int(sum(len(ep["action"]) for ep in new))

@@ -196,6 +196,11 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
         K("head", "mse", r.one_of("mse", "flow"), "'mse' (the paper) or 'flow' (flow-matching head)"),
         K("flow_steps", 4, r.positive_int),
         K("use_proprio", False, r.boolean),
+        K("image_roundtrip", False, r.boolean,
+          "every image the policy sees, in training (demos and synthesised frames alike) and when acting, goes "
+          "through the tokenizer's round trip decode(encode(x)) first, so real and generated frames come from "
+          "one distribution (a departure from the paper; the tokenizer is saved with the policy)",
+          inert=False),
         K("encoder_channels", (32, 64, 128, 256), r.int_tuple, tiny=(16, 32, 64, 64)),
         K("hidden_size", 512, r.positive_int, tiny=256),
         K("steps", 3000, r.positive_int, tiny=600),

@@ -16,7 +16,9 @@ class Inputs:
   config: the run config; run: the RunDir it reads (for a method with overrides, its nested run);
   demos: the task demos D (collect/demos); out_dir: the policy stage's output directory (a builder's
   own files go in `Method.outputs` there); log(name, step, values): the metric logger;
-  progress: a tqdm-like progress(iterable=None, total=, desc=)."""
+  progress: a tqdm-like progress(iterable=None, total=, desc=); tokenizer_dir: the tokenizer whose round
+  trip a policy's images go through (policy.image_roundtrip), for a builder that trains policies of its
+  own (DAgger's rounds), else None."""
 
   config: Any
   run: Any
@@ -24,6 +26,7 @@ class Inputs:
   out_dir: Any
   log: Callable
   progress: Callable | None = None
+  tokenizer_dir: Any = None
 
   def facts(self, virtual: list | None = None, **extra) -> dict:
     """The training-set facts every method reports: demos and virtual episodes, plus `extra`."""

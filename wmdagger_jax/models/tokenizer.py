@@ -136,6 +136,15 @@ def to_uint8(x):
   return jnp.clip(jnp.round((x + 1.0) * 127.5), 0, 255).astype(jnp.uint8)
 
 
+def round_trip(model: VAE, image_u8):
+  """decode(encode(x)) of uint8 frames [..., H, W, 3] -> uint8, through the posterior mean: the round trip
+  every world-model frame goes through (jnp, jit-able; the latent normalisation cancels out)."""
+  x = jnp.asarray(image_u8)
+  flat = x.reshape((-1,) + x.shape[-3:])
+  out = to_uint8(model.decode(model.encode(to_pixels(flat))[0]))
+  return out.reshape(x.shape)
+
+
 def _image_gradients(x):
   return x[:, 1:, :, :] - x[:, :-1, :, :], x[:, :, 1:, :] - x[:, :, :-1, :]
 

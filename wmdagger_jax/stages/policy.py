@@ -73,6 +73,8 @@ def train_methods(ctx, names) -> dict:
   base = methods.Inputs(config=ctx.config, run=RunDir(ctx.workdir, reader=ctx.name), demos=[],
                         out_dir=ctx.out_dir, log=ctx.log.write, progress=ctx.progress)
   base.demos = base.run.demos()
+  if ctx.config.policy.image_roundtrip:  # every method's images through this run's tokenizer
+    base.tokenizer_dir = base.run.stage_dir("tokenizer")
   out = {}
   for name in names:
     method = methods.get(name)
@@ -94,7 +96,8 @@ def train_methods(ctx, names) -> dict:
     log = lambda step, values, m=name: ctx.log.write(f"policy.{m}", step, values)  # noqa: E731
     prog = lambda **kw: ctx.progress(**{**kw, "desc": f"{name} {kw.get('desc', '')}".strip()})  # noqa: E731
     summary = policy_lib.train_policy(episodes, mdir, ctx.config, seed=ctx.config.seed, log=log, progress=prog,
-                                      extra_meta={"method": name, "data": facts, "reuse_key": key})
+                                      extra_meta={"method": name, "data": facts, "reuse_key": key},
+                                      tokenizer_dir=base.tokenizer_dir)
     out[name] = {**facts, **summary, "seconds": round(time.time() - t0, 1)}
   return out
 

@@ -11,6 +11,8 @@ On disk (out_dir):
                 written last, its presence marks a complete policy
   ckpt/         training checkpoints (training.Checkpointer; resume after an interrupt)
   params/       the EMA weights used for acting (training/params.py)
+  tokenizer/    with policy.image_roundtrip: a copy of the tokenizer (tokenizer.json + params/) whose round
+                trip every image goes through, in training and when acting
 Training is training/trainer.py's fit: one compiled step for every policy of the same architecture
 and optimiser settings (the methods of a run differ only in their data).
 """
@@ -29,10 +31,13 @@ from flax import nnx
 from wmdagger_jax import workdir
 from wmdagger_jax.data import windows
 from wmdagger_jax.models import policy as policy_model
+from wmdagger_jax.models import tokenizer as tokenizer_model
 from wmdagger_jax.training import params as params_lib
+from wmdagger_jax.training import tokenizer as tokenizer_lib
 from wmdagger_jax.training import trainer
 
 META_FILE = "policy.json"
+TOKENIZER_DIR = "tokenizer"  # policy.image_roundtrip: the tokenizer saved with the policy
 
 
 def model_spec(policy_cfg, image_size, rotation_repr: str) -> policy_model.PolicySpec:
@@ -78,17 +83,47 @@ def make_loss(graphdef, policy_cfg) -> Callable:
   return loss
 
 
+def round_trip_episodes(episodes: Sequence[dict], tokenizer_dir) -> list[dict]:
+  """The episodes with every image replaced by the tokenizer's round trip (training/tokenizer.py
+  round_trip_frames: the same models/tokenizer.round_trip the loaded policy applies when acting)."""
+  vae, _ = tokenizer_lib.load_tokenizer(tokenizer_dir)
+  lengths = [len(ep["image"]) for ep in episodes]
+  frames = tokenizer_lib.round_trip_frames(vae, np.concatenate([np.asarray(ep["image"]) for ep in episodes]))
+  parts = np.split(frames, np.cumsum(lengths)[:-1])  # one pass over every frame: one compiled batch shape
+  return [{**ep, "image": img} for ep, img in zip(episodes, parts)]
+
+
+def _save_tokenizer(tokenizer_dir, out_dir: pathlib.Path) -> None:
+  """Copies the tokenizer (its tokenizer.json and EMA params/) into out_dir/tokenizer/, so that
+  load_policy needs nothing but out_dir."""
+  src = pathlib.Path(tokenizer_dir)
+  dst = out_dir / TOKENIZER_DIR
+  vae, _ = tokenizer_lib.load_tokenizer(src)
+  params_lib.save_params(dst / "params", nnx.state(vae, nnx.Param))
+  if jax.process_index() == 0:
+    workdir.write_json(dst / tokenizer_lib.META_FILE, json.loads((src / tokenizer_lib.META_FILE).read_text()))
+
+
 def train_policy(episodes: Sequence[dict], out_dir, config, *, seed: int = 0, log: Callable | None = None,
-                 progress: Callable | None = None, mesh=None, extra_meta: dict | None = None) -> dict:
+                 progress: Callable | None = None, mesh=None, extra_meta: dict | None = None,
+                 tokenizer_dir=None) -> dict:
   """Trains one policy on `episodes` (D, or D ∪ D_virtual) into out_dir; resumes from out_dir/ckpt.
 
   config: the run config (reads policy.*, data.action_mode/rotation_repr, sim.image_size).
-  log(step, values): the logged metrics. Returns the summary (also in policy.json): steps, samples,
-  episodes, parameter count, final loss.
+  log(step, values): the logged metrics. tokenizer_dir: a trained tokenizer's directory, needed (and
+  read) only with policy.image_roundtrip: every training image goes through its round trip, and it is
+  saved with the policy, which applies the same round trip when acting. Returns the summary (also in
+  policy.json): steps, samples, episodes, parameter count, final loss.
   """
   pc, dc = config.policy, config.data
+  roundtrip = bool(pc.get("image_roundtrip", False))
+  if roundtrip and tokenizer_dir is None:
+    raise ValueError("policy.image_roundtrip=True: train_policy needs tokenizer_dir (a trained tokenizer's "
+                     "directory, e.g. <workdir>/tokenizer), whose round trip the images go through")
   out_dir = pathlib.Path(out_dir)
   out_dir.mkdir(parents=True, exist_ok=True)
+  if roundtrip:
+    episodes = round_trip_episodes(episodes, tokenizer_dir)
   image_size = tuple(np.shape(episodes[0]["image"])[1:3]) if episodes else tuple(config.sim.image_size)
   arrays, stats = make_samples(episodes, pc.horizon, dc.action_mode, dc.rotation_repr)
   n = len(arrays["actions"])
@@ -110,7 +145,9 @@ def train_policy(episodes: Sequence[dict], out_dir, config, *, seed: int = 0, lo
              "episodes": len(episodes), "params": result.num_params, "final_loss": result.last_metrics.get("loss")}
   meta = {"model": spec.to_dict(), "action_mode": dc.action_mode, "rotation_repr": dc.rotation_repr,
           "execute_steps": int(pc.execute_steps), "flow_steps": int(pc.flow_steps),
-          "stats": _jsonable(stats), "summary": summary, **(extra_meta or {})}
+          "image_roundtrip": roundtrip, "stats": _jsonable(stats), "summary": summary, **(extra_meta or {})}
+  if roundtrip:
+    _save_tokenizer(tokenizer_dir, out_dir)
   if jax.process_index() == 0:  # policy.json last: its presence marks a complete policy
     windows.save_stats(str(out_dir / windows.STATS_FILE), stats)
     workdir.write_json(out_dir / META_FILE, meta, indent=1)
@@ -129,11 +166,13 @@ class Policy:
   image uint8 [B, H, W, 3] (the eye-in-hand frame), pose f32 [B, 7] (the observed end-effector pose,
   t metres + q wxyz), gripper f32 [B] (only needed with use_proprio). Pure jnp: call it inside a
   jitted rollout, or use `policy.jitted` from the host. Attributes: horizon, execute_steps,
-  action_mode, rotation_repr, meta (policy.json).
+  action_mode, rotation_repr, meta (policy.json). tokenizer: (graphdef, params) of the VAE whose round
+  trip each image goes through first (a policy trained with policy.image_roundtrip), or None.
   """
 
-  def __init__(self, graphdef, params, meta: dict):
+  def __init__(self, graphdef, params, meta: dict, tokenizer=None):
     self.graphdef, self.params, self.meta = graphdef, params, meta
+    self.tokenizer_graphdef, self.tokenizer_params = tokenizer if tokenizer is not None else (None, None)
     self.horizon = int(meta["model"]["horizon"])
     self.execute_steps = int(meta["execute_steps"])
     self.action_mode, self.rotation_repr = meta["action_mode"], meta["rotation_repr"]
@@ -146,14 +185,19 @@ class Policy:
 
   @property
   def variables(self) -> dict:
-    """Everything a method's policy differs in: {"params", "action_stats", "proprio_stats"} (a pytree)."""
-    return {"params": self.params, "action_stats": self.action_stats, "proprio_stats": self.proprio_stats}
+    """Everything a method's policy differs in: {"params", "action_stats", "proprio_stats"} (a pytree),
+    and "tokenizer" (the round trip's VAE parameters) for a policy trained with policy.image_roundtrip."""
+    v = {"params": self.params, "action_stats": self.action_stats, "proprio_stats": self.proprio_stats}
+    if self.tokenizer_graphdef is not None:
+      v["tokenizer"] = self.tokenizer_params
+    return v
 
   @property
   def signature(self) -> tuple:
     """Hashable key of the static structure: policies with equal signatures share one compiled
     program that takes `variables` as an argument (`apply`), e.g. every method's policy of a run."""
-    return (self.graphdef, self.horizon, self.action_mode, self.rotation_repr, self.flow_steps, self.use_proprio)
+    return (self.graphdef, self.horizon, self.action_mode, self.rotation_repr, self.flow_steps, self.use_proprio,
+            self.tokenizer_graphdef)
 
   def normalized_chunk(self, image, pose, gripper=None, rng=None, variables=None):
     """The network's normalised chunk [B, horizon, D]."""
@@ -176,6 +220,8 @@ class Policy:
     if image.dtype != jnp.uint8 or image.ndim != 4 or image.shape[-1] != 3:
       raise ValueError(f"policy expects uint8 images [B, H, W, 3], got {image.dtype} {tuple(image.shape)}")
     pose = jnp.asarray(pose, jnp.float32)
+    if self.tokenizer_graphdef is not None:  # the round trip the training images went through
+      image = tokenizer_model.round_trip(nnx.merge(self.tokenizer_graphdef, variables["tokenizer"]), image)
     chunk = self.normalized_chunk(image, pose, gripper, rng, variables)
     chunk = windows.unnormalize(chunk, {k: jnp.asarray(x) for k, x in variables["action_stats"].items()})
     return windows.chunk_to_absolute(pose, chunk, self.action_mode, self.rotation_repr)
@@ -192,4 +238,7 @@ def load_policy(directory) -> Policy:
     raise FileNotFoundError(f"{directory} holds no trained policy (expected {META_FILE} and params/)")
   meta = json.loads(meta_path.read_text())
   graphdef, abstract = nnx.split(build_model(policy_model.PolicySpec.from_dict(meta["model"]), abstract=True))
-  return Policy(graphdef, params_lib.load_params(directory / "params", abstract), meta)
+  tokenizer = None
+  if meta.get("image_roundtrip", False):
+    tokenizer = nnx.split(tokenizer_lib.load_tokenizer(directory / TOKENIZER_DIR)[0])
+  return Policy(graphdef, params_lib.load_params(directory / "params", abstract), meta, tokenizer)

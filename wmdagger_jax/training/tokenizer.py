@@ -21,7 +21,8 @@ from flax import nnx
 
 from wmdagger_jax import video
 from wmdagger_jax import workdir
-from wmdagger_jax.models.tokenizer import VAE, LatentStats, TokenizerSpec, latent_stats, to_pixels, to_uint8, vae_loss
+from wmdagger_jax.models.tokenizer import (VAE, LatentStats, TokenizerSpec, latent_stats, round_trip, to_pixels, to_uint8,
+                                          vae_loss)
 from wmdagger_jax.training import params as params_lib
 from wmdagger_jax.training import trainer
 
@@ -41,6 +42,11 @@ def load_tokenizer(stage_dir) -> tuple[VAE, LatentStats]:
 def encode_frames(model: VAE, frames_u8: np.ndarray, batch: int = 256) -> np.ndarray:
   """Posterior means [N, h, w, C] (un-normalised) of frames uint8 [N, H, W, 3], in batches."""
   return _map_batches(model, lambda vae, x: vae.encode(to_pixels(x))[0], frames_u8, batch)
+
+
+def round_trip_frames(model: VAE, frames_u8: np.ndarray, batch: int = 256) -> np.ndarray:
+  """models/tokenizer.round_trip of frames uint8 [N, H, W, 3] on the host side, in batches (same shape)."""
+  return _map_batches(model, round_trip, frames_u8, batch)
 
 
 def _map_batches(model: VAE, fn, frames_u8: np.ndarray, batch: int) -> np.ndarray:
