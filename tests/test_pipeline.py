@@ -222,10 +222,11 @@ def test_world_model_window_sizes_do_not_invalidate_collect_or_the_tokenizer():
 
 
 def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it():
-  """eval.objects, world_model.context_noise, world_model.target and policy.image_roundtrip (added after
-  runs existed; inert 'same', 0, 'frame' and False): a config without them, as an earlier run's, and one with them at those
-  values fingerprint every stage alike, the saved section omits it, and any other value changes the
-  evaluate stage's fingerprint (and only the stages from evaluate on)."""
+  """eval.objects, world_model.context_noise, world_model.target and policy.image_roundtrip (added
+  after runs existed; inert 'same', 0, 'frame' and False): a config without them, as an earlier run's,
+  and one with them at those values fingerprint every stage alike, the saved section omits it, and
+  another value changes only the stages from the first that reads the key on (eval.objects: evaluate;
+  policy.image_roundtrip: policy)."""
   specs = pipeline.registered_stages()
   cfg = wm_config.base_config("pick_place", "tiny")
   assert wm_config.keys.inert_values() == {"eval.objects": "same", "world_model.context_noise": 0.0,

@@ -71,7 +71,7 @@ def test_a_methods_reuse_key_covers_the_stages_it_reads(monkeypatch):
     key = lambda c: pipeline.method_fingerprint(c, stage, "bc")  # noqa: E731
     assert key(tok) == key(cfg)
     assert key(rt) != key(cfg) and key(rt_tok) != key(rt)
-    bad = methods.Method("nope_reader", label="x", help="x", table="main", build=lambda inputs: ([], {}), reads=("nope",))
+  bad = methods.Method("nope_reader", label="x", help="x", table="main", build=lambda inputs: ([], {}), reads=("nope",))
   monkeypatch.setitem(methods.REGISTRY, bad.name, bad)
   with pytest.raises(ValueError, match=r"reads=\('nope',\) names unknown stages \['nope'\]"):
     pipeline.method_fingerprint(cfg, "policy", "nope_reader")

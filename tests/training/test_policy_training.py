@@ -120,7 +120,8 @@ def _random_tokenizer(path) -> tm.VAE:
   spec = tm.TokenizerSpec(downsample=4, latent_channels=4, base_channels=8)
   vae = params_lib.init_module(lambda: tm.VAE(spec, rngs=nnx.Rngs(3)))
   params_lib.save_params(path / "params", nnx.state(vae, nnx.Param))
-  workdir.write_json(path / tt.META_FILE, {"spec": spec.to_dict(), "latent_stats": tm.LatentStats.identity(4).to_dict()})
+  workdir.write_json(path / tt.META_FILE,
+                     {"spec": spec.to_dict(), "latent_stats": tm.LatentStats.identity(4).to_dict()})
   return vae
 
 

@@ -21,8 +21,8 @@ from flax import nnx
 
 from wmdagger_jax import video
 from wmdagger_jax import workdir
-from wmdagger_jax.models.tokenizer import (VAE, LatentStats, TokenizerSpec, latent_stats, round_trip, to_pixels, to_uint8,
-                                          vae_loss)
+from wmdagger_jax.models.tokenizer import (VAE, LatentStats, TokenizerSpec, latent_stats, round_trip, to_pixels,
+                                          to_uint8, vae_loss)
 from wmdagger_jax.training import params as params_lib
 from wmdagger_jax.training import trainer
 
