@@ -83,22 +83,20 @@ def make_loss(graphdef, policy_cfg) -> Callable:
   return loss
 
 
-def round_trip_episodes(episodes: Sequence[dict], tokenizer_dir) -> list[dict]:
-  """The episodes with every image replaced by the tokenizer's round trip (training/tokenizer.py
+def round_trip_episodes(episodes: Sequence[dict], vae) -> list[dict]:
+  """The episodes with every image replaced by the round trip of the tokenizer `vae` (training/tokenizer.py
   round_trip_frames: the same models/tokenizer.round_trip the loaded policy applies when acting)."""
-  vae, _ = tokenizer_lib.load_tokenizer(tokenizer_dir)
   lengths = [len(ep["image"]) for ep in episodes]
   frames = tokenizer_lib.round_trip_frames(vae, np.concatenate([np.asarray(ep["image"]) for ep in episodes]))
   parts = np.split(frames, np.cumsum(lengths)[:-1])  # one pass over every frame: one compiled batch shape
   return [{**ep, "image": img} for ep, img in zip(episodes, parts)]
 
 
-def _save_tokenizer(tokenizer_dir, out_dir: pathlib.Path) -> None:
-  """Copies the tokenizer (its tokenizer.json and EMA params/) into out_dir/tokenizer/, so that
-  load_policy needs nothing but out_dir."""
+def _save_tokenizer(vae, tokenizer_dir, out_dir: pathlib.Path) -> None:
+  """Saves the tokenizer `vae` loaded from tokenizer_dir (its EMA params/, and tokenizer.json copied)
+  into out_dir/tokenizer/, so that load_policy needs nothing but out_dir."""
   src = pathlib.Path(tokenizer_dir)
   dst = out_dir / TOKENIZER_DIR
-  vae, _ = tokenizer_lib.load_tokenizer(src)
   params_lib.save_params(dst / "params", nnx.state(vae, nnx.Param))
   if jax.process_index() == 0:
     workdir.write_json(dst / tokenizer_lib.META_FILE, json.loads((src / tokenizer_lib.META_FILE).read_text()))
@@ -123,7 +121,8 @@ def train_policy(episodes: Sequence[dict], out_dir, config, *, seed: int = 0, lo
   out_dir = pathlib.Path(out_dir)
   out_dir.mkdir(parents=True, exist_ok=True)
   if roundtrip:
-    episodes = round_trip_episodes(episodes, tokenizer_dir)
+    vae, _ = tokenizer_lib.load_tokenizer(tokenizer_dir)  # read once: round trip and copy alike
+    episodes = round_trip_episodes(episodes, vae)
   image_size = tuple(np.shape(episodes[0]["image"])[1:3]) if episodes else tuple(config.sim.image_size)
   arrays, stats = make_samples(episodes, pc.horizon, dc.action_mode, dc.rotation_repr)
   n = len(arrays["actions"])
@@ -147,7 +146,7 @@ def train_policy(episodes: Sequence[dict], out_dir, config, *, seed: int = 0, lo
           "execute_steps": int(pc.execute_steps), "flow_steps": int(pc.flow_steps),
           "image_roundtrip": roundtrip, "stats": _jsonable(stats), "summary": summary, **(extra_meta or {})}
   if roundtrip:
-    _save_tokenizer(tokenizer_dir, out_dir)
+    _save_tokenizer(vae, tokenizer_dir, out_dir)
   if jax.process_index() == 0:  # policy.json last: its presence marks a complete policy
     windows.save_stats(str(out_dir / windows.STATS_FILE), stats)
     workdir.write_json(out_dir / META_FILE, meta, indent=1)
