@@ -7,7 +7,8 @@
 # dinov2, policy, sim, wm_b128, wm_d4, wm_sample, wm_w768; policy_latency is policy without the evaluate
 # harness; wm_attn times JAX's attention, models/layers.xla_attention and cuDNN's in turn in one process;
 # sim_norender / sim_sub5 split the sim's step into physics and render (no render; half the substeps);
-# synthesis times the plan, the world-model rollout and the filter's encoders at the gpu config.
+# synthesis times the plan, the world-model rollout and the filter's encoders at the gpu config;
+# wm_profile / wm_profile_xla: where the train step's time goes (cuDNN / XLA attention; profiling.py).
 # The world-model rows are the pipeline's gpu size (384 x 8, patch 2, 1152 tokens a clip, batch 64)
 # under variants: JAX's default (XLA) vs layers.xla_attention vs cuDNN attention, batch 128, depth 4 (per-layer vs fixed cost), width 768.
 set -u
@@ -23,13 +24,15 @@ b() {  # b SECONDS ARGS...: one benchmark, skipped when the deadline is near
   (( t > left )) && t=$left
   echo "== $(date -u +%H:%M:%S) python -m wmdagger_jax.bench $*" | tee -a "$LOG"
   local s=$(date +%s)
-  timeout "$t" python -m wmdagger_jax.bench "$@" 2>&1 | grep --line-buffered -E '^(device|train|sample|round|\{)|Error' \
+  timeout "$t" python -m wmdagger_jax.bench "$@" 2>&1 | grep --line-buffered -E '^(device|train|sample|round|profile|\{)|Error' \
     | tee -a "$LOG"
   echo "   (${PIPESTATUS[0]}: $(( $(date +%s) - s )) s)" | tee -a "$LOG"
 }
 declare -A B=(
   [wm]="90 world_model --size gpu --skip-sample --steps 40"
   [wm_xla]="90 world_model --size gpu --skip-sample --steps 40 --attention-impl xla"
+  [wm_profile]="150 world_model --size gpu --skip-sample --steps 20 --attention-impl cudnn --profile /tmp/wm_profile"
+  [wm_profile_xla]="150 world_model --size gpu --skip-sample --steps 20 --attention-impl xla --profile /tmp/wm_profile_xla"
   [wm_attn]="240 world_model --size gpu --skip-sample --steps 40 --attention-impl jax,xla,cudnn --rounds 2"
   [dinov2]="60 dinov2 --batch 512 --dtype bfloat16 float32"
   [policy]="150 policy --config push:gpu --batch 256 --episodes 256"

@@ -19,7 +19,7 @@ PKG = ROOT / "wmdagger_jax"
 
 # Lowest first. The first matching prefix of a module's dotted name (after "wmdagger_jax.") names its floor.
 FLOORS = (
-    ("foundation", ("geometry", "flow", "stats", "workdir", "video", "parallel", "metrics", "plots", "paper")),
+    ("foundation", ("geometry", "flow", "stats", "workdir", "video", "parallel", "metrics", "plots", "paper", "profiling")),
     ("domain", ("data", "models", "sim", "methods", "config", "configs", "pipeline")),
     ("library", ("training", "aggregation")),
     ("run directory", ("rundir", "baselines", "report")),

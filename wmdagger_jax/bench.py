@@ -1,6 +1,7 @@
 """Benchmarks, one command each, printing the device and one JSON line per figure:
 
   python -m wmdagger_jax.bench world_model --size tiny|gpu [--image-size 64] [--attention-impl cudnn|xla,jax]
+                                           [--profile DIR]
   python -m wmdagger_jax.bench synthesis   --config push:gpu --num_clips 1500   (synthesis + filter)
   python -m wmdagger_jax.bench sim         --task push --envs 1024 4096 --image 64 --steps 50
   python -m wmdagger_jax.bench policy      --config push:gpu [--batch 256]
@@ -12,6 +13,9 @@ valid actions.
          EMA and NaN guard). FLOPs: analytic count of the DiT's matmuls (models.dit.flops_per_clip,
          x3 for forward + backward), and XLA's own count (compiled.cost_analysis()) beside it.
          MFU = analytic FLOPs / s / peak (989e12 dense bf16 for H100/H200 SXM).
+         --profile DIR: a jax.profiler trace of a few steps, summed per HLO instruction and kind
+         (profiling.py): the share of attention, matmuls, reductions (norms), elementwise work
+         (AdaLN), layout copies, and the busy fraction (the rest: host work and launch gaps).
   sample: generated frames/s of WorldModel.rollout for B clips x 2k frames (VAE encode of the context,
          ray maps, Euler steps, VAE decode: the synthesis stage's call).
 synthesis: aggregation/benchmark.py (plan, world-model rollout, filter encoders) for a config.
@@ -34,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from wmdagger_jax import geometry, parallel
+from wmdagger_jax import geometry, parallel, profiling
 from wmdagger_jax.data import windows
 from wmdagger_jax.models import dinov2
 from wmdagger_jax.models.dit import DiTSpec, VideoDiT, count_params, flops_per_clip
@@ -112,7 +116,9 @@ def _time(fn, n):
   return (time.perf_counter() - t) / n
 
 
-def bench_train(size, steps=20, **kw) -> dict:
+def bench_train(size, steps=20, profile_dir=None, profile_steps=5, **kw) -> dict:
+  """Steps/s and MFU of the world-model train step; with `profile_dir` also where its time goes
+  (profiling.profile over `profile_steps` traced steps, the trace left in `profile_dir`)."""
   s, spec, wm = build(size, **kw)
   b, t = s["batch_size"], spec.dit.num_frames
   cam, he = _camera(spec.image_size[0]), jnp.eye(4)
@@ -146,7 +152,8 @@ def bench_train(size, steps=20, **kw) -> dict:
   sec = _time(one, steps)
   analytic = 3.0 * flops_per_clip(spec.dit) * b
   peak = peak_flops(jax.devices()[0])
-  return {"batch": b, "tokens_per_clip": spec.dit.tokens_per_frame * t, "params_M": count_params(params) / 1e6,
+  prof = {"profile": profiling.profile(compiled, one, profile_steps, profile_dir)} if profile_dir else {}
+  return {**prof, "batch": b, "tokens_per_clip": spec.dit.tokens_per_frame * t, "params_M": count_params(params) / 1e6,
           "step_ms": sec * 1e3, "steps_per_s": 1 / sec, "clips_per_s": b / sec, "compile_s": compile_s,
           "analytic_tflop_per_step": analytic / 1e12, "xla_tflop_per_step": xla_flops / 1e12,
           "achieved_tflops": analytic / sec / 1e12, "mfu": (analytic / sec / peak) if peak else None}
@@ -360,6 +367,10 @@ def _main_world_model(argv):
   ap.add_argument("--attention", default="full", choices=["full", "factorized"])
   ap.add_argument("--steps", type=int, default=20)
   ap.add_argument("--skip-sample", action="store_true")
+  ap.add_argument("--profile", default=None, metavar="DIR",
+                  help="also trace --profile-steps train steps into DIR and print where their time goes, per HLO "
+                  "kind (attention, matmul, reduction, elementwise, layout) and per instruction (profiling.py)")
+  ap.add_argument("--profile-steps", type=int, default=5)
   ap.add_argument("--set", action="append", default=[], metavar="KEY=INT",
                   help="override a size key, e.g. --set batch_size=128 --set hidden_size=768 (repeatable)")
   a = ap.parse_args(argv)
@@ -378,8 +389,11 @@ def _main_world_model(argv):
   kw = dict(image_size=a.image_size, attention_impl=_impl_arg(a.attention_impl[0]), attention=a.attention,
             overrides=overrides or None)
   res = {"size": a.size, "device": device, **{k: v for k, v in kw.items() if v}}
-  res["train"] = bench_train(a.size, steps=a.steps, **kw)
+  res["train"] = bench_train(a.size, steps=a.steps, profile_dir=a.profile, profile_steps=a.profile_steps, **kw)
+  prof = res["train"].pop("profile", None)
   print("train:", json.dumps(res["train"]))
+  if prof:
+    print("profile:", json.dumps(prof))
   if not a.skip_sample:
     res["sample"] = bench_sample(a.size, **kw)
     print("sample:", json.dumps(res["sample"]))

@@ -1,0 +1,127 @@
+"""profiling.py: HLO instructions classified as the hand-read HLO says, and a real CPU trace summed per
+instruction as a brute-force pass over the raw trace events sums it."""
+
+import gzip
+import json
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from wmdagger_jax import profiling
+
+# A hand-written module in the shape XLA prints (GPU names): each instruction's expected kind in KIND.
+HLO = """HloModule jit_step, is_scheduled=true, entry_computation_layout={(f32[8,8]{1,0})->f32[8,8]{1,0}}
+
+%fused_dot (p0: bf16[8,8], p1: bf16[8,8]) -> bf16[8,8] {
+  %p0 = bf16[8,8]{1,0} parameter(0)
+  %p1 = bf16[8,8]{1,0} parameter(1)
+  ROOT %dot.1 = bf16[8,8]{1,0} dot(%p0, %p1), lhs_contracting_dims={1}, rhs_contracting_dims={0}
+}
+
+%add (a: f32[], b: f32[]) -> f32[] {
+  %a = f32[] parameter(0)
+  %b = f32[] parameter(1)
+  ROOT %sum = f32[] add(%a, %b)
+}
+
+%fused_norm (p0.2: f32[8,8]) -> f32[8] {
+  %p0.2 = f32[8,8]{1,0} parameter(0)
+  %c = f32[] constant(0)
+  %sq = f32[8,8]{1,0} multiply(%p0.2, %p0.2)
+  ROOT %r = f32[8]{0} reduce(%sq, %c), dimensions={1}, to_apply=%add
+}
+
+%fused_t (p0.3: f32[8,8]) -> f32[8,8] {
+  %p0.3 = f32[8,8]{1,0} parameter(0)
+  ROOT %t.1 = f32[8,8]{0,1} transpose(%p0.3), dimensions={1,0}
+}
+
+%fused_gelu (p0.4: f32[8,8]) -> f32[8,8] {
+  %p0.4 = f32[8,8]{1,0} parameter(0)
+  ROOT %tanh.1 = f32[8,8]{1,0} tanh(%p0.4)
+}
+
+%body (s: f32[8,8]) -> f32[8,8] {
+  %s = f32[8,8]{1,0} parameter(0)
+  ROOT %n = f32[8,8]{1,0} negate(%s)
+}
+
+%cond (s.1: f32[8,8]) -> pred[] {
+  %s.1 = f32[8,8]{1,0} parameter(0)
+  ROOT %k = pred[] constant(false)
+}
+
+ENTRY %main.9 (x: f32[8,8]) -> f32[8,8] {
+  %x = f32[8,8]{1,0} parameter(0)
+  %convert.1 = bf16[8,8]{1,0} convert(%x)
+  %gemm_fusion = bf16[8,8]{1,0} fusion(%convert.1, %convert.1), kind=kCustom, calls=%fused_dot, backend_config={"fusion_backend_config":{"kind":"__triton_gemm"}}
+  %loop_dot = bf16[8,8]{1,0} fusion(%convert.1, %convert.1), kind=kLoop, calls=%fused_dot, metadata={op_name="jit(step)/dot_general"}
+  %cublas-gemm.3 = (bf16[8,8]{1,0}, s8[0]{0}) custom-call(%convert.1, %convert.1), custom_call_target="__cublas$gemm"
+  %fmha.2 = (bf16[8,8]{1,0}, u8[0]{0}) custom-call(%convert.1, %convert.1, %convert.1), custom_call_target="__cudnn$fmhaSoftmax"
+  %conv.4 = (f32[8,8]{1,0}, u8[0]{0}) custom-call(%x, %x), custom_call_target="__cudnn$convForward"
+  %input_reduce_fusion = f32[8]{0} fusion(%x), kind=kInput, calls=%fused_norm
+  %transpose_fusion = f32[8,8]{0,1} fusion(%x), kind=kLoop, calls=%fused_t
+  %loop_tanh_fusion = f32[8,8]{1,0} fusion(%x), kind=kLoop, calls=%fused_gelu
+  %copy.7 = f32[8,8]{0,1} copy(%x)
+  %all-reduce.1 = f32[8,8]{1,0} all-reduce(%x), replica_groups={}, to_apply=%add
+  %while.2 = f32[8,8]{1,0} while(%x), condition=%cond, body=%body
+  ROOT %out = f32[8,8]{1,0} add(%x, %while.2)
+}
+"""
+
+KIND = {"gemm_fusion": "matmul", "loop_dot": "matmul", "cublas-gemm.3": "matmul", "fmha.2": "attention",
+        "conv.4": "convolution", "input_reduce_fusion": "reduction", "transpose_fusion": "layout",
+        "loop_tanh_fusion": "elementwise", "copy.7": "layout", "all-reduce.1": "collective", "while.2": "control",
+        "out": "elementwise", "convert.1": "elementwise", "x": "layout"}
+
+
+def test_classify_matches_the_hand_read_hlo():
+  insts = profiling.parse_hlo(HLO)
+  assert profiling.module_name(HLO) == "jit_step"
+  assert insts["cublas-gemm.3"]["opcode"] == "custom-call"  # a tuple result type skipped right
+  assert insts["loop_dot"]["op_name"] == "jit(step)/dot_general"
+  assert set(insts["while.2"]["children"]) == {"s.1", "k", "s", "n"}  # the condition's and the body's
+  assert {name: profiling.classify(name, insts) for name in KIND} == KIND
+
+
+def test_summarize_counts_kinds_leaving_control_out():
+  insts = profiling.parse_hlo(HLO)
+  # two steps: the matmul 3 us and the norm 1 us each step, one while event (its children counted apart)
+  ev = [("gemm_fusion", 0.0, 3.0), ("input_reduce_fusion", 3.0, 1.0), ("while.2", 4.0, 50.0),
+        ("gemm_fusion", 10.0, 3.0), ("input_reduce_fusion", 12.0, 1.0)]  # the second norm overlaps the matmul
+  s = profiling.summarize(ev, insts, steps=2, wall_s=20e-6)
+  assert s["counted_ms_per_step"] == pytest.approx(4e-3)
+  assert s["ms_per_step"]["matmul"] == pytest.approx(3e-3) and s["ms_per_step"]["reduction"] == pytest.approx(1e-3)
+  assert s["share"]["matmul"] == pytest.approx(0.75)
+  assert s["busy_fraction"] == pytest.approx((4 + 3) / 20)  # the union: [0, 4) and [10, 13)
+  assert [o["op"] for o in s["slowest"]] == ["gemm_fusion", "input_reduce_fusion"]
+
+
+def test_profile_of_a_cpu_program_sums_the_raw_trace(tmp_path):
+  def f(x, w):
+    return jnp.tanh(x @ w @ w).sum() + jax.nn.logsumexp(x, axis=-1).sum()
+
+  x, w = jnp.ones((384, 384)), jnp.full((384, 384), 1e-3)
+  compiled = jax.jit(jax.grad(f)).lower(x, w).compile()
+  s = profiling.profile(compiled, lambda: compiled(x, w), steps=3, trace_dir=str(tmp_path))
+  # brute force: every complete event of this module that names an HLO op, summed by hand
+  raw = json.load(gzip.open(profiling.latest_trace(str(tmp_path)), "rt"))["traceEvents"]
+  mine = [e for e in raw if e.get("ph") == "X" and (e.get("args") or {}).get("hlo_module") == "jit_f"]
+  assert mine, "the CPU trace carries no per-instruction events"
+  insts = profiling.parse_hlo(compiled.as_text())
+  total = sum(e["dur"] for e in mine if profiling.classify(e["args"]["hlo_op"], insts) != "control")
+  assert s["counted_ms_per_step"] == pytest.approx(total / 1e3 / 3)
+  assert s["share"]["matmul"] > 0.5  # three 384^3 products forward, more backward, against cheap elementwise work
+  assert sum(s["share"].values()) == pytest.approx(1.0)
+  assert 0.0 < s["busy_fraction"] <= 1.0
+
+
+def test_profile_refuses_bad_input(tmp_path):
+  with pytest.raises(FileNotFoundError, match="perfetto_trace"):
+    profiling.latest_trace(str(tmp_path))
+  with pytest.raises(ValueError, match="HloModule"):
+    profiling.module_name("ENTRY %main {}")
+  compiled = jax.jit(jnp.sin).lower(jnp.ones(3)).compile()
+  with pytest.raises(ValueError, match="steps=0"):
+    profiling.profile(compiled, lambda: compiled(jnp.ones(3)), steps=0, trace_dir=str(tmp_path))

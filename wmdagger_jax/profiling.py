@@ -1,0 +1,235 @@
+"""Where a jitted program's time goes: a `jax.profiler` trace summed per HLO instruction and per kind.
+
+    summary = profiling.profile(compiled, run_one_step, steps=5, trace_dir="/tmp/prof")
+
+runs `run_one_step` `steps` times under `jax.profiler.trace` (with the Perfetto JSON export), reads the
+trace back with the standard library, keeps the events of `compiled`'s HLO module (GPU: the kernels
+on the device's streams; CPU: the thunk executor's per-instruction events) and adds up their
+durations per HLO instruction (the `hlo_op` each event carries). Each instruction is given a kind from
+the compiled program's own HLO text (`compiled.as_text()`), looking inside fusions:
+
+    attention    a fused-attention custom call (cuDNN's fMHA / flash attention)
+    matmul       dot, a GEMM custom call (cuBLAS, Triton), or a fusion around one
+    convolution  convolution, a cuDNN convolution call, or a fusion around one
+    reduction    a fusion or op with a reduce (norms, softmax, the loss's sums, the optimiser's norms)
+    layout       data movement only (copy, transpose, slice, concatenate, gather, dynamic-update-slice)
+    elementwise  any other fusion or op (AdaLN's modulations, activations, the optimiser's updates)
+    collective   all-reduce, all-gather, reduce-scatter, all-to-all, collective-permute
+    control      while / conditional / call (their children are counted themselves; left out of totals)
+
+The summary (a dict, JSON-ready) holds per kind the milliseconds a step and the share of the counted
+time, the busy fraction (the union of counted events over the traced wall time: what is left is host
+work, launch gaps and waits), and the slowest instructions with their JAX source names (the
+`op_name` metadata). Only the standard library reads the trace: no TensorBoard or xprof install.
+"""
+
+from __future__ import annotations
+
+import glob
+import gzip
+import json
+import os
+import re
+import time
+
+import jax
+
+KINDS = ("attention", "matmul", "convolution", "reduction", "layout", "elementwise", "collective")
+
+_INST = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*(.*)$")
+_COMP = re.compile(r"^\s*(?:ENTRY\s+)?%?([\w.\-]+)\s*\(.*\{\s*$")
+_LAYOUT_OPS = {"copy", "transpose", "slice", "dynamic-slice", "dynamic-update-slice", "concatenate", "pad",
+               "broadcast", "reshape", "bitcast", "gather", "scatter", "reverse", "copy-start", "copy-done",
+               "iota", "constant", "parameter", "get-tuple-element", "tuple", "bitcast-convert"}
+_COLLECTIVES = ("all-reduce", "all-gather", "reduce-scatter", "all-to-all", "collective-permute")
+_CONTROL = {"while", "conditional", "call", "async-start", "async-done", "async-update"}
+
+
+def _opcode(rest: str) -> str:
+  """The opcode after an instruction's result type (which may be a tuple in parentheses)."""
+  i = 0
+  if rest.startswith("("):
+    depth = 0
+    for i, ch in enumerate(rest):
+      depth += ch == "("
+      depth -= ch == ")"
+      if depth == 0:
+        break
+    i += 1
+  else:
+    i = rest.find(" ")
+  m = re.match(r"\s*([\w\-]+)\(", rest[i:])
+  return m.group(1) if m else ""
+
+
+def parse_hlo(text: str) -> dict[str, dict]:
+  """Every instruction of an HLO module's text, by name: opcode, called computations, custom-call
+  target, fusion kind (kCustom fusions: the backend config's kind, e.g. __triton_gemm), op_name."""
+  comps: dict[str, list[str]] = {}
+  insts: dict[str, dict] = {}
+  current = None
+  for line in text.splitlines():
+    m = _COMP.match(line)
+    if m and "=" not in line.split("(")[0]:
+      current = m.group(1)
+      comps[current] = []
+      continue
+    if line.strip() == "}":
+      current = None
+      continue
+    m = _INST.match(line)
+    if not m or current is None:
+      continue
+    name, rest = m.groups()
+    calls = re.findall(r"(?:calls|to_apply|body|condition|branch_computations)=\{?%?([\w.\-]+)", rest)
+    target = re.search(r'custom_call_target="([^"]+)"', rest)
+    fkind = re.search(r'"kind":"([^"]+)"', rest)
+    op_name = re.search(r'op_name="([^"]+)"', rest)
+    insts[name] = {"opcode": _opcode(rest), "calls": calls, "target": target.group(1) if target else "",
+                   "fusion_kind": fkind.group(1) if fkind else "", "op_name": op_name.group(1) if op_name else "",
+                   "computation": current}
+    comps[current].append(name)
+  for inst in insts.values():
+    inst["children"] = [c for comp in inst["calls"] for c in comps.get(comp, [])]
+  return insts
+
+
+def _custom_kind(target: str) -> str:
+  t = target.lower()
+  if "fmha" in t or "flash" in t or "attention" in t:
+    return "attention"
+  if "gemm" in t or "matmul" in t or "cublas" in t:
+    return "matmul"
+  if "conv" in t:
+    return "convolution"
+  return "elementwise"
+
+
+def classify(name: str, insts: dict[str, dict]) -> str:
+  """The kind of one instruction (module docstring), looking through the computations it calls."""
+  inst = insts[name]
+  op = inst["opcode"]
+  if op in _CONTROL:
+    return "control"
+  if op.startswith(_COLLECTIVES):
+    return "collective"
+  if op == "custom-call":
+    return _custom_kind(inst["target"])
+  if op == "dot":
+    return "matmul"
+  if op == "convolution":
+    return "convolution"
+  if op in ("reduce", "reduce-window", "select-and-scatter"):
+    return "reduction"
+  if op == "fusion":
+    if inst["fusion_kind"] and ("gemm" in inst["fusion_kind"] or "cublas" in inst["fusion_kind"]):
+      return "matmul"
+    kinds = {classify(c, insts) for c in inst["children"]}
+    for k in ("attention", "matmul", "convolution", "collective", "reduction", "elementwise"):
+      if k in kinds:
+        return k
+    return "layout"
+  if op in _LAYOUT_OPS:
+    return "layout"
+  return "elementwise"
+
+
+def latest_trace(trace_dir: str) -> str:
+  files = sorted(glob.glob(os.path.join(trace_dir, "plugins", "profile", "*", "perfetto_trace.json.gz")),
+                 key=os.path.getmtime)
+  if not files:
+    raise FileNotFoundError(f"{trace_dir}: no plugins/profile/*/perfetto_trace.json.gz (a jax.profiler.trace "
+                            "made with create_perfetto_trace=True was expected)")
+  return files[-1]
+
+
+def op_events(trace_path: str, module: str) -> list[tuple[str, float, float]]:
+  """(hlo_op, start_us, duration_us) of the trace's events of HLO module `module`: on a GPU the events
+  on the device's streams (the derived "XLA Ops" line when present, never the "XLA Modules" line),
+  on the CPU the host's per-instruction events."""
+  with gzip.open(trace_path, "rt") as f:
+    data = json.load(f)
+  events = data["traceEvents"] if isinstance(data, dict) else data
+  procs, threads = {}, {}
+  for e in events:
+    if e.get("ph") == "M" and e.get("name") == "process_name":
+      procs[e["pid"]] = e["args"]["name"]
+    elif e.get("ph") == "M" and e.get("name") == "thread_name":
+      threads[(e["pid"], e["tid"])] = e["args"]["name"]
+  device_pids = {p for p, n in procs.items() if "/device:" in n}
+  ops_lines = {k for k, n in threads.items() if k[0] in device_pids and n == "XLA Ops"}
+  out = []
+  for e in events:
+    args = e.get("args") or {}
+    if e.get("ph") != "X" or "hlo_op" not in args or not str(args.get("hlo_module", "")).startswith(module):
+      continue
+    key = (e.get("pid"), e.get("tid"))
+    if device_pids:
+      if key[0] not in device_pids:
+        continue
+      line = threads.get(key, "")
+      if ops_lines and key not in ops_lines or "Module" in line or "Step" in line:
+        continue
+    out.append((args["hlo_op"], float(e["ts"]), float(e.get("dur", 0.0))))
+  return out
+
+
+def _union_us(spans: list[tuple[float, float]]) -> float:
+  total, end = 0.0, float("-inf")
+  for s, d in sorted(spans):
+    if s + d > end:
+      total += s + d - max(s, end)
+      end = s + d
+  return total
+
+
+def summarize(events, insts: dict[str, dict], steps: int, wall_s: float, top: int = 12) -> dict:
+  """Milliseconds a step per kind and per instruction, shares, and the busy fraction (module docstring)."""
+  per_op: dict[str, float] = {}
+  spans = []
+  for op, ts, dur in events:
+    kind = classify(op, insts) if op in insts else "elementwise"
+    if kind == "control":
+      continue
+    per_op[op] = per_op.get(op, 0.0) + dur
+    spans.append((ts, dur))
+  counted_us = sum(per_op.values())
+  by_kind = dict.fromkeys(KINDS, 0.0)
+  for op, us in per_op.items():
+    by_kind[classify(op, insts) if op in insts else "elementwise"] += us
+  ms = lambda us: us / 1e3 / steps  # noqa: E731
+  slowest = sorted(per_op.items(), key=lambda kv: -kv[1])[:top]
+  return {"steps": steps, "wall_ms_per_step": 1e3 * wall_s / steps, "counted_ms_per_step": ms(counted_us),
+          "busy_fraction": _union_us(spans) / (1e6 * wall_s) if wall_s > 0 else None,
+          "events": len(events),
+          "ms_per_step": {k: ms(v) for k, v in by_kind.items()},
+          "share": {k: (v / counted_us if counted_us else 0.0) for k, v in by_kind.items()},
+          "slowest": [{"op": op, "kind": classify(op, insts) if op in insts else "elementwise", "ms_per_step": ms(us),
+                       "op_name": insts.get(op, {}).get("op_name", "")[-120:]} for op, us in slowest]}
+
+
+def module_name(hlo_text: str) -> str:
+  m = re.match(r"\s*HloModule\s+([\w.\-]+)", hlo_text)
+  if not m:
+    raise ValueError("not an HLO module's text: expected it to start with 'HloModule <name>'")
+  return m.group(1)
+
+
+def profile(compiled, run_step, steps: int, trace_dir: str) -> dict:
+  """Trace `steps` calls of `run_step` (one call of `compiled` each, blocking on its result) and
+  summarise the compiled module's events (module docstring). `run_step` is called once untraced first."""
+  if steps < 1:
+    raise ValueError(f"steps={steps}: expected at least one step to trace")
+  text = compiled.as_text()
+  insts = parse_hlo(text)
+  jax.block_until_ready(run_step())
+  with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+    t0 = time.perf_counter()
+    for _ in range(steps):
+      jax.block_until_ready(run_step())
+    wall = time.perf_counter() - t0
+  events = op_events(latest_trace(trace_dir), module_name(text))
+  if not events:
+    raise RuntimeError(f"the trace in {trace_dir} holds no events of module {module_name(text)!r}; is the "
+                       "profiler able to see this backend's ops?")
+  return summarize(events, insts, steps, wall)
