@@ -125,3 +125,34 @@ def test_profile_refuses_bad_input(tmp_path):
   compiled = jax.jit(jnp.sin).lower(jnp.ones(3)).compile()
   with pytest.raises(ValueError, match="steps=0"):
     profiling.profile(compiled, lambda: compiled(jnp.ones(3)), steps=0, trace_dir=str(tmp_path))
+
+
+def _write_trace(path, events):
+  path.parent.mkdir(parents=True)
+  with gzip.open(path, "wt") as f:
+    json.dump({"traceEvents": events}, f)
+
+
+def test_op_events_reads_a_gpu_shaped_trace(tmp_path):
+  """A trace laid out as a GPU's: the device's stream events carry hlo_op / hlo_module; its derived
+  lines ("XLA Modules", "XLA Ops") repeat the same time and must not be counted twice; host events and
+  another module's kernels are left out."""
+  meta = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/host:CPU"}},
+          {"ph": "M", "name": "process_name", "pid": 2, "args": {"name": "/device:GPU:0"}},
+          {"ph": "M", "name": "thread_name", "pid": 2, "tid": 10, "args": {"name": "Stream #13(Compute)"}},
+          {"ph": "M", "name": "thread_name", "pid": 2, "tid": 11, "args": {"name": "XLA Modules"}},
+          {"ph": "M", "name": "thread_name", "pid": 2, "tid": 12, "args": {"name": "XLA Ops"}}]
+  k = lambda op, ts, dur, mod="jit_step": {"ph": "X", "pid": 2, "tid": 10, "name": "sm90_gemm", "ts": ts,  # noqa: E731
+                                           "dur": dur, "args": {"hlo_op": op, "hlo_module": mod}}
+  derived = [{"ph": "X", "pid": 2, "tid": 11, "name": "jit_step(7)", "ts": 0, "dur": 9},
+             {"ph": "X", "pid": 2, "tid": 12, "name": "gemm_fusion", "ts": 0, "dur": 5}]
+  host = [{"ph": "X", "pid": 1, "tid": 1, "name": "x", "ts": 0, "dur": 99,
+           "args": {"hlo_op": "gemm_fusion", "hlo_module": "jit_step"}}]
+  path = tmp_path / "a" / "plugins" / "profile" / "r1" / "perfetto_trace.json.gz"
+  _write_trace(path, meta + derived + host + [k("gemm_fusion", 0, 5), k("copy.7", 6, 2), k("other", 8, 4, "jit_f")])
+  assert profiling.latest_trace(str(tmp_path / "a")) == str(path)
+  assert profiling.op_events(str(path), "jit_step") == ("kernels", [("gemm_fusion", 0.0, 5.0), ("copy.7", 6.0, 2.0)])
+  # no kernel names its op: the derived "XLA Ops" line, kept where the op is the module's
+  path2 = tmp_path / "b" / "plugins" / "profile" / "r1" / "perfetto_trace.json.gz"
+  _write_trace(path2, meta + derived + [{"ph": "X", "pid": 2, "tid": 12, "name": "foreign", "ts": 5, "dur": 1}])
+  assert profiling.op_events(str(path2), "jit_step", names={"gemm_fusion"}) == ("xla_ops", [("gemm_fusion", 0.0, 5.0)])

@@ -4,7 +4,8 @@
 
 runs `run_one_step` `steps` times under `jax.profiler.trace` (with the Perfetto JSON export), reads the
 trace back with the standard library, keeps the events of `compiled`'s HLO module (GPU: the kernels
-on the device's streams; CPU: the thunk executor's per-instruction events) and adds up their
+on the device's streams, or its derived "XLA Ops" line; CPU: the thunk executor's per-instruction
+events) and adds up their
 durations per HLO instruction (the `hlo_op` each event carries). Each instruction is given a kind from
 the compiled program's own HLO text (`compiled.as_text()`), looking inside fusions:
 
@@ -143,10 +144,14 @@ def latest_trace(trace_dir: str) -> str:
   return files[-1]
 
 
-def op_events(trace_path: str, module: str) -> list[tuple[str, float, float]]:
-  """(hlo_op, start_us, duration_us) of the trace's events of HLO module `module`: on a GPU the events
-  on the device's streams (the derived "XLA Ops" line when present, never the "XLA Modules" line),
-  on the CPU the host's per-instruction events."""
+_DERIVED_LINES = ("XLA Modules", "XLA Ops", "Steps", "Framework", "Source", "TraceMe", "Launch Stats")
+
+
+def op_events(trace_path: str, module: str, names=None) -> tuple[str, list[tuple[str, float, float]]]:
+  """(source, [(hlo_op, start_us, duration_us)]) of the trace's events of HLO module `module`. Sources,
+  the first that has events: "kernels" (the device's stream events carrying an hlo_op of the module),
+  "xla_ops" (the device's derived "XLA Ops" line, an op per event, kept where its name is in `names`),
+  "host" (no device in the trace: the CPU thunk executor's per-instruction events)."""
   with gzip.open(trace_path, "rt") as f:
     data = json.load(f)
   events = data["traceEvents"] if isinstance(data, dict) else data
@@ -157,21 +162,24 @@ def op_events(trace_path: str, module: str) -> list[tuple[str, float, float]]:
     elif e.get("ph") == "M" and e.get("name") == "thread_name":
       threads[(e["pid"], e["tid"])] = e["args"]["name"]
   device_pids = {p for p, n in procs.items() if "/device:" in n}
-  ops_lines = {k for k, n in threads.items() if k[0] in device_pids and n == "XLA Ops"}
-  out = []
+  kernels, xla_ops, host = [], [], []
   for e in events:
-    args = e.get("args") or {}
-    if e.get("ph") != "X" or "hlo_op" not in args or not str(args.get("hlo_module", "")).startswith(module):
+    if e.get("ph") != "X":
       continue
-    key = (e.get("pid"), e.get("tid"))
-    if device_pids:
-      if key[0] not in device_pids:
-        continue
-      line = threads.get(key, "")
-      if ops_lines and key not in ops_lines or "Module" in line or "Step" in line:
-        continue
-    out.append((args["hlo_op"], float(e["ts"]), float(e.get("dur", 0.0))))
-  return out
+    args = e.get("args") or {}
+    line = threads.get((e.get("pid"), e.get("tid")), "")
+    of_module = str(args.get("hlo_module", "")).startswith(module)
+    row = (args.get("hlo_op", e.get("name", "")), float(e["ts"]), float(e.get("dur", 0.0)))
+    if e.get("pid") in device_pids:
+      if line == "XLA Ops" and (names is None or row[0] in names) and (of_module or "hlo_module" not in args):
+        xla_ops.append(row)
+      elif "hlo_op" in args and of_module and not any(d in line for d in _DERIVED_LINES):
+        kernels.append(row)
+    elif "hlo_op" in args and of_module:
+      host.append(row)
+  if device_pids:
+    return ("kernels", kernels) if kernels else ("xla_ops", xla_ops)
+  return "host", host
 
 
 def _union_us(spans: list[tuple[float, float]]) -> float:
@@ -228,8 +236,8 @@ def profile(compiled, run_step, steps: int, trace_dir: str) -> dict:
     for _ in range(steps):
       jax.block_until_ready(run_step())
     wall = time.perf_counter() - t0
-  events = op_events(latest_trace(trace_dir), module_name(text))
+  source, events = op_events(latest_trace(trace_dir), module_name(text), names=set(insts))
   if not events:
     raise RuntimeError(f"the trace in {trace_dir} holds no events of module {module_name(text)!r}; is the "
                        "profiler able to see this backend's ops?")
-  return summarize(events, insts, steps, wall)
+  return {"source": source, **summarize(events, insts, steps, wall)}
