@@ -44,3 +44,49 @@ def test_mesh_is_one_auto_data_axis_over_every_device():
   assert sorted(d.id for d in mesh.devices.flat) == sorted(d.id for d in jax.devices())
   sharded = parallel.shard_batch({"x": jax.numpy.arange(4.0 * jax.device_count())}, mesh)
   assert sharded["x"].sharding == parallel.data_sharding(mesh)
+
+
+@pytest.fixture
+def restore_compilation_cache():
+  """JAX's cache directory and threshold put back after the test (one process, one cache)."""
+  from jax.experimental.compilation_cache import compilation_cache as cc
+  before = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
+  yield
+  cc.reset_cache()
+  jax.config.update("jax_compilation_cache_dir", before[0])
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", before[1])
+
+
+def test_compilation_cache_keeps_programs_and_moves_between_directories(tmp_path, restore_compilation_cache):
+  """A program compiled with the cache at A is written there and loaded back (a cache hit, JAX's own
+  event) once the in-memory caches are cleared; pointing the cache at B afterwards writes to B."""
+  hits = []
+
+  def listen(name, **_):
+    if name.endswith("cache_hits"):
+      hits.append(name)
+
+  jax.monitoring.register_event_listener(listen)
+  try:
+    _cache_round_trip(tmp_path, hits)
+  finally:
+    jax.monitoring.unregister_event_listener(listen)
+
+
+def _cache_round_trip(tmp_path, hits):
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # even this small program is kept
+  assert parallel.use_compilation_cache("") == (jax.config.jax_compilation_cache_dir or None)  # '' changes nothing
+  a = tmp_path / "a"
+  assert parallel.use_compilation_cache(a) == str(a.resolve()) and a.is_dir()
+  f = lambda x: jax.numpy.sin(x) * 3.0 + 1.0  # noqa: E731
+  x = jax.numpy.arange(7.0)
+  jax.jit(f)(x).block_until_ready()
+  assert any(a.iterdir()), "nothing written to the cache directory"
+  jax.clear_caches()
+  n = len(hits)
+  jax.jit(f)(x).block_until_ready()
+  assert len(hits) > n, "the second compilation did not load from the cache"
+  b = tmp_path / "b"
+  parallel.use_compilation_cache(b)
+  jax.jit(lambda x: jax.numpy.cos(x) - 2.0)(x).block_until_ready()
+  assert any(b.iterdir()) and jax.config.jax_compilation_cache_dir == str(b.resolve())

@@ -250,3 +250,20 @@ def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it(
   rt.policy.image_roundtrip = True
   a, b = pipeline.fingerprints(cfg, specs), pipeline.fingerprints(rt, specs)
   assert {s for s in a if a[s] != b[s]} == {"policy", "evaluate", "report"}
+
+
+def test_compilation_cache_opens_under_the_workdir_only_when_stages_run(tmp_path, monkeypatch):
+  """run.compilation_cache, a relative path: the directory under the workdir is handed to
+  parallel.use_compilation_cache when stages run, and not when every stage is skipped."""
+  from wmdagger_jax import parallel
+  opened = []
+  monkeypatch.setattr(parallel, "use_compilation_cache", lambda p: opened.append(p) or str(p))
+  cfg = load_config()
+  cfg.unlock()
+  cfg.run.compilation_cache = "cc"
+  cfg.lock()
+  calls = Calls()
+  _, lines = run(cfg, tmp_path, calls)
+  assert opened == [tmp_path / "cc"] and f"compilation cache: {tmp_path / 'cc'}" in lines
+  run(cfg, tmp_path, calls)  # all skipped: nothing compiles, the cache is not touched
+  assert opened == [tmp_path / "cc"]

@@ -21,6 +21,7 @@ sweep.py, the notebooks' first cell, the tests' conftest) call it before JAX sta
 from __future__ import annotations
 
 import os
+import pathlib
 
 import jax
 import numpy as np
@@ -77,6 +78,24 @@ def configure_xla() -> bool:
     flags = (flags + " " + CPU_FLAG).strip()
   os.environ["XLA_FLAGS"] = flags
   return True
+
+
+def use_compilation_cache(path) -> str | None:
+  """Points JAX's persistent compilation cache at directory `path` (created if missing): programs that
+  took over a second to compile are kept there, so a resumed run, a sweep's next cell or another
+  stage compiling the same program loads them instead (BENCHMARKS.md has the measured saving). An
+  empty `path` changes nothing. Returns the directory in use (None: no cache). A cache JAX already
+  opened elsewhere in this process is closed first (one process, one cache directory)."""
+  if not path:
+    return jax.config.jax_compilation_cache_dir or None
+  path = str(pathlib.Path(path).expanduser().resolve())
+  if jax.config.jax_compilation_cache_dir == path:
+    return path
+  pathlib.Path(path).mkdir(parents=True, exist_ok=True)
+  from jax.experimental.compilation_cache import compilation_cache as cc  # lazy: used by the run's start only
+  cc.reset_cache()  # forget a cache opened at another directory (it reopens at the new one on first use)
+  cc.set_cache_dir(path)
+  return path
 
 
 def initialize() -> None:

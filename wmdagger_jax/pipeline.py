@@ -348,6 +348,8 @@ def run(config, workdir: str | os.PathLike | None = None, *, echo: Callable[[str
     echo(f"stages not built yet (skipped): {', '.join(not_built)}")
   if is_main and read_only is None:  # the resolved config of this run (a read-only workdir is left as it is)
     wm_workdir.write_json(workdir / CONFIG_JSON, config.to_dict())
+  if todo:
+    _open_compilation_cache(config, workdir, echo)
   results = {}
   wandb = (dict(project=config.run.wandb_project, name=config.name, config=config.to_dict())
            if config.run.get("wandb", False) else None)
@@ -370,6 +372,21 @@ def run(config, workdir: str | os.PathLike | None = None, *, echo: Callable[[str
     logger.close()
     lock.release()
   return results
+
+
+def _open_compilation_cache(config, workdir: pathlib.Path, echo) -> None:
+  """run.compilation_cache (a relative path is under the workdir) as JAX's persistent cache; a
+  directory that cannot be made costs the cache only, never the run."""
+  path = config.run.get("compilation_cache", "")
+  if not path:
+    return
+  p = pathlib.Path(path).expanduser()
+  p = p if p.is_absolute() else workdir / p
+  from wmdagger_jax import parallel  # lazy: JAX, which this module's command-line errors do without
+  try:
+    echo(f"compilation cache: {parallel.use_compilation_cache(p)}")
+  except OSError as e:
+    echo(f"run.compilation_cache={path!r}: cannot use {p} ({e.strerror or e}); compiling without the cache")
 
 
 def _run_stage(spec: StageSpec, config, workdir: pathlib.Path, fps: dict, logger, is_main: bool, echo, *,

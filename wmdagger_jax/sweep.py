@@ -80,6 +80,8 @@ def run_sweep(sweep, workdir, *, echo=print, specs=None) -> dict:
   results, sources = {}, [workdir]
   for value in sweep.points:
     cfg = cell_config(sweep, value)
+    if not cfg.run.compilation_cache:  # the cells share their programs' compilations (run.compilation_cache)
+      cfg = with_overrides(cfg, {"run.compilation_cache": str(workdir.resolve() / "compile_cache")})
     d = cell_dir(workdir, sweep.axis, value)
     linked = rundir.link_matching_stages(cfg, sources, d, specs=specs)
     echo(f"[sweep {sweep.axis}={value}] shared stages: {', '.join(linked) or 'none'}")
