@@ -7,7 +7,7 @@
 # dinov2, policy, sim, wm_b128, wm_d4, wm_sample, wm_w768; policy_latency is policy without the evaluate
 # harness; wm_attn times JAX's attention, models/layers.xla_attention and cuDNN's in turn in one process;
 # sim_norender / sim_sub5 split the sim's step into physics and render (no render; half the substeps);
-# synthesis times the plan, the world-model rollout and the filter's encoders at the gpu config;
+# synthesis times the plan, the world-model rollout, the filter's encoders and the simulator's replay at the gpu config;
 # wm_profile / wm_profile_xla: where the train step's time goes (cuDNN / XLA attention; profiling.py).
 # The world-model rows are the pipeline's gpu size (384 x 8, patch 2, 1152 tokens a clip, batch 64)
 # under variants: JAX's default (XLA) vs layers.xla_attention vs cuDNN attention, batch 128, depth 4 (per-layer vs fixed cost), width 768.
@@ -40,7 +40,7 @@ declare -A B=(
   [sim]="120 sim --envs 4096 --steps 50"
   [sim_norender]="120 sim --envs 4096 --steps 50 --no-render"
   [sim_sub5]="120 sim --envs 4096 --steps 50 --substeps 5"
-  [synthesis]="150 synthesis --config push:gpu --num_clips 1500"
+  [synthesis]="200 synthesis --config push:gpu --num_clips 1500 --replay"
   [wm_b128]="90 world_model --size gpu --skip-sample --steps 40 --attention-impl cudnn --set batch_size=128"
   [wm_d4]="90 world_model --size gpu --skip-sample --steps 40 --attention-impl cudnn --set depth=4"
   [wm_sample]="90 world_model --size gpu --steps 10 --attention-impl cudnn"

@@ -34,14 +34,20 @@ def test_bench_policy_command_prints_its_figures(capsys):
 
 
 @pytest.mark.slow
-def test_bench_sim_dinov2_synthesis_commands_run(capsys):
-  """The other benchmark commands at CPU sizes (MJX and ViT-S compiles: slow on a CPU)."""
+def test_bench_sim_dinov2_synthesis_commands_run(capsys, tmp_path):
+  """The other benchmark commands at CPU sizes (MJX and ViT-S compiles: slow on a CPU), the synthesis
+  one with the simulator's replay, and the world model's train step with its profile."""
   sim = bench.main(["sim", "--envs", "2", "--steps", "3", "--image", "16"])[0]
   assert sim["env_steps_per_s"] > 0 and sim["envs"] == 2
   dino = bench.main(["dinov2", "--batch", "2", "--dtype", "float32", "bfloat16"])
   assert [d["dtype"] for d in dino] == ["float32", "bfloat16"] and all(d["images_per_s"] > 0 for d in dino)
-  out = bench.main(["synthesis", "--config", "push:tiny", "--num_clips", "8"])
-  assert out and json.dumps(out)
+  out = bench.main(["synthesis", "--config", "push:tiny", "--num_clips", "8", "--replay"])
+  assert out and json.dumps(out) and out["replay_s"] > 0 and out["replay_batch"] == 8
+  capsys.readouterr()
+  bench.main(["world_model", "--size", "tiny", "--skip-sample", "--steps", "1", "--profile", str(tmp_path),
+              "--profile-steps", "1"])
+  prof = json.loads(next(l for l in capsys.readouterr().out.splitlines() if l.startswith("profile: "))[9:])
+  assert prof["source"] == "host" and sum(prof["share"].values()) == pytest.approx(1.0) and prof["slowest"]
 
 
 def test_bench_world_model_compares_attention_implementations(capsys, monkeypatch):

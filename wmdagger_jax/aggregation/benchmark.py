@@ -2,10 +2,13 @@
 minute on one H100). Weights do not change the compute, so the world model and DINOv2 ViT-S/14 are
 randomly initialised and the demos are random-walk poses with noise images of the config's size.
 
-  python -m wmdagger_jax.aggregation.benchmark --config push:gpu --num_clips 1500 [--out t.json]
+  python -m wmdagger_jax.aggregation.benchmark --config push:gpu --num_clips 1500 [--replay] [--out t.json]
 
 Prints (and writes) JSON: seconds for planning, world-model rollout (first batch = compile, then the
-rest), and embedding + filtering with each encoder (dinov2 ViT-S at 224 px, tokenizer, pixels).
+rest), and embedding + filtering with each encoder (dinov2 ViT-S at 224 px, tokenizer, pixels). With
+--replay also the synthesize stage's simulator replay of the clips' 2k actions (the ground truth,
+rollout.make_replay on the config's MJX scene from freshly reset states): its first batch (the
+compilation) and the rest, so that the stage's two parts can be compared.
 """
 
 from __future__ import annotations
@@ -40,6 +43,30 @@ def fake_demos(config, num: int = 20, steps: int = 120, seed: int = 0) -> list[d
   return eps
 
 
+def time_replay(config, actions) -> dict:
+  """Seconds of the simulator replay of `actions` [n, 2k, 8] (the plan's, shifted onto each reset
+  state's TCP so that the arm moves by the plan's steps): the first batch (compile included), then all n."""
+  from wmdagger_jax.sim import env as sim_env  # lazy: mujoco / mjx, which the rest of this benchmark does without
+  from wmdagger_jax.sim import expert as sim_expert  # lazy: the same
+  env = sim_env.make_env(config.sim, render=True)
+  batch = sim_expert.safe_batch(config.synthesis.batch_size)
+  replay = rollout.make_replay(env, batch)
+  n = len(actions)
+  states = jax.jit(jax.vmap(lambda k: env.sim_state(env.reset(k))))(jax.random.split(jax.random.key(4), n))
+  states = {k: np.asarray(v) for k, v in states.items()}
+  tcp = np.asarray(jax.jit(jax.vmap(lambda k: env.reset(k).obs["pose"]))(jax.random.split(jax.random.key(4), n)))
+  acts = np.array(actions, np.float32)
+  acts[..., :3] += tcp[:, None, :3] - acts[:, :1, :3]  # the plan's moves, from where each arm is
+  t0 = time.time()
+  replay({k: v[:batch] for k, v in states.items()}, acts[:batch])
+  first = time.time() - t0
+  t0 = time.time()
+  replay(states, acts)
+  sec = time.time() - t0
+  return {"replay_batch": batch, "replay_first_batch_incl_compile_s": round(first, 2), "replay_s": round(sec, 2),
+          "replay_clips_per_s": round(n / sec, 1)}
+
+
 def _block(x):
   return jax.block_until_ready(x)
 
@@ -48,6 +75,7 @@ def main(argv=None) -> dict:
   ap = argparse.ArgumentParser()
   ap.add_argument("--config", default="push:gpu")
   ap.add_argument("--num_clips", type=int, default=1500)
+  ap.add_argument("--replay", action="store_true", help="also time the simulator replay (needs mujoco / mjx)")
   ap.add_argument("--out", default="")
   args = ap.parse_args(argv)
   config = wm_configs.load(args.config)
@@ -96,6 +124,8 @@ def main(argv=None) -> dict:
     keep, _ = filtering.filter_clips(sim, "mean")
     res[f"filter_{name}_s"] = round(time.time() - t0, 2)
   res["total_synthesis_plus_dinov2_filter_s"] = round(res["plan_s"] + res["wm_rollout_s"] + res["filter_dinov2_s"], 2)
+  if args.replay:
+    res.update(time_replay(config, plan.actions))
   print(json.dumps(res))  # one line, as every `python -m wmdagger_jax.bench` figure
   if args.out:
     with open(args.out, "w") as f:
