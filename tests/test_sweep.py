@@ -55,3 +55,17 @@ def test_the_unseen_objects_cell_shares_all_but_the_evaluation_with_pick_place(v
   specs = pipeline.registered_stages()
   fa, fb = pipeline.fingerprints(seen, specs), pipeline.fingerprints(unseen, specs)
   assert {s for s in fa if fa[s] != fb[s]} == {"evaluate", "report"}
+
+
+@pytest.mark.parametrize("jax_cache", [None, "/elsewhere/jax_cache"])
+def test_cells_share_one_compilation_cache_unless_jax_has_one(tmp_path, monkeypatch, jax_cache):
+  """Every cell runs with run.compilation_cache = <sweep>/compile_cache, the same directory for all;
+  where JAX already has a cache directory (JAX_COMPILATION_CACHE_DIR, the tests' own) the cells keep it."""
+  seen = []
+  monkeypatch.setattr(sweep.parallel, "compilation_cache_dir", lambda: jax_cache)
+  monkeypatch.setattr(sweep.pipeline, "run", lambda cfg, d, **kw: seen.append((d, cfg.run.compilation_cache)) or {})
+  sw = wm_configs.load("sweeps/push_samples:tiny", sweep=True)
+  sweep.run_sweep(sw, tmp_path, echo=lambda m: None)
+  assert [d for d, _ in seen] == [sweep.cell_dir(tmp_path, sw.axis, p) for p in sw.points]
+  expected = "" if jax_cache else str(tmp_path.resolve() / "compile_cache")
+  assert {c for _, c in seen} == {expected}

@@ -80,6 +80,11 @@ def configure_xla() -> bool:
   return True
 
 
+def compilation_cache_dir() -> str | None:
+  """The directory of JAX's persistent compilation cache in this process (None: none set)."""
+  return jax.config.jax_compilation_cache_dir or None
+
+
 def use_compilation_cache(path) -> str | None:
   """Points JAX's persistent compilation cache at directory `path` (created if missing): programs that
   took over a second to compile are kept there, so a resumed run, a sweep's next cell or another
@@ -87,9 +92,9 @@ def use_compilation_cache(path) -> str | None:
   empty `path` changes nothing. Returns the directory in use (None: no cache). A cache JAX already
   opened elsewhere in this process is closed first (one process, one cache directory)."""
   if not path:
-    return jax.config.jax_compilation_cache_dir or None
+    return compilation_cache_dir()
   path = str(pathlib.Path(path).expanduser().resolve())
-  if jax.config.jax_compilation_cache_dir == path:
+  if compilation_cache_dir() == path:
     return path
   pathlib.Path(path).mkdir(parents=True, exist_ok=True)
   from jax.experimental.compilation_cache import compilation_cache as cc  # lazy: used by the run's start only

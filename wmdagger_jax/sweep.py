@@ -80,7 +80,9 @@ def run_sweep(sweep, workdir, *, echo=print, specs=None) -> dict:
   results, sources = {}, [workdir]
   for value in sweep.points:
     cfg = cell_config(sweep, value)
-    if not cfg.run.compilation_cache:  # the cells share their programs' compilations (run.compilation_cache)
+    if not cfg.run.compilation_cache and parallel.compilation_cache_dir() is None:
+      # the cells share their programs' compilations, unless JAX was given a cache already (e.g. by
+      # JAX_COMPILATION_CACHE_DIR), which is then kept
       cfg = with_overrides(cfg, {"run.compilation_cache": str(workdir.resolve() / "compile_cache")})
     d = cell_dir(workdir, sweep.axis, value)
     linked = rundir.link_matching_stages(cfg, sources, d, specs=specs)

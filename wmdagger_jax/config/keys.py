@@ -236,7 +236,7 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
         K("compilation_cache", "", r.text,
           "directory of JAX's persistent compilation cache: compiled programs kept, so that a resumed run, a "
           "sweep's next cell or a re-run stage loads them instead of compiling (a relative path is under the "
-          "workdir; '' = JAX's own setting, e.g. JAX_COMPILATION_CACHE_DIR; sweeps default to <sweep>/compile_cache)"),
+          "workdir; '' = JAX's own setting, e.g. JAX_COMPILATION_CACHE_DIR; sweeps default to <sweep>/compile_cache where JAX has none)"),
         K("log_every", 50, r.positive_int, tiny=20),
         K("progress", True, r.boolean),
         K("wandb", False, r.boolean, "also log to Weights & Biases (pip install 'wmdagger_jax[wandb]')"),
