@@ -193,18 +193,18 @@ def _union_us(spans: list[tuple[float, float]]) -> float:
 
 def summarize(events, insts: dict[str, dict], steps: int, wall_s: float, top: int = 12) -> dict:
   """Milliseconds a step per kind and per instruction, shares, and the busy fraction (module docstring)."""
+  kind = {op: classify(op, insts) if op in insts else "elementwise" for op in {e[0] for e in events}}
   per_op: dict[str, float] = {}
   spans = []
   for op, ts, dur in events:
-    kind = classify(op, insts) if op in insts else "elementwise"
-    if kind == "control":
+    if kind[op] == "control":
       continue
     per_op[op] = per_op.get(op, 0.0) + dur
     spans.append((ts, dur))
   counted_us = sum(per_op.values())
   by_kind = dict.fromkeys(KINDS, 0.0)
   for op, us in per_op.items():
-    by_kind[classify(op, insts) if op in insts else "elementwise"] += us
+    by_kind[kind[op]] += us
   ms = lambda us: us / 1e3 / steps  # noqa: E731
   slowest = sorted(per_op.items(), key=lambda kv: -kv[1])[:top]
   return {"steps": steps, "wall_ms_per_step": 1e3 * wall_s / steps, "counted_ms_per_step": ms(counted_us),
@@ -212,7 +212,7 @@ def summarize(events, insts: dict[str, dict], steps: int, wall_s: float, top: in
           "events": len(events),
           "ms_per_step": {k: ms(v) for k, v in by_kind.items()},
           "share": {k: (v / counted_us if counted_us else 0.0) for k, v in by_kind.items()},
-          "slowest": [{"op": op, "kind": classify(op, insts) if op in insts else "elementwise", "ms_per_step": ms(us),
+          "slowest": [{"op": op, "kind": kind[op], "ms_per_step": ms(us),
                        "op_name": insts.get(op, {}).get("op_name", "")[-120:]} for op, us in slowest]}
 
 

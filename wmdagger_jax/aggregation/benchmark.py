@@ -52,9 +52,12 @@ def time_replay(config, actions) -> dict:
   batch = sim_expert.safe_batch(config.synthesis.batch_size)
   replay = rollout.make_replay(env, batch)
   n = len(actions)
-  states = jax.jit(jax.vmap(lambda k: env.sim_state(env.reset(k))))(jax.random.split(jax.random.key(4), n))
-  states = {k: np.asarray(v) for k, v in states.items()}
-  tcp = np.asarray(jax.jit(jax.vmap(lambda k: env.reset(k).obs["pose"]))(jax.random.split(jax.random.key(4), n)))
+  def reset(key):
+    s = env.reset(key)
+    return env.sim_state(s), s.obs["pose"]
+
+  states, tcp = jax.device_get(jax.jit(jax.vmap(reset))(jax.random.split(jax.random.key(4), n)))
+  states, tcp = {k: np.asarray(v) for k, v in states.items()}, np.asarray(tcp)
   acts = np.array(actions, np.float32)
   acts[..., :3] += tcp[:, None, :3] - acts[:, :1, :3]  # the plan's moves, from where each arm is
   t0 = time.time()
