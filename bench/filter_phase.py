@@ -1,0 +1,69 @@
+"""Which clips the consistency filter keeps, by where the pivot lies in its demo and by the deviation's
+direction: the kept fraction and mean similarity per bin (issue 15's analysis of the filter).
+
+  python bench/filter_phase.py WORKDIR                       # <WORKDIR>/filter/filter.npz, synthesize/plan.npz
+  python bench/filter_phase.py --filter F.npz --plan P.npz   # e.g. a bench/results/ folder's files
+
+A pivot's phase is m / (the largest pivot planned in its episode + 1): the plans draw pivots over the
+whole demo, so with hundreds of clips a demo that is a close proxy for m / T. Prints one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+
+import numpy as np
+
+
+def phase_table(keep, similarity, episode, pivot, direction, bins: int = 4) -> dict:
+  """{"phase": [...], "direction": {...}} of kept fraction / mean similarity / clips per bin."""
+  keep, similarity = np.asarray(keep, bool), np.asarray(similarity, np.float64)
+  episode, pivot, direction = np.asarray(episode), np.asarray(pivot), np.asarray(direction, np.float64)
+  last = {e: pivot[episode == e].max() + 1 for e in np.unique(episode)}
+  phase = pivot / np.array([last[e] for e in episode], np.float64)
+  edges = np.linspace(0.0, 1.0, bins + 1)
+  which = np.clip(np.digitize(phase, edges[1:-1]), 0, bins - 1)
+
+  def row(mask, **label):
+    n = int(mask.sum())
+    return {**label, "clips": n, "kept_fraction": round(float(keep[mask].mean()), 3) if n else None,
+            "similarity_mean": round(float(similarity[mask].mean()), 4) if n else None}
+
+  out = {"clips": int(len(keep)), "kept": int(keep.sum()),
+         "phase": [row(which == b, phase=[round(edges[b], 2), round(edges[b + 1], 2)]) for b in range(bins)],
+         "direction": {}}
+  for axis, name in enumerate("xyz"):
+    v = direction[:, axis]
+    out["direction"][name] = [row((v >= lo) & (v < hi), range=[lo, hi])
+                              for lo, hi in ((-1.0, -0.5), (-0.5, 0.0), (0.0, 0.5), (0.5, 1.01))]
+  return out
+
+
+def main(argv=None) -> dict:
+  ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  ap.add_argument("workdir", nargs="?", help="a run directory with complete synthesize and filter stages")
+  ap.add_argument("--filter", help="filter.npz (similarity, keep)")
+  ap.add_argument("--plan", help="plan.npz (episode, pivot, direction)")
+  ap.add_argument("--bins", type=int, default=4)
+  a = ap.parse_args(argv)
+  if a.workdir:
+    f, p = pathlib.Path(a.workdir) / "filter" / "filter.npz", pathlib.Path(a.workdir) / "synthesize" / "plan.npz"
+  elif a.filter and a.plan:
+    f, p = pathlib.Path(a.filter), pathlib.Path(a.plan)
+  else:
+    ap.error("give WORKDIR, or both --filter and --plan")
+  for path in (f, p):
+    if not path.exists():
+      ap.error(f"{path} does not exist")
+  scores, plan = np.load(f), np.load(p)
+  if len(scores["keep"]) != len(plan["pivot"]):
+    ap.error(f"{f} scores {len(scores['keep'])} clips, {p} plans {len(plan['pivot'])}: not the same synthesis")
+  out = phase_table(scores["keep"], scores["similarity"], plan["episode"], plan["pivot"], plan["direction"], a.bins)
+  print(json.dumps(out))
+  return out
+
+
+if __name__ == "__main__":
+  main()

@@ -1,0 +1,54 @@
+"""bench/filter_phase.py: the filter's kept fraction per pivot phase and per direction, against a
+brute-force count over the clips; its command refuses files of two different syntheses."""
+
+import json
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "bench"))
+import filter_phase  # noqa: E402
+
+
+def _synthetic(n=400, seed=0):
+  r = np.random.default_rng(seed)
+  episode = r.integers(0, 3, n)
+  length = np.array([40, 55, 70])[episode]
+  pivot = (r.uniform(0, 1, n) * length).astype(int)
+  for e, L in zip(range(3), (40, 55, 70)):  # the largest pivot of each episode is L - 1 (phase = m / L)
+    pivot[np.flatnonzero(episode == e)[0]] = L - 1
+  direction = r.normal(size=(n, 3))
+  direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+  similarity = r.uniform(0.8, 1.0, n) + 0.1 * pivot / length
+  keep = similarity >= similarity.mean()
+  return keep, similarity, episode, pivot, direction, length
+
+
+def test_phase_table_matches_a_brute_force_count():
+  keep, sim, episode, pivot, direction, length = _synthetic()
+  out = filter_phase.phase_table(keep, sim, episode, pivot, direction, bins=4)
+  assert (out["clips"], out["kept"]) == (len(keep), int(keep.sum()))
+  for b, row in enumerate(out["phase"]):
+    idx = [i for i in range(len(keep)) if b / 4 <= pivot[i] / length[i] < (b + 1) / 4 or (b == 3 and pivot[i] == length[i])]
+    assert row["clips"] == len(idx)
+    assert row["kept_fraction"] == round(float(np.mean([keep[i] for i in idx])), 3)
+    assert row["similarity_mean"] == round(float(np.mean([sim[i] for i in idx])), 4)
+  assert sum(r["clips"] for r in out["direction"]["y"]) == len(keep)
+  lo, hi = out["direction"]["x"][3]["range"]
+  idx = [i for i in range(len(keep)) if lo <= direction[i, 0] < hi]
+  assert out["direction"]["x"][3]["clips"] == len(idx)
+  assert out["direction"]["x"][3]["kept_fraction"] == round(float(np.mean([keep[i] for i in idx])), 3)
+
+
+def test_command_reads_the_files_and_refuses_a_mismatch(tmp_path, capsys):
+  keep, sim, episode, pivot, direction, _ = _synthetic()
+  np.savez(tmp_path / "filter.npz", keep=keep, similarity=sim)
+  np.savez(tmp_path / "plan.npz", episode=episode, pivot=pivot, direction=direction)
+  got = filter_phase.main(["--filter", str(tmp_path / "filter.npz"), "--plan", str(tmp_path / "plan.npz")])
+  assert json.loads(capsys.readouterr().out) == got
+  np.savez(tmp_path / "short.npz", episode=episode[:10], pivot=pivot[:10], direction=direction[:10])
+  with pytest.raises(SystemExit):
+    filter_phase.main(["--filter", str(tmp_path / "filter.npz"), "--plan", str(tmp_path / "short.npz")])
+  assert "not the same synthesis" in capsys.readouterr().err
