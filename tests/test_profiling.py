@@ -3,6 +3,7 @@ instruction as a brute-force pass over the raw trace events sums it."""
 
 import gzip
 import json
+import os
 
 import jax
 import jax.numpy as jnp
@@ -156,3 +157,23 @@ def test_op_events_reads_a_gpu_shaped_trace(tmp_path):
   path2 = tmp_path / "b" / "plugins" / "profile" / "r1" / "perfetto_trace.json.gz"
   _write_trace(path2, meta + derived + [{"ph": "X", "pid": 2, "tid": 12, "name": "foreign", "ts": 5, "dur": 1}])
   assert profiling.op_events(str(path2), "jit_step", names={"gemm_fusion"}) == ("xla_ops", [("gemm_fusion", 0.0, 5.0)])
+
+
+def test_command_buffers_are_opaque_and_expose_kernels_sets_the_flag_once(monkeypatch):
+  """A GPU command buffer (one event for many kernels, no instruction of that name in the HLO) is
+  counted as "opaque", not as elementwise work; expose_kernels adds XLA's flag before the backends
+  start, never twice, never over the caller's own setting, and not once they have started."""
+  insts = profiling.parse_hlo(HLO)
+  s = profiling.summarize([("command_buffer_30", 0.0, 9.0), ("gemm_fusion", 9.0, 1.0)], insts, steps=1,
+                          wall_s=10e-6)
+  assert s["ms_per_step"]["opaque"] == pytest.approx(9e-3) and s["ms_per_step"]["elementwise"] == 0.0
+  assert s["share"]["opaque"] == pytest.approx(0.9)
+  monkeypatch.setattr(profiling, "_backends_started", lambda: False)
+  monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_foo=1")
+  assert profiling.expose_kernels() and profiling.expose_kernels()
+  assert os.environ["XLA_FLAGS"] == "--xla_cpu_foo=1 " + profiling.KERNELS_FLAG
+  monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_enable_command_buffer=FUSION")  # the caller's choice stays
+  assert profiling.expose_kernels() and os.environ["XLA_FLAGS"] == "--xla_gpu_enable_command_buffer=FUSION"
+  monkeypatch.setattr(profiling, "_backends_started", lambda: True)
+  monkeypatch.delenv("XLA_FLAGS")
+  assert not profiling.expose_kernels() and "XLA_FLAGS" not in os.environ

@@ -15,7 +15,8 @@ valid actions.
          MFU = analytic FLOPs / s / peak (989e12 dense bf16 for H100/H200 SXM).
          --profile DIR: a jax.profiler trace of a few steps, summed per HLO instruction and kind
          (profiling.py): the share of attention, matmuls, reductions (norms), elementwise work
-         (AdaLN), layout copies, and the busy fraction (the rest: host work and launch gaps).
+         (AdaLN), layout copies, and the busy fraction (the rest: host work and launch gaps). XLA's
+         GPU command buffers are turned off first, so that the trace shows each kernel.
   sample: generated frames/s of WorldModel.rollout for B clips x 2k frames (VAE encode of the context,
          ray maps, Euler steps, VAE decode: the synthesis stage's call).
 synthesis: aggregation/benchmark.py (plan, world-model rollout, filter encoders) for a config.
@@ -381,6 +382,9 @@ def _main_world_model(argv):
       overrides[k] = float(v) if k == "mlp_ratio" else int(v)
     except ValueError:
       raise SystemExit(f"--set {kv!r}: expected KEY=INTEGER") from None
+  if a.profile and not profiling.expose_kernels():
+    print("warning: JAX's backends started before --profile could turn XLA's command buffers off; a GPU trace "
+          f"may show them as 'opaque' events (set XLA_FLAGS={profiling.KERNELS_FLAG} yourself)", file=sys.stderr)
   dev = jax.devices()[0]
   print(f"device: {dev.platform} {getattr(dev, 'device_kind', '')} x{jax.device_count()}, jax {jax.__version__}")
   device = getattr(dev, "device_kind", dev.platform)

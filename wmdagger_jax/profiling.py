@@ -17,6 +17,11 @@ the compiled program's own HLO text (`compiled.as_text()`), looking inside fusio
     elementwise  any other fusion or op (AdaLN's modulations, activations, the optimiser's updates)
     collective   all-reduce, all-gather, reduce-scatter, all-to-all, collective-permute
     control      while / conditional / call (their children are counted themselves; left out of totals)
+    opaque       a GPU command buffer (a CUDA graph XLA launches as one event, e.g. "command_buffer_30"):
+                 its kernels are not in the trace. `expose_kernels()` before JAX starts its backends turns
+                 XLA's command buffers off so that every kernel is its own event (`python -m
+                 wmdagger_jax.bench world_model --profile` does it); measured on an H200, the train step
+                 was one 36.9 ms command buffer with them on (BENCHMARKS.md)
 
 The summary (a dict, JSON-ready) holds per kind the milliseconds a step and the share of the counted
 time, the busy fraction (the union of counted events over the traced wall time: what is left is host
@@ -35,7 +40,8 @@ import time
 
 import jax
 
-KINDS = ("attention", "matmul", "convolution", "reduction", "layout", "elementwise", "collective")
+KINDS = ("attention", "matmul", "convolution", "reduction", "layout", "elementwise", "collective", "opaque")
+KERNELS_FLAG = "--xla_gpu_enable_command_buffer="  # XLA:GPU launches every kernel itself (no CUDA graphs)
 
 _INST = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*(.*)$")
 _COMP = re.compile(r"^\s*(?:ENTRY\s+)?%?([\w.\-]+)\s*\(.*\{\s*$")
@@ -135,6 +141,35 @@ def classify(name: str, insts: dict[str, dict]) -> str:
   return "elementwise"
 
 
+def _backends_started() -> bool:
+  try:
+    from jax._src import xla_bridge  # private: whether the backends exist yet (no public API says)
+    return bool(getattr(xla_bridge, "_backends", None))
+  except ImportError:  # the private module moved: assume not started
+    return False
+
+
+def expose_kernels() -> bool:
+  """Adds KERNELS_FLAG to XLA_FLAGS (unless it names xla_gpu_enable_command_buffer already, or JAX's
+  backends have started: then it is too late) so that a GPU trace shows each kernel, not the command
+  buffers that hold them; returns whether XLA_FLAGS now sets command buffers. XLA:CPU ignores the flag.
+  The programs compiled with it may run a little slower than without (no CUDA graphs): time them apart."""
+  flags = os.environ.get("XLA_FLAGS", "")
+  name = KERNELS_FLAG.split("=")[0]
+  if name in flags:
+    return True
+  if _backends_started():
+    return False
+  os.environ["XLA_FLAGS"] = (flags + " " + KERNELS_FLAG).strip()
+  return True
+
+
+def _event_kind(op: str, insts: dict[str, dict]) -> str:
+  if op in insts:
+    return classify(op, insts)
+  return "opaque" if op.startswith("command_buffer") else "elementwise"
+
+
 def latest_trace(trace_dir: str) -> str:
   files = sorted(glob.glob(os.path.join(trace_dir, "plugins", "profile", "*", "perfetto_trace.json.gz")),
                  key=os.path.getmtime)
@@ -193,7 +228,7 @@ def _union_us(spans: list[tuple[float, float]]) -> float:
 
 def summarize(events, insts: dict[str, dict], steps: int, wall_s: float, top: int = 12) -> dict:
   """Milliseconds a step per kind and per instruction, shares, and the busy fraction (module docstring)."""
-  kind = {op: classify(op, insts) if op in insts else "elementwise" for op in {e[0] for e in events}}
+  kind = {op: _event_kind(op, insts) for op in {e[0] for e in events}}
   per_op: dict[str, float] = {}
   spans = []
   for op, ts, dur in events:
