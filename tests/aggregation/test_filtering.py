@@ -149,3 +149,58 @@ def test_filter_stops_on_nan_similarities_and_on_too_few_kept(tmp_path, monkeypa
   cfg.filter.update(threshold="mean", min_kept_fraction=0.01)
   (tmp_path / "f4").mkdir()
   assert run("f4")["num_kept"] == 3
+
+
+def test_phase_groups_and_grouped_thresholds_against_brute_force():
+  """filter.groups='phase': each clip's bin is floor(bins m / T); the threshold of the mode is each
+  bin's own (a loop over the bins with numpy's mean / quantile), and the statistics say so."""
+  r = np.random.default_rng(3)
+  T = r.integers(20, 90, 300)
+  m = (r.uniform(0, 1, 300) * T).astype(int)
+  g = filtering.phase_groups(m, T, 4)
+  np.testing.assert_array_equal(g, [int(np.floor(4 * a / b)) for a, b in zip(m, T)])
+  assert set(g) <= {0, 1, 2, 3}
+  sim = r.uniform(0.8, 1.0, 300) + 0.05 * g  # later phases score higher, as the approach did on push
+  for mode, kw, ref in [("mean", {}, np.mean), ("quantile", {"quantile": 0.1}, lambda x: np.quantile(x, 0.1))]:
+    keep, st = filtering.filter_clips(sim, mode, groups=g, **kw)
+    for b in range(4):
+      sel = g == b
+      np.testing.assert_array_equal(keep[sel], sim[sel] >= ref(sim[sel]))
+      assert st["groups"][str(b)]["threshold"] == pytest.approx(ref(sim[sel]))
+      assert st["groups"][str(b)]["num_kept"] == int((sim[sel] >= ref(sim[sel])).sum())
+    assert st["threshold"] is None and st["num_kept"] == int(keep.sum())
+  shared, _ = filtering.filter_clips(sim, "mean")
+  grouped, _ = filtering.filter_clips(sim, "mean", groups=g)
+  assert shared[g == 0].mean() < grouped[g == 0].mean()  # the shared threshold starves the low-scoring phase
+  keep, st = filtering.filter_clips(sim, "none", groups=g)
+  assert keep.all() and st["groups"]["0"]["threshold"] is None
+
+
+def test_phase_groups_refuse_bad_input():
+  with pytest.raises(ValueError, match="filter.phase_bins=0"):
+    filtering.phase_groups([1], [10], 0)
+  with pytest.raises(ValueError, match=r"1 clips pivot outside their demo \(clip 1: pivot 10, demo length 10\)"):
+    filtering.phase_groups([3, 10], [10, 10], 4)
+  with pytest.raises(ValueError, match="one entry per similarity"):
+    filtering.filter_clips(SIMS, "mean", groups=[0, 1])
+
+
+def test_run_filter_groups_by_phase(tmp_path):
+  """run_filter with filter.groups='phase' keeps, per phase bin of the plan's pivots, the clips at or
+  above that bin's mean similarity (the similarities it wrote to filter.npz)."""
+  from policy_cases import make_synthetic_run, tiny_config
+
+  from wmdagger_jax.aggregation import corrective, synthesis, virtual
+  demos = make_synthetic_run(tmp_path, markers=False)[0]
+  cfg = tiny_config()
+  cfg.filter.update(encoder="pixels", candidates="pixels", divergence="absolute", groups="phase", phase_bins=2,
+                    min_kept_fraction=0.0)
+  cfg.synthesis.update(continuation_steps=3, shard_size=64)
+  summary = virtual.run_filter(cfg, demos, tmp_path / "synthesize", tmp_path / "f", None)
+  scores = np.load(tmp_path / "f" / "filter.npz")
+  plan = corrective.Plan.load(tmp_path / "synthesize" / synthesis.PLAN_FILE)
+  g = np.array([2 * m // len(demos[e]["action"]) for e, m in zip(plan.episode, plan.pivot)])
+  sim = scores["similarity"]
+  expect = np.array([sim[i] >= sim[g == g[i]].mean() for i in range(len(sim))])
+  np.testing.assert_array_equal(scores["keep"], expect)
+  assert summary["num_kept"] == int(expect.sum()) and set(summary["groups"]) == {"0", "1"}  # both halves planned

@@ -5,7 +5,11 @@ close, by cosine similarity, to the embedding of the real frame I_m at the same 
 (`filter.threshold`): "mean" = the mean similarity of the clips being filtered (the paper's adaptive
 threshold: below-average clips are discarded), "quantile" (`filter.quantile` of the similarities),
 "fixed" (`filter.value`) or "none" (keep all: the "w/o Filter" ablation). A clip is kept when
-similarity >= threshold.
+similarity >= threshold. With `filter.groups = "phase"` (a departure from the paper) the threshold is
+computed within each group of clips whose pivot lies in the same 1/`filter.phase_bins` of its demo
+(`phase_groups`): on 5-shot push the shared above-mean threshold kept 5 % of the clips pivoting in a
+demo's first quarter and 91 % of those in its third (RESULTS.md), because the frames of the approach
+score lower whatever their fidelity; per phase, each part of the task keeps its better clips.
 
 Encoders (`filter.encoder`): "dinov2" (CLS token of DINOv2 ViT-S/14, the paper's; needs the user's
 `filter.dinov2_weights`), and fallbacks usable without downloaded weights:
@@ -34,6 +38,7 @@ from wmdagger_jax.models import dinov2, dinov2_convert
 
 ENCODERS = ("dinov2", "tokenizer", "pixels")
 THRESHOLDS = ("mean", "quantile", "fixed", "none")
+GROUPINGS = ("none", "phase")
 PIXEL_GRID = 16
 
 
@@ -63,15 +68,47 @@ def threshold_value(similarity, mode: str, *, quantile: float = 0.5, value: floa
   return float(value)
 
 
-def filter_clips(similarity, mode: str, *, quantile: float = 0.5, value: float = 0.0) -> tuple[np.ndarray, dict]:
+def phase_groups(pivot, episode_length, bins: int) -> np.ndarray:
+  """The phase bin int [N] of each clip: floor(bins x m / T), m its pivot and T its demo's length
+  (so bin b holds the pivots in [b T / bins, (b + 1) T / bins)). ValueError for a pivot outside its demo."""
+  m, T = np.asarray(pivot, np.int64), np.asarray(episode_length, np.int64)
+  if int(bins) < 1:
+    raise ValueError(f"filter.phase_bins={bins} must be >= 1")
+  if m.shape != T.shape:
+    raise ValueError(f"pivot {m.shape} and episode_length {T.shape} must have one entry per clip")
+  bad = (m < 0) | (m >= T)
+  if bad.any():
+    i = int(np.flatnonzero(bad)[0])
+    raise ValueError(f"{int(bad.sum())} clips pivot outside their demo (clip {i}: pivot {int(m[i])}, demo length "
+                     f"{int(T[i])}): the plan and the demos are not of the same run")
+  return (int(bins) * m) // T
+
+
+def filter_clips(similarity, mode: str, *, quantile: float = 0.5, value: float = 0.0,
+                 groups=None) -> tuple[np.ndarray, dict]:
   """keep mask [N] bool (similarity >= threshold) and statistics (JSON-able). ValueError when a
-  similarity is NaN/inf (a NaN mean threshold would keep no clip)."""
+  similarity is NaN/inf (a NaN mean threshold would keep no clip). groups: None (one threshold for
+  every clip) or int [N], the threshold of `mode` then computed within each group (e.g. `phase_groups`);
+  the statistics hold each group's threshold, clips and kept clips, and "threshold" is None."""
   s = np.asarray(similarity, np.float64)
   if not np.isfinite(s).all():
     raise ValueError(f"{int((~np.isfinite(s)).sum())} of {s.size} similarities are not finite (NaN/inf): the "
                      f"clips cannot be ranked")
-  thr = threshold_value(s, mode, quantile=quantile, value=value)
-  keep = s >= thr
+  per_group = None
+  if groups is None:
+    thr = threshold_value(s, mode, quantile=quantile, value=value)
+    keep = s >= thr
+  else:
+    g = np.asarray(groups)
+    if g.shape != s.shape:
+      raise ValueError(f"groups {g.shape} must have one entry per similarity {s.shape}")
+    keep, per_group, thr = np.zeros(s.shape, bool), {}, np.nan
+    for gid in np.unique(g):
+      sel = g == gid
+      t = threshold_value(s[sel], mode, quantile=quantile, value=value)
+      keep[sel] = s[sel] >= t
+      per_group[str(int(gid))] = {"threshold": None if not np.isfinite(t) else t, "num_clips": int(sel.sum()),
+                                  "num_kept": int(keep[sel].sum())}
   stats = {"threshold_mode": mode, "threshold": None if not np.isfinite(thr) else thr,
            "num_clips": int(s.size), "num_kept": int(keep.sum()),
            "keep_fraction": float(keep.mean()) if s.size else 0.0,
@@ -79,6 +116,8 @@ def filter_clips(similarity, mode: str, *, quantile: float = 0.5, value: float =
            "similarity_std": float(s.std()) if s.size else None,
            "similarity_min": float(s.min()) if s.size else None,
            "similarity_max": float(s.max()) if s.size else None}
+  if per_group is not None:
+    stats["groups"] = per_group
   return keep, stats
 
 

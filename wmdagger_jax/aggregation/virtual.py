@@ -91,6 +91,15 @@ def check_kept(keep, f) -> None:
         f"filter.min_kept_fraction (0 turns the check off)")
 
 
+def clip_groups(f, demos, plan: Plan):
+  """The groups the threshold is computed within (`filter.groups`): None, or each clip's phase bin
+  (filtering.phase_groups of its pivot in its demo, `filter.phase_bins` bins)."""
+  if f.get("groups", "none") == "none":
+    return None
+  lengths = np.array([len(demos[e]["action"]) for e in plan.episode], np.int64)
+  return filtering.phase_groups(plan.pivot, lengths, int(f.phase_bins))
+
+
 def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
   """Filters the clips of the synthesis in synth_dir and writes out_dir (module docstring); returns
   the summary (encoder, threshold statistics, D_virtual's size, and with ground truth the terminal
@@ -106,7 +115,8 @@ def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
   enc = fidelity.make_encoder(name, config, wm_bundle)
   sim = filtering.similarities(enc, terminal, real, f.batch_size)
   check_similarities(sim, name)
-  keep, stats = filtering.filter_clips(sim, f.threshold, quantile=f.quantile, value=f.value)
+  keep, stats = filtering.filter_clips(sim, f.threshold, quantile=f.quantile, value=f.value,
+                                      groups=clip_groups(f, demos, plan))
   check_kept(keep, f)
   workdir.write_npz(out_dir / SCORES_FILE, similarity=sim, keep=keep)
 

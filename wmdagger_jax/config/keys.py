@@ -179,6 +179,11 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
         K("threshold", "mean", r.one_of("mean", "quantile", "fixed", "none"), "'none' = the 'w/o Filter' ablation"),
         K("quantile", 0.5, r.in_range(0.0, 1.0)),
         K("value", 0.0, r.finite),
+        K("groups", "none", r.one_of("none", "phase"),
+          "'none': one threshold for every clip (the paper); 'phase': the threshold computed within each "
+          "1/phase_bins of the demos, by where the clip's pivot lies (a departure: aggregation/filtering.py)",
+          inert="none"),
+        K("phase_bins", 4, r.positive_int, "filter.groups='phase': how many parts of each demo", inert=4),
         K("min_kept_fraction", 0.01, r.in_range(0.0, 1.0),
           "the filter stage stops when it keeps fewer than ceil(this x the clips) (0: never)"),
         K("batch_size", 256, r.positive_int, tiny=64),
