@@ -63,6 +63,11 @@ def base_config(task: str = "push", variant: str = "gpu") -> ml_collections.Conf
 # Validation
 
 
+def _downsample(c) -> int:
+  """The image -> latent factor the world model sees: tokenizer.downsample, 1 for tokenizer.kind='pixels'."""
+  return 1 if c.tokenizer.get("kind", "vae") == "pixels" else c.tokenizer.downsample
+
+
 def _relations() -> tuple[tuple[str, Callable[[Any], bool]], ...]:
   """Relations between fields: (message, predicate)."""
   return (
@@ -75,8 +80,9 @@ def _relations() -> tuple[tuple[str, Callable[[Any], bool]], ...]:
        lambda c: c.world_model.warmup_steps < c.world_model.steps),
       ("tokenizer.warmup_steps must be < tokenizer.steps", lambda c: c.tokenizer.warmup_steps < c.tokenizer.steps),
       ("policy.warmup_steps must be < policy.steps", lambda c: c.policy.warmup_steps < c.policy.steps),
-      ("sim.image_size must be divisible by tokenizer.downsample * world_model.patch_size",
-       lambda c: all(s % (c.tokenizer.downsample * c.world_model.patch_size) == 0 for s in c.sim.image_size)),
+      ("sim.image_size must be divisible by tokenizer.downsample * world_model.patch_size (downsample 1 "
+       "for tokenizer.kind='pixels')",
+       lambda c: all(s % (_downsample(c) * c.world_model.patch_size) == 0 for s in c.sim.image_size)),
       ("synthesis.continuation_steps must be >= policy.horizon - 1 (complete action chunks in D_virtual)",
        lambda c: c.synthesis.continuation_steps >= c.policy.horizon - 1),
       ("filter.dinov2_weights must be set when filter.encoder='dinov2'",

@@ -83,6 +83,10 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
         K("rotation_repr", "6d", r.one_of("6d", "quat"), "policy rotation: '6d' or 'quat'"),
     ),
     "tokenizer": (
+        K("kind", "vae", r.one_of("vae", "pixels"),
+          "'vae': the KL-VAE (the paper's latent model); 'pixels': no tokenizer, the world model works on the "
+          "pixels in [-1, 1] (a departure; downsample, latent_channels and the training keys are unused; set "
+          "world_model.patch_size for the tokens a frame, e.g. 8 at 64 px)", inert="vae"),
         K("downsample", 4, r.one_of(4, 8), "spatial factor image -> latent grid"),
         K("latent_channels", 8, r.positive_int, tiny=4),
         K("base_channels", 64, r.positive_int, tiny=16),

@@ -3,6 +3,12 @@
 image uint8 [B, H, W, 3] -> pixels in [-1, 1] -> encoder -> (mean, logvar) [B, H/f, W/f, C]
 (f = downsample, 4 or 8) -> decoder -> pixels [B, H, W, 3] in [-1, 1].
 
+`TokenizerSpec.kind = "pixels"` (config `tokenizer.kind`, a departure from the paper's latent model):
+no network and no weights; the "latents" are the pixels in [-1, 1] themselves (f = 1, C = 3), so the
+world model's DiT works in pixel space (as DIAMOND does at 64 px) with no tokenizer ceiling; pick its
+`world_model.patch_size` for the token count (8 at 64 px gives the 8 x 8 tokens a frame of the latent
+model at f = 4, patch 2).
+
 The world model works on *normalised* latents (latent - shift) / scale, with shift/scale the per-channel
 mean/std of the posterior means over the training frames (stored with the checkpoint in
 `LatentStats`), so that they are ~unit variance like the flow's noise.
@@ -24,19 +30,35 @@ from flax import nnx
 from wmdagger_jax.models.layers import ResBlock, _groups
 
 
+KINDS = ("vae", "pixels")
+
+
 @dataclasses.dataclass(frozen=True)
 class TokenizerSpec:
-  """The VAE's hyper-parameters: downsample f (image -> latent grid), latent channels C, base width."""
+  """The VAE's hyper-parameters: downsample f (image -> latent grid), latent channels C, base width;
+  kind "vae" (the KL-VAE) or "pixels" (no network: f = 1, C = 3, the module docstring)."""
 
   downsample: int = 4
   latent_channels: int = 4
   base_channels: int = 32
   dtype: str = "float32"
+  kind: str = "vae"
+
+  def __post_init__(self):
+    if self.kind not in KINDS:
+      raise ValueError(f"tokenizer.kind={self.kind!r}; expected one of {KINDS}")
+    if self.kind == "pixels" and (self.downsample, self.latent_channels) != (1, 3):
+      raise ValueError(f"a 'pixels' tokenizer has downsample 1 and 3 latent channels (the RGB pixels), "
+                       f"got downsample={self.downsample}, latent_channels={self.latent_channels}")
 
   @classmethod
   def from_config(cls, cfg, dtype: str = "float32") -> "TokenizerSpec":
+    """From the config section `tokenizer`; kind "pixels" ignores downsample / latent_channels (1, 3)."""
+    kind = str(cfg.get("kind", "vae"))
+    if kind == "pixels":
+      return cls(downsample=1, latent_channels=3, base_channels=int(cfg.base_channels), dtype=dtype, kind=kind)
     return cls(downsample=int(cfg.downsample), latent_channels=int(cfg.latent_channels),
-               base_channels=int(cfg.base_channels), dtype=dtype)
+               base_channels=int(cfg.base_channels), dtype=dtype, kind=kind)
 
   def to_dict(self) -> dict:
     """JSON-able fields (tokenizer.json's "spec"); `from_dict` inverts it."""
@@ -106,18 +128,33 @@ class Decoder(nnx.Module):
     return self.conv_out(jax.nn.silu(self.norm_out(h))).astype(jnp.float32)
 
 
+PIXEL_LOGVAR = -30.0  # the "pixels" kind's posterior: the pixels themselves, a variance of e^-30 (the clip floor)
+
+
 class VAE(nnx.Module):
-  """encode(pixels [-1,1] [B,H,W,3]) -> (mean, logvar) [B,h,w,C]; decode(z [B,h,w,C]) -> pixels."""
+  """encode(pixels [-1,1] [B,H,W,3]) -> (mean, logvar) [B,h,w,C]; decode(z [B,h,w,C]) -> pixels.
+  With spec.kind "pixels" it has no parameters: encode is (x, PIXEL_LOGVAR), decode the identity."""
 
   def __init__(self, spec: TokenizerSpec, *, rngs: nnx.Rngs):
     self.spec = spec
-    self.encoder = Encoder(spec, rngs=rngs)
-    self.decoder = Decoder(spec, rngs=rngs)
+    if spec.kind == "vae":
+      self.encoder = Encoder(spec, rngs=rngs)
+      self.decoder = Decoder(spec, rngs=rngs)
+
+  @property
+  def trainable(self) -> bool:
+    """False for the "pixels" kind (nothing to train or save)."""
+    return self.spec.kind == "vae"
 
   def encode(self, x):
+    if not self.trainable:
+      x = jnp.asarray(x, jnp.float32)
+      return x, jnp.full_like(x, PIXEL_LOGVAR)
     return self.encoder(x)
 
   def decode(self, z):
+    if not self.trainable:
+      return jnp.asarray(z, jnp.float32)
     return self.decoder(z)
 
   def __call__(self, x, rng):

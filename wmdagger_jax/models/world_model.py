@@ -98,11 +98,11 @@ class WorldModelSpec:
     """From a full run config (sections data, sim, tokenizer, world_model)."""
     wm, data = config.world_model, config.data
     image_size = tuple(image_size or config.sim.image_size)
-    f = int(config.tokenizer.downsample)
+    tok = TokenizerSpec.from_config(config.tokenizer)
+    f = tok.downsample
     if image_size[0] % f or image_size[1] % f:
       raise ValueError(f"image size {image_size} is not divisible by tokenizer.downsample={f}")
     latent_hw = (image_size[0] // f, image_size[1] // f)
-    tok = TokenizerSpec.from_config(config.tokenizer)
     dit = DiTSpec(latent_channels=tok.latent_channels, cond_channels=COND_CHANNELS, latent_hw=latent_hw,
                   num_frames=data.context_frames + data.future_frames, patch_size=wm.patch_size,
                   hidden_size=wm.hidden_size, depth=wm.depth, num_heads=wm.num_heads, mlp_ratio=wm.mlp_ratio,

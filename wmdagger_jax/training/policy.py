@@ -97,7 +97,8 @@ def _save_tokenizer(vae, tokenizer_dir, out_dir: pathlib.Path) -> None:
   into out_dir/tokenizer/, so that load_policy needs nothing but out_dir."""
   src = pathlib.Path(tokenizer_dir)
   dst = out_dir / TOKENIZER_DIR
-  params_lib.save_params(dst / "params", nnx.state(vae, nnx.Param))
+  if vae.trainable:  # a "pixels" tokenizer has no parameters: its tokenizer.json says so
+    params_lib.save_params(dst / "params", nnx.state(vae, nnx.Param))
   if jax.process_index() == 0:
     workdir.write_json(dst / tokenizer_lib.META_FILE, json.loads((src / tokenizer_lib.META_FILE).read_text()))
 

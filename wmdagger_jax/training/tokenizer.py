@@ -8,6 +8,8 @@ On disk (out_dir):
   params/               EMA VAE parameters (training/params.py)
   tokenizer.json        spec + latent statistics (per-channel shift/scale of the posterior means)
   reconstructions.png   rows: frames | reconstructions
+A "pixels" tokenizer (tokenizer.kind, models/tokenizer.py) trains nothing: tokenizer.json only (the
+latent statistics are the pixels' per-channel mean and std), no checkpoints/ or params/.
 """
 
 from __future__ import annotations
@@ -35,7 +37,8 @@ def load_tokenizer(stage_dir) -> tuple[VAE, LatentStats]:
   meta = params_lib.read_meta(stage_dir, META_FILE, "tokenizer")
   spec = TokenizerSpec.from_dict(meta["spec"])
   model = params_lib.abstract_module(lambda: VAE(spec, rngs=nnx.Rngs(0)))  # structure only: no initializer runs
-  nnx.update(model, params_lib.load_params(stage_dir / "params", nnx.state(model, nnx.Param)))
+  if model.trainable:
+    nnx.update(model, params_lib.load_params(stage_dir / "params", nnx.state(model, nnx.Param)))
   return model, LatentStats.from_dict(meta["latent_stats"])
 
 
@@ -68,16 +71,39 @@ def train_tokenizer(config, frames: np.ndarray, out_dir, *, log: Callable[[int, 
                     progress=None, mesh=None) -> dict:
   """Trains the VAE on frames uint8 [N, H, W, 3] (config.tokenizer, seed); writes out_dir (module
   docstring) and returns the summary: reconstruction PSNR (dB) of the EMA weights on up to 512
-  evenly spaced frames, frames, steps, the latent scale per channel."""
+  evenly spaced frames (100 = exact, as for the "pixels" kind), frames, steps, kind, the latent scale
+  per channel."""
   cfg = config.tokenizer
   out_dir = pathlib.Path(out_dir)
   if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
     raise ValueError(f"tokenizer frames must be uint8 [N, H, W, 3], got {frames.dtype} {frames.shape}")
-  f = cfg.downsample
+  spec = TokenizerSpec.from_config(cfg)
+  f = spec.downsample
   if frames.shape[1] % f or frames.shape[2] % f:
     raise ValueError(f"frame size {frames.shape[1:3]} is not divisible by tokenizer.downsample={f}")
-  spec = TokenizerSpec.from_config(cfg)
   model = params_lib.init_module(lambda: VAE(spec, rngs=nnx.Rngs(config.seed)))
+  if model.trainable:
+    _fit(config, model, frames, out_dir, log=log, progress=progress, mesh=mesh)
+  means = encode_frames(model, frames)
+  stats = latent_stats(means)
+  workdir.write_json(out_dir / META_FILE, {"spec": spec.to_dict(), "latent_stats": stats.to_dict(),
+                                           "num_frames": int(len(frames)), "image_size": list(frames.shape[1:3])})
+  # Reconstruction quality of the EMA weights (posterior mean), on up to 512 evenly spaced frames.
+  idx = np.linspace(0, len(frames) - 1, min(512, len(frames))).astype(int)
+  dec = jax.jit(lambda z: to_uint8(model.decode(z)))
+  rec = np.concatenate([np.asarray(dec(means[idx][i:i + 128])) for i in range(0, len(idx), 128)])
+  err = (rec.astype(np.float64) - frames[idx]) / 255.0
+  psnr = float(np.mean(10 * np.log10(1.0 / np.maximum(np.mean(err ** 2, axis=(1, 2, 3)), 1e-10))))
+  show = idx[np.linspace(0, len(idx) - 1, min(8, len(idx))).astype(int)]
+  video.write_png(out_dir / "reconstructions.png", [frames[show], np.asarray(dec(means[show]))])
+  return {"recon_psnr_db": round(psnr, 3), "num_frames": int(len(frames)),
+          "steps": int(cfg.steps) if model.trainable else 0, "kind": spec.kind,
+          "latent_scale": [round(float(s), 4) for s in stats.scale]}
+
+
+def _fit(config, model: VAE, frames: np.ndarray, out_dir: pathlib.Path, *, log, progress, mesh) -> None:
+  """Trains `model` in place (config.tokenizer): checkpoints/ and params/ in out_dir, the EMA weights in model."""
+  cfg = config.tokenizer
 
   def make_loss(graphdef):
     def loss_fn(p, batch, rng):
@@ -91,17 +117,3 @@ def train_tokenizer(config, frames: np.ndarray, out_dir, *, log: Callable[[int, 
                        checkpoint_dir=out_dir / "checkpoints", params_dir=out_dir / "params", log=log,
                        log_every=config.run.log_every, progress=progress, mesh=mesh)
   nnx.update(model, result.ema_params)
-  means = encode_frames(model, frames)
-  stats = latent_stats(means)
-  workdir.write_json(out_dir / META_FILE, {"spec": spec.to_dict(), "latent_stats": stats.to_dict(),
-                                           "num_frames": int(len(frames)), "image_size": list(frames.shape[1:3])})
-  # Reconstruction quality of the EMA weights (posterior mean), on up to 512 evenly spaced frames.
-  idx = np.linspace(0, len(frames) - 1, min(512, len(frames))).astype(int)
-  dec = jax.jit(lambda z: to_uint8(model.decode(z)))
-  rec = np.concatenate([np.asarray(dec(means[idx][i:i + 128])) for i in range(0, len(idx), 128)])
-  err = (rec.astype(np.float64) - frames[idx]) / 255.0
-  psnr = float(np.mean(10 * np.log10(1.0 / np.maximum(np.mean(err ** 2, axis=(1, 2, 3)), 1e-10))))
-  show = idx[np.linspace(0, len(idx) - 1, min(8, len(idx))).astype(int)]
-  video.write_png(out_dir / "reconstructions.png", [frames[show], np.asarray(dec(means[show]))])
-  return {"recon_psnr_db": round(psnr, 3), "num_frames": int(len(frames)), "steps": int(cfg.steps),
-          "latent_scale": [round(float(s), 4) for s in stats.scale]}
