@@ -222,15 +222,17 @@ def test_world_model_window_sizes_do_not_invalidate_collect_or_the_tokenizer():
 
 
 def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it():
-  """eval.objects, world_model.context_noise, world_model.target and policy.image_roundtrip (added
-  after runs existed; inert 'same', 0, 'frame' and False): a config without them, as an earlier run's,
+  """eval.objects, world_model.context_noise, world_model.target, policy.image_roundtrip,
+  tokenizer.kind, filter.groups and filter.phase_bins (added after runs existed; inert 'same', 0,
+  'frame', False, 'vae', 'none' and 4): a config without them, as an earlier run's,
   and one with them at those values fingerprint every stage alike, the saved section omits it, and
   another value changes only the stages from the first that reads the key on (eval.objects: evaluate;
   policy.image_roundtrip: policy)."""
   specs = pipeline.registered_stages()
   cfg = wm_config.base_config("pick_place", "tiny")
   assert wm_config.keys.inert_values() == {"eval.objects": "same", "world_model.context_noise": 0.0,
-                                           "world_model.target": "frame", "policy.image_roundtrip": False}
+                                           "world_model.target": "frame", "policy.image_roundtrip": False,
+                                           "tokenizer.kind": "vae", "filter.groups": "none", "filter.phase_bins": 4}
   assert cfg.eval.objects == "same" and cfg.world_model.context_noise == 0.0 and cfg.world_model.target == "frame"
   before = cfg.copy_and_resolve_references()
   before.unlock()
@@ -238,6 +240,9 @@ def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it(
   del before.world_model["context_noise"]
   del before.world_model["target"]
   del before.policy["image_roundtrip"]
+  del before.tokenizer["kind"]
+  del before.filter["groups"]
+  del before.filter["phase_bins"]
   assert "objects" not in before.eval and "context_noise" not in before.world_model
   assert pipeline.fingerprints(before, specs) == pipeline.fingerprints(cfg, specs)
   assert "objects" not in pipeline._section_values(cfg, specs["evaluate"])["eval"]
@@ -250,6 +255,14 @@ def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it(
   rt.policy.image_roundtrip = True
   a, b = pipeline.fingerprints(cfg, specs), pipeline.fingerprints(rt, specs)
   assert {s for s in a if a[s] != b[s]} == {"policy", "evaluate", "report"}
+  px = cfg.copy_and_resolve_references()
+  px.tokenizer.kind = "pixels"
+  a, b = pipeline.fingerprints(cfg, specs), pipeline.fingerprints(px, specs)
+  assert {s for s in a if a[s] != b[s]} == set(a) - {"collect"}  # the tokenizer and everything after it
+  grouped = cfg.copy_and_resolve_references()
+  grouped.filter.groups = "phase"
+  a, b = pipeline.fingerprints(cfg, specs), pipeline.fingerprints(grouped, specs)
+  assert {s for s in a if a[s] != b[s]} == {"filter", "policy", "evaluate", "report"}
 
 
 def test_compilation_cache_opens_under_the_workdir_only_when_stages_run(tmp_path, monkeypatch):

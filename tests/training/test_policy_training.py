@@ -161,3 +161,23 @@ def test_image_roundtrip_alike_in_training_and_when_acting(tmp_path):
   np.testing.assert_allclose(np.asarray(rt.jitted(img, pose)),
                              np.asarray(plain.jitted(tt.round_trip_frames(vae, img), pose)), atol=1e-5)
   assert np.abs(np.asarray(rt.jitted(img, pose)) - np.asarray(plain.jitted(img, pose))).max() > 1e-3
+
+
+def test_image_roundtrip_through_a_pixels_tokenizer_is_the_identity(tmp_path):
+  """tokenizer.kind='pixels' has no weights: the policy saves its tokenizer.json alone, loads without
+  the run's tokenizer directory, and acts as the same policy trained without the round trip."""
+  r = np.random.default_rng(6)
+  eps = [make_episode(r), make_episode(r, T=9)]
+  spec = tm.TokenizerSpec(downsample=1, latent_channels=3, base_channels=8, kind="pixels")
+  workdir.write_json(tmp_path / "tok" / tt.META_FILE,
+                     {"spec": spec.to_dict(), "latent_stats": tm.LatentStats.identity(3).to_dict()})
+  cfg = tiny_config(steps=20)
+  cfg.policy.image_roundtrip = True
+  pt.train_policy(eps, tmp_path / "rt", cfg, seed=0, tokenizer_dir=tmp_path / "tok")
+  pt.train_policy(eps, tmp_path / "plain", tiny_config(steps=20), seed=0)
+  assert not (tmp_path / "rt" / pt.TOKENIZER_DIR / "params").exists()
+  shutil.rmtree(tmp_path / "tok")
+  rt, plain = pt.load_policy(tmp_path / "rt"), pt.load_policy(tmp_path / "plain")
+  chex.assert_trees_all_close(nnx.to_pure_dict(rt.params), nnx.to_pure_dict(plain.params), atol=1e-6)
+  img, pose = eps[1]["image"][:4], eps[1]["pose"][:4]
+  np.testing.assert_allclose(np.asarray(rt.jitted(img, pose)), np.asarray(plain.jitted(img, pose)), atol=1e-5)
