@@ -97,6 +97,8 @@ def test_summarize_counts_kinds_leaving_control_out():
   assert s["share"]["matmul"] == pytest.approx(0.75)
   assert s["busy_fraction"] == pytest.approx((4 + 3) / 20)  # the union: [0, 4) and [10, 13)
   assert [o["op"] for o in s["slowest"]] == ["gemm_fusion", "input_reduce_fusion"]
+  assert {k: [o["op"] for o in v] for k, v in s["slowest_by_kind"].items()} == {
+      "matmul": ["gemm_fusion"], "reduction": ["input_reduce_fusion"]}  # kinds with no time are left out
 
 
 def test_profile_of_a_cpu_program_sums_the_raw_trace(tmp_path):

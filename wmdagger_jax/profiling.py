@@ -25,8 +25,8 @@ the compiled program's own HLO text (`compiled.as_text()`), looking inside fusio
 
 The summary (a dict, JSON-ready) holds per kind the milliseconds a step and the share of the counted
 time, the busy fraction (the union of counted events over the traced wall time: what is left is host
-work, launch gaps and waits), and the slowest instructions with their JAX source names (the
-`op_name` metadata). Only the standard library reads the trace: no TensorBoard or xprof install.
+work, launch gaps and waits), and the slowest instructions, overall and of each kind, with their JAX
+source names (the `op_name` metadata). Only the standard library reads the trace: no TensorBoard or xprof install.
 """
 
 from __future__ import annotations
@@ -226,8 +226,9 @@ def _union_us(spans: list[tuple[float, float]]) -> float:
   return total
 
 
-def summarize(events, insts: dict[str, dict], steps: int, wall_s: float, top: int = 12) -> dict:
-  """Milliseconds a step per kind and per instruction, shares, and the busy fraction (module docstring)."""
+def summarize(events, insts: dict[str, dict], steps: int, wall_s: float, top: int = 12, per_kind: int = 4) -> dict:
+  """Milliseconds a step per kind and per instruction (the `top` slowest, and the `per_kind` slowest of
+  each kind), shares, and the busy fraction (module docstring)."""
   kind = {op: _event_kind(op, insts) for op in {e[0] for e in events}}
   per_op: dict[str, float] = {}
   spans = []
@@ -241,14 +242,20 @@ def summarize(events, insts: dict[str, dict], steps: int, wall_s: float, top: in
   for op, us in per_op.items():
     by_kind[kind[op]] += us
   ms = lambda us: us / 1e3 / steps  # noqa: E731
-  slowest = sorted(per_op.items(), key=lambda kv: -kv[1])[:top]
+  ranked = sorted(per_op.items(), key=lambda kv: -kv[1])
+  slowest = ranked[:top]
+  row = lambda op, us: {"op": op, "kind": kind[op], "ms_per_step": ms(us),  # noqa: E731
+                        "op_name": insts.get(op, {}).get("op_name", "")[-120:]}
   return {"steps": steps, "wall_ms_per_step": 1e3 * wall_s / steps, "counted_ms_per_step": ms(counted_us),
           "busy_fraction": _union_us(spans) / (1e6 * wall_s) if wall_s > 0 else None,
           "events": len(events),
           "ms_per_step": {k: ms(v) for k, v in by_kind.items()},
           "share": {k: (v / counted_us if counted_us else 0.0) for k, v in by_kind.items()},
-          "slowest": [{"op": op, "kind": kind[op], "ms_per_step": ms(us),
-                       "op_name": insts.get(op, {}).get("op_name", "")[-120:]} for op, us in slowest]}
+          "slowest": [row(op, us) for op, us in slowest],
+          # the slowest few of each kind with any time: what the reductions or the elementwise work are,
+          # when one kind (attention's repeated layers, say) fills the overall list
+          "slowest_by_kind": {k: [row(op, us) for op, us in [r for r in ranked if kind[r[0]] == k][:per_kind]]
+                              for k in KINDS if by_kind[k] > 0}}
 
 
 def module_name(hlo_text: str) -> str:
