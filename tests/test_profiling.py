@@ -170,12 +170,12 @@ def test_command_buffers_are_opaque_and_expose_kernels_sets_the_flag_once(monkey
                           wall_s=10e-6)
   assert s["ms_per_step"]["opaque"] == pytest.approx(9e-3) and s["ms_per_step"]["elementwise"] == 0.0
   assert s["share"]["opaque"] == pytest.approx(0.9)
-  monkeypatch.setattr(profiling, "_backends_started", lambda: False)
+  monkeypatch.setattr(profiling.parallel, "backends_started", lambda: False)
   monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_foo=1")
   assert profiling.expose_kernels() and profiling.expose_kernels()
   assert os.environ["XLA_FLAGS"] == "--xla_cpu_foo=1 " + profiling.KERNELS_FLAG
   monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_enable_command_buffer=FUSION")  # the caller's choice stays
   assert profiling.expose_kernels() and os.environ["XLA_FLAGS"] == "--xla_gpu_enable_command_buffer=FUSION"
-  monkeypatch.setattr(profiling, "_backends_started", lambda: True)
+  monkeypatch.setattr(profiling.parallel, "backends_started", lambda: True)
   monkeypatch.delenv("XLA_FLAGS")
   assert not profiling.expose_kernels() and "XLA_FLAGS" not in os.environ

@@ -60,19 +60,22 @@ def multiprocess_env(env=None) -> dict | None:
 CPU_FLAG = "--xla_cpu_multi_thread_eigen=false"
 
 
+def backends_started() -> bool:
+  """Whether JAX has created its backends (after which XLA_FLAGS is no longer read)."""
+  try:
+    from jax._src import xla_bridge  # private: whether the backends exist yet (no public API says)
+    return bool(getattr(xla_bridge, "_backends", None))
+  except ImportError:  # the private module moved: assume not started
+    return False
+
+
 def configure_xla() -> bool:
   """Adds CPU_FLAG to XLA_FLAGS unless WMDAGGER_KEEP_XLA_FLAGS is set or JAX's backends have started
   (then it is too late); returns whether XLA_FLAGS holds it. CPU only (GPU backends ignore it): a
   belt for XLA:CPU's Eigen pool beside the real guard against the MJX deadlock, the cap of 8 envs
   per jitted call (sim.expert.safe_batch); BENCHMARKS.md has its measured cost (none seen)."""
-  if os.environ.get("WMDAGGER_KEEP_XLA_FLAGS"):
+  if os.environ.get("WMDAGGER_KEEP_XLA_FLAGS") or backends_started():
     return CPU_FLAG.split("=")[0] in os.environ.get("XLA_FLAGS", "")
-  try:
-    from jax._src import xla_bridge  # private: whether the backends exist yet (no public API says)
-    if getattr(xla_bridge, "_backends", None):
-      return CPU_FLAG.split("=")[0] in os.environ.get("XLA_FLAGS", "")
-  except ImportError:  # the private module moved: assume not started
-    pass
   flags = os.environ.get("XLA_FLAGS", "")
   if CPU_FLAG.split("=")[0] not in flags:
     flags = (flags + " " + CPU_FLAG).strip()

@@ -40,6 +40,8 @@ import time
 
 import jax
 
+from wmdagger_jax import parallel
+
 KINDS = ("attention", "matmul", "convolution", "reduction", "layout", "elementwise", "collective", "opaque")
 KERNELS_FLAG = "--xla_gpu_enable_command_buffer="  # XLA:GPU launches every kernel itself (no CUDA graphs)
 
@@ -141,14 +143,6 @@ def classify(name: str, insts: dict[str, dict]) -> str:
   return "elementwise"
 
 
-def _backends_started() -> bool:
-  try:
-    from jax._src import xla_bridge  # private: whether the backends exist yet (no public API says)
-    return bool(getattr(xla_bridge, "_backends", None))
-  except ImportError:  # the private module moved: assume not started
-    return False
-
-
 def expose_kernels() -> bool:
   """Adds KERNELS_FLAG to XLA_FLAGS (unless it names xla_gpu_enable_command_buffer already, or JAX's
   backends have started: then it is too late) so that a GPU trace shows each kernel, not the command
@@ -158,7 +152,7 @@ def expose_kernels() -> bool:
   name = KERNELS_FLAG.split("=")[0]
   if name in flags:
     return True
-  if _backends_started():
+  if parallel.backends_started():
     return False
   os.environ["XLA_FLAGS"] = (flags + " " + KERNELS_FLAG).strip()
   return True

@@ -94,7 +94,10 @@ def check_kept(keep, f) -> None:
 def clip_groups(f, demos, plan: Plan):
   """The groups the threshold is computed within (`filter.groups`): None, or each clip's phase bin
   (filtering.phase_groups of its pivot in its demo, `filter.phase_bins` bins)."""
-  if f.get("groups", "none") == "none":
+  grouping = f.get("groups", "none")
+  if grouping not in filtering.GROUPINGS:
+    raise ValueError(f"filter.groups={grouping!r}; expected one of {filtering.GROUPINGS}")
+  if grouping == "none":
     return None
   lengths = np.array([len(demos[e]["action"]) for e in plan.episode], np.int64)
   return filtering.phase_groups(plan.pivot, lengths, int(f.phase_bins))
