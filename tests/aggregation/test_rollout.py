@@ -21,6 +21,8 @@ from wmdagger_jax.data import episodes as ep_lib
 from wmdagger_jax.data import rlds
 from wmdagger_jax.models import tokenizer as tok
 from wmdagger_jax.models import world_model as wm_lib
+from wmdagger_jax.models.dit import DiTSpec
+from wmdagger_jax.models.tokenizer import TokenizerSpec
 
 SIZE = 32
 
@@ -221,6 +223,7 @@ def test_auto_divergence_threshold_is_the_tokenizer_ceiling_minus_the_margin():
   everywhere has PSNR 20 log10(255 / 8) = 30.07 dB, so the threshold is 30.07 - 6 dB."""
   class Off8:
     reconstruct = wm_lib.WorldModel.reconstruct  # decode(encode(x)) of the two below
+    spec = wm_lib.WorldModelSpec(1, 1, (8, 8), TokenizerSpec(), DiTSpec(latent_hw=(2, 2)))
 
     def encode(self, params, x):
       return jnp.asarray(x, jnp.float32)
@@ -234,6 +237,11 @@ def test_auto_divergence_threshold_is_the_tokenizer_ceiling_minus_the_margin():
   assert ceiling == pytest.approx(20 * np.log10(255 / 8), abs=1e-6) and thr == pytest.approx(ceiling - 6.0)
   f.divergence = "absolute"
   assert fidelity.divergence_threshold(f, frames, None) == (22.0, None)
+  # a "pixels" tokenizer is exact (no ceiling to subtract the margin from): "auto" is "absolute"
+  f.divergence = "auto"
+  exact = Off8()
+  exact.spec = wm_lib.WorldModelSpec(1, 1, (8, 8), TokenizerSpec(1, 3, 8, kind="pixels"), DiTSpec(latent_hw=(8, 8)))
+  assert fidelity.divergence_threshold(f, frames, lambda: (exact, {"tokenizer": None})) == (22.0, None)
 
 
 def test_change_fidelity_measures_how_much_of_the_true_change_a_frame_carries():

@@ -8,7 +8,8 @@ rendering of the same actions from the same state. The threshold is, with `filte
 those true terminal frames minus `filter.divergence_margin_db` (6 dB: an error RMS twice the
 tokenizer's own), so that "diverges" means "far worse than the latent space allows" at any
 world-model fidelity (an absolute 22 dB marks every clip of an early world model as divergent,
-leaving precision/recall/AUROC undefined).
+leaving precision/recall/AUROC undefined). A "pixels" tokenizer (tokenizer.kind) is exact, so its
+ceiling is no bar: "auto" then uses `filter.divergence_psnr` as "absolute" does.
 
 `ground_truth(...)` is filter.json's "ground_truth": world-model fidelity per frame index (PSNR/SSIM
 of Î_j vs the simulator's frame, and how much of the frame's true change from I_m it carries,
@@ -160,6 +161,8 @@ def divergence_threshold(f, true_terminal, wm_bundle, batch: int = 256) -> tuple
   if f.divergence == "absolute":
     return float(f.divergence_psnr), None
   wm, params = wm_bundle()
+  if wm.spec.tokenizer.kind == "pixels":  # an exact round trip (100 dB): no ceiling to measure from
+    return float(f.divergence_psnr), None
   ceiling = float(rollout.psnr(wm.reconstruct(params, true_terminal, batch), true_terminal).mean())
   return ceiling - float(f.divergence_margin_db), ceiling
 
