@@ -5,7 +5,9 @@ direction: the kept fraction and mean similarity per bin (issue 15's analysis of
   python bench/filter_phase.py --filter F.npz --plan P.npz   # e.g. a bench/results/ folder's files
 
 A pivot's phase is m / (the largest pivot planned in its episode + 1): the plans draw pivots over the
-whole demo, so with hundreds of clips a demo that is a close proxy for m / T. Prints one JSON object.
+whole demo, so with hundreds of clips a demo that is a close proxy for m / T. Where filter.npz holds
+the clips' PSNR against the simulator (runs on sim demos since 2026-12-20) each bin's mean is printed
+too: whether the clips a bin loses are worse, or only scored lower. Prints one JSON object.
 """
 
 from __future__ import annotations
@@ -17,8 +19,10 @@ import pathlib
 import numpy as np
 
 
-def phase_table(keep, similarity, episode, pivot, direction, bins: int = 4) -> dict:
-  """{"phase": [...], "direction": {...}} of kept fraction / mean similarity / clips per bin."""
+def phase_table(keep, similarity, episode, pivot, direction, bins: int = 4, truth=None) -> dict:
+  """{"phase": [...], "direction": {...}} of kept fraction / mean similarity / clips per bin; with
+  truth ({name: [N]}, e.g. filter.npz's true_terminal_psnr) also each one's mean per bin."""
+  truth = {k: np.asarray(v, np.float64) for k, v in (truth or {}).items()}
   keep, similarity = np.asarray(keep, bool), np.asarray(similarity, np.float64)
   episode, pivot, direction = np.asarray(episode), np.asarray(pivot), np.asarray(direction, np.float64)
   last = {e: pivot[episode == e].max() + 1 for e in np.unique(episode)}
@@ -29,7 +33,8 @@ def phase_table(keep, similarity, episode, pivot, direction, bins: int = 4) -> d
   def row(mask, **label):
     n = int(mask.sum())
     return {**label, "clips": n, "kept_fraction": round(float(keep[mask].mean()), 3) if n else None,
-            "similarity_mean": round(float(similarity[mask].mean()), 4) if n else None}
+            "similarity_mean": round(float(similarity[mask].mean()), 4) if n else None,
+            **{f"{k}_mean": round(float(v[mask].mean()), 3) if n else None for k, v in truth.items()}}
 
   out = {"clips": int(len(keep)), "kept": int(keep.sum()),
          "phase": [row(which == b, phase=[round(edges[b], 2), round(edges[b + 1], 2)]) for b in range(bins)],
@@ -60,7 +65,9 @@ def main(argv=None) -> dict:
   scores, plan = np.load(f), np.load(p)
   if len(scores["keep"]) != len(plan["pivot"]):
     ap.error(f"{f} scores {len(scores['keep'])} clips, {p} plans {len(plan['pivot'])}: not the same synthesis")
-  out = phase_table(scores["keep"], scores["similarity"], plan["episode"], plan["pivot"], plan["direction"], a.bins)
+  truth = {k: scores[k] for k in ("true_terminal_psnr", "true_recovery_psnr") if k in scores.files}
+  out = phase_table(scores["keep"], scores["similarity"], plan["episode"], plan["pivot"], plan["direction"], a.bins,
+                    truth)
   print(json.dumps(out))
   return out
 

@@ -36,6 +36,10 @@ def test_phase_table_matches_a_brute_force_count():
     assert row["kept_fraction"] == round(float(np.mean([keep[i] for i in idx])), 3)
     assert row["similarity_mean"] == round(float(np.mean([sim[i] for i in idx])), 4)
   assert sum(r["clips"] for r in out["direction"]["y"]) == len(keep)
+  psnr = 20 + sim  # any per-clip figure: its mean per bin, by brute force
+  with_truth = filter_phase.phase_table(keep, sim, episode, pivot, direction, bins=4, truth={"true_terminal_psnr": psnr})
+  idx = [i for i in range(len(keep)) if pivot[i] / length[i] < 0.25]
+  assert with_truth["phase"][0]["true_terminal_psnr_mean"] == round(float(np.mean([psnr[i] for i in idx])), 3)
   lo, hi = out["direction"]["x"][3]["range"]
   idx = [i for i in range(len(keep)) if lo <= direction[i, 0] < hi]
   assert out["direction"]["x"][3]["clips"] == len(idx)

@@ -170,6 +170,13 @@ def test_synthesize_and_filter_on_plane(plane_demos, tmp_path):
   corrupted = np.array([(i % 10) % 4 % 3 == 0 for i in range(24)])
   z = np.load(filt_dir / "filter.npz")
   np.testing.assert_array_equal(z["keep"], ~corrupted)  # the mean threshold removes exactly the noise
+  # each clip's PSNR against the simulator, by a plain numpy PSNR: exact (100 dB) where not corrupted
+  gen, tru = shards["frames"].astype(np.float64), shards["true_frames"].astype(np.float64)
+  mse_clip = ((gen - tru) ** 2).mean(axis=(2, 3, 4))  # [N, 2k]
+  psnr_clip = np.where(mse_clip > 0, 10 * np.log10(255.0 ** 2 / np.maximum(mse_clip, 1e-12)), 100.0)
+  np.testing.assert_allclose(z["true_terminal_psnr"], psnr_clip[:, -1], atol=1e-3)
+  np.testing.assert_allclose(z["true_recovery_psnr"], psnr_clip[:, 3:].mean(1), atol=1e-3)
+  assert (z["true_terminal_psnr"][~corrupted] == 100.0).all() and (z["true_terminal_psnr"][corrupted] < 30).all()
   assert summary["precision"] == 1.0 and summary["recall"] == 1.0
   rep = json.loads((filt_dir / "filter.json").read_text())
   fid = rep["ground_truth"]["fidelity"]

@@ -217,6 +217,14 @@ def figures(fig_dir, fid, cand) -> None:
     fig.savefig(fig_dir / "similarity_vs_psnr.png", dpi=100)
 
 
+def per_clip(frames, true_frames) -> dict[str, np.ndarray]:
+  """Each clip's PSNR (dB) against the simulator: "true_terminal_psnr" [N] (Î_2k) and
+  "true_recovery_psnr" [N] (the mean over Î_{k+1..2k}, the frames D_virtual keeps), for filter.npz."""
+  k = frames.shape[1] // 2
+  return {"true_terminal_psnr": rollout.psnr(frames[:, -1], true_frames[:, -1]).astype(np.float32),
+          "true_recovery_psnr": rollout.psnr(frames[:, k:], true_frames[:, k:]).mean(axis=1).astype(np.float32)}
+
+
 def ground_truth(config, frames, true_frames, real, keep, wm_bundle, fig_dir) -> dict:
   """filter.json's "ground_truth" for the clips' frames [N, 2k, H, W, 3], the simulator's
   true_frames, the real pivot frames [N, H, W, 3] and the filter's keep [N]; writes the figures."""

@@ -11,7 +11,8 @@ real labels only. `meta.num_recovery_frames` = k says where the recovery ends.
 reads synth_dir (aggregation/synthesis.py: plan.npz, shards/) and writes into out_dir:
   d_virtual/      RLDS dataset of the kept clips' recovery phases, source="virtual", meta: similarity,
                   pivot, direction, encoder, ... (omitted when no clip is kept)
-  filter.npz      similarity [N], keep [N] (for the encoder that filtered)
+  filter.npz      similarity [N], keep [N] (for the encoder that filtered); with sim demos also each
+                  clip's PSNR against the simulator (true_terminal_psnr, true_recovery_psnr [N])
   filter.json     encoder, threshold statistics and, for sim demos, the ground-truth evaluation
                   (aggregation/fidelity.py)
   figures/        fidelity.png, similarity_vs_psnr.png (with ground truth)
@@ -121,7 +122,8 @@ def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
   keep, stats = filtering.filter_clips(sim, f.threshold, quantile=f.quantile, value=f.value,
                                       groups=clip_groups(f, demos, plan))
   check_kept(keep, f)
-  workdir.write_npz(out_dir / SCORES_FILE, similarity=sim, keep=keep)
+  truth = fidelity.per_clip(frames, shards["true_frames"]) if "true_frames" in shards else {}
+  workdir.write_npz(out_dir / SCORES_FILE, similarity=sim, keep=keep, **truth)
 
   virtual = virtual_episodes(demos, plan, frames, np.flatnonzero(keep), continuation=s.continuation_steps,
                              similarity=sim, encoder=name)
