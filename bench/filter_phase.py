@@ -4,8 +4,11 @@ direction: the kept fraction and mean similarity per bin (issue 15's analysis of
   python bench/filter_phase.py WORKDIR                       # <WORKDIR>/filter/filter.npz, synthesize/plan.npz
   python bench/filter_phase.py --filter F.npz --plan P.npz   # e.g. a bench/results/ folder's files
 
-A pivot's phase is m / (the largest pivot planned in its episode + 1): the plans draw pivots over the
-whole demo, so with hundreds of clips a demo that is a close proxy for m / T. Where filter.npz holds
+A pivot's phase is m / T, T its demo's length, as `filter.groups=phase` bins it. The plans draw pivots
+uniformly from [context - 1, T - 1 - continuation] (corrective.pivot_range, synthesis.continuation_steps),
+so with hundreds of clips a demo T = the largest pivot planned in it + 1 + continuation; that is what is
+used (continuation read from WORKDIR/config.json, or --continuation). Without it (--continuation -1)
+the phase is m / (the largest pivot + 1), the pivots' own range. Where filter.npz holds
 the clips' PSNR against the simulator (runs on sim demos since 2026-12-20) each bin's mean is printed
 too: whether the clips a bin loses are worse, or only scored lower. Prints one JSON object.
 """
@@ -19,13 +22,13 @@ import pathlib
 import numpy as np
 
 
-def phase_table(keep, similarity, episode, pivot, direction, bins: int = 4, truth=None) -> dict:
+def phase_table(keep, similarity, episode, pivot, direction, bins: int = 4, truth=None, continuation: int = -1) -> dict:
   """{"phase": [...], "direction": {...}} of kept fraction / mean similarity / clips per bin; with
   truth ({name: [N]}, e.g. filter.npz's true_terminal_psnr) also each one's mean per bin."""
   truth = {k: np.asarray(v, np.float64) for k, v in (truth or {}).items()}
   keep, similarity = np.asarray(keep, bool), np.asarray(similarity, np.float64)
   episode, pivot, direction = np.asarray(episode), np.asarray(pivot), np.asarray(direction, np.float64)
-  last = {e: pivot[episode == e].max() + 1 for e in np.unique(episode)}
+  last = {e: pivot[episode == e].max() + 1 + max(continuation, 0) for e in np.unique(episode)}
   phase = pivot / np.array([last[e] for e in episode], np.float64)
   edges = np.linspace(0.0, 1.0, bins + 1)
   which = np.clip(np.digitize(phase, edges[1:-1]), 0, bins - 1)
@@ -37,6 +40,7 @@ def phase_table(keep, similarity, episode, pivot, direction, bins: int = 4, trut
             **{f"{k}_mean": round(float(v[mask].mean()), 3) if n else None for k, v in truth.items()}}
 
   out = {"clips": int(len(keep)), "kept": int(keep.sum()),
+         "phase_of": "the demo (T = last planned pivot + 1 + continuation)" if continuation >= 0 else "the pivots' range",
          "phase": [row(which == b, phase=[round(edges[b], 2), round(edges[b + 1], 2)]) for b in range(bins)],
          "direction": {}}
   for axis, name in enumerate("xyz"):
@@ -52,9 +56,15 @@ def main(argv=None) -> dict:
   ap.add_argument("--filter", help="filter.npz (similarity, keep)")
   ap.add_argument("--plan", help="plan.npz (episode, pivot, direction)")
   ap.add_argument("--bins", type=int, default=4)
+  ap.add_argument("--continuation", type=int, default=None,
+                  help="synthesis.continuation_steps of the run (default: WORKDIR/config.json's; -1: the pivots' range)")
   a = ap.parse_args(argv)
+  continuation = a.continuation
   if a.workdir:
     f, p = pathlib.Path(a.workdir) / "filter" / "filter.npz", pathlib.Path(a.workdir) / "synthesize" / "plan.npz"
+    cfg = pathlib.Path(a.workdir) / "config.json"
+    if continuation is None and cfg.exists():
+      continuation = int(json.loads(cfg.read_text())["synthesis"]["continuation_steps"])
   elif a.filter and a.plan:
     f, p = pathlib.Path(a.filter), pathlib.Path(a.plan)
   else:
@@ -66,8 +76,10 @@ def main(argv=None) -> dict:
   if len(scores["keep"]) != len(plan["pivot"]):
     ap.error(f"{f} scores {len(scores['keep'])} clips, {p} plans {len(plan['pivot'])}: not the same synthesis")
   truth = {k: scores[k] for k in ("true_terminal_psnr", "true_recovery_psnr") if k in scores.files}
+  if continuation is None:
+    ap.error("give --continuation (the run's synthesis.continuation_steps, or -1 for the pivots' range)")
   out = phase_table(scores["keep"], scores["similarity"], plan["episode"], plan["pivot"], plan["direction"], a.bins,
-                    truth)
+                    truth, continuation)
   print(json.dumps(out))
   return out
 

@@ -50,9 +50,20 @@ def test_command_reads_the_files_and_refuses_a_mismatch(tmp_path, capsys):
   keep, sim, episode, pivot, direction, _ = _synthetic()
   np.savez(tmp_path / "filter.npz", keep=keep, similarity=sim)
   np.savez(tmp_path / "plan.npz", episode=episode, pivot=pivot, direction=direction)
-  got = filter_phase.main(["--filter", str(tmp_path / "filter.npz"), "--plan", str(tmp_path / "plan.npz")])
-  assert json.loads(capsys.readouterr().out) == got
+  files = ["--filter", str(tmp_path / "filter.npz"), "--plan", str(tmp_path / "plan.npz")]
+  with pytest.raises(SystemExit):  # files alone do not say the run's continuation
+    filter_phase.main(files)
+  assert "--continuation" in capsys.readouterr().err
+  got = filter_phase.main(files + ["--continuation", "-1"])
+  assert json.loads(capsys.readouterr().out) == got and got["phase_of"] == "the pivots' range"
+  # with the run's continuation c the demo is T = last pivot + 1 + c long: pivot 30 of a 40-step
+  # episode's range (T = 40 + 10) is in the third quarter, not the fourth
+  shifted = filter_phase.main(files + ["--continuation", "10"])
+  capsys.readouterr()
+  T = np.array([40, 55, 70])[episode] + 10
+  assert [r["clips"] for r in shifted["phase"]] == [int(((4 * pivot) // T == b).sum()) for b in range(4)]
   np.savez(tmp_path / "short.npz", episode=episode[:10], pivot=pivot[:10], direction=direction[:10])
   with pytest.raises(SystemExit):
-    filter_phase.main(["--filter", str(tmp_path / "filter.npz"), "--plan", str(tmp_path / "short.npz")])
+    filter_phase.main(["--filter", str(tmp_path / "filter.npz"), "--plan", str(tmp_path / "short.npz"),
+                       "--continuation", "0"])
   assert "not the same synthesis" in capsys.readouterr().err

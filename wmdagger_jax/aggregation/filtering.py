@@ -7,9 +7,9 @@ threshold: below-average clips are discarded), "quantile" (`filter.quantile` of 
 "fixed" (`filter.value`) or "none" (keep all: the "w/o Filter" ablation). A clip is kept when
 similarity >= threshold. With `filter.groups = "phase"` (a departure from the paper) the threshold is
 computed within each group of clips whose pivot lies in the same 1/`filter.phase_bins` of its demo
-(`phase_groups`): on 5-shot push the shared above-mean threshold kept 5 % of the clips pivoting in a
-demo's first quarter and 91 % of those in its third (RESULTS.md), because the frames of the approach
-score lower whatever their fidelity; per phase, each part of the task keeps its better clips.
+(`phase_groups`): on 5-shot push the shared above-mean threshold kept 17.5 % of the clips pivoting in
+a demo's first quarter and 91 % of those in its second (RESULTS.md), though few of them truly diverged:
+the frames of the approach score lower. Per phase, each part of the task keeps its better clips.
 
 Encoders (`filter.encoder`): "dinov2" (CLS token of DINOv2 ViT-S/14, the paper's; needs the user's
 `filter.dinov2_weights`), and fallbacks usable without downloaded weights:
