@@ -26,5 +26,7 @@ def get_config(arg=None):
   # the packaged config of each task (wmdagger_jax/configs/)
   c.bases = {**{task: task for task in tasks}, "pick_place_unseen": "pick_place"}
   c.settings = {"pick_place_unseen": {"sim": {"task": "pick_place"}, "eval": {"objects": "unseen"}}}
-  c.overrides = {"eval": {"methods": "bc,dmd,wm_dagger" if variant == "gpu" else "bc,wm_dagger"}}
+  # w/o Filter beside the paper's WM-DAgger: on 5-shot push the paper's filter cost 16.8 of the 19.9
+  # points the world model's clips gave (RESULTS.md, 2026-12-20); one more policy a cell (about 45 s on a GPU)
+  c.overrides = {"eval": {"methods": "bc,dmd,wm_dagger,wm_dagger_no_filter" if variant == "gpu" else "bc,wm_dagger"}}
   return c
