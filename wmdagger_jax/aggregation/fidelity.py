@@ -221,8 +221,8 @@ def per_clip(frames, true_frames) -> dict[str, np.ndarray]:
   """Each clip's PSNR (dB) against the simulator: "true_terminal_psnr" [N] (Î_2k) and
   "true_recovery_psnr" [N] (the mean over Î_{k+1..2k}, the frames D_virtual keeps), for filter.npz."""
   k = frames.shape[1] // 2
-  return {"true_terminal_psnr": rollout.psnr(frames[:, -1], true_frames[:, -1]).astype(np.float32),
-          "true_recovery_psnr": rollout.psnr(frames[:, k:], true_frames[:, k:]).mean(axis=1).astype(np.float32)}
+  ps = rollout.psnr(frames[:, k:], true_frames[:, k:])  # [N, k]: one pass, the terminal frame is its last
+  return {"true_terminal_psnr": ps[:, -1].astype(np.float32), "true_recovery_psnr": ps.mean(axis=1).astype(np.float32)}
 
 
 def ground_truth(config, frames, true_frames, real, keep, wm_bundle, fig_dir) -> dict:
