@@ -21,6 +21,8 @@ import pathlib
 
 import numpy as np
 
+from wmdagger_jax.aggregation import filtering
+
 
 def phase_table(keep, similarity, episode, pivot, direction, bins: int = 4, truth=None, continuation: int = -1) -> dict:
   """{"phase": [...], "direction": {...}} of kept fraction / mean similarity / clips per bin; with
@@ -29,9 +31,8 @@ def phase_table(keep, similarity, episode, pivot, direction, bins: int = 4, trut
   keep, similarity = np.asarray(keep, bool), np.asarray(similarity, np.float64)
   episode, pivot, direction = np.asarray(episode), np.asarray(pivot), np.asarray(direction, np.float64)
   last = {e: pivot[episode == e].max() + 1 + max(continuation, 0) for e in np.unique(episode)}
-  phase = pivot / np.array([last[e] for e in episode], np.float64)
+  which = filtering.phase_groups(pivot, np.array([last[e] for e in episode]), bins)  # the filter's own bins
   edges = np.linspace(0.0, 1.0, bins + 1)
-  which = np.clip(np.digitize(phase, edges[1:-1]), 0, bins - 1)
 
   def row(mask, **label):
     n = int(mask.sum())
