@@ -18,6 +18,7 @@ import os
 
 import numpy as np
 
+from wmdagger_jax import workdir
 from wmdagger_jax.aggregation.rollout import psnr
 
 
@@ -43,8 +44,7 @@ def main(argv=None):
          "wm_mirror": psnr(mirror(wm), rec).mean(0).round(2).tolist()}
   print(json.dumps(res))
   if a.out:
-    with open(a.out, "w") as f:
-      json.dump(res, f, indent=1)
+    workdir.write_json(a.out, res, indent=1)
   return res
 
 

@@ -23,7 +23,7 @@ import numpy as np
 from flax import nnx
 
 from wmdagger_jax import configs as wm_configs
-from wmdagger_jax import geometry
+from wmdagger_jax import geometry, workdir
 from wmdagger_jax.aggregation import corrective, filtering, rollout
 from wmdagger_jax.models import dinov2
 from wmdagger_jax.models import tokenizer as tok
@@ -131,8 +131,7 @@ def main(argv=None) -> dict:
     res.update(time_replay(config, plan.actions))
   print(json.dumps(res))  # one line, as every `python -m wmdagger_jax.bench` figure
   if args.out:
-    with open(args.out, "w") as f:
-      json.dump(res, f, indent=2)
+    workdir.write_json(args.out, res)
   return res
 
 
