@@ -4,7 +4,8 @@
 # returns what finished). Stops starting new benchmarks SECONDS after it began.
 #   bash bench/gpu_throughput.sh SECONDS [TAG ...]
 # TAGs pick benchmarks and their order (default: all but policy_latency and wm_attn, in this order): wm, wm_xla,
-# dinov2, policy, sim, wm_b128, wm_d4, wm_sample, wm_w768; policy_latency is policy without the evaluate
+# dinov2, policy, sim, wm_b128, wm_d4, wm_sample, wm_w768; dinov2 / dinov2_b2048 time cuDNN (auto) and XLA attention
+# at batch 512 / 2048; policy_latency is policy without the evaluate
 # harness; wm_attn times JAX's attention, models/layers.xla_attention and cuDNN's in turn in one process;
 # sim_norender / sim_sub5 split the sim's step into physics and render (no render; half the substeps);
 # synthesis times the plan, the world-model rollout, the filter's encoders and the simulator's replay at the gpu config;
@@ -34,7 +35,8 @@ declare -A B=(
   [wm_profile]="150 world_model --size gpu --skip-sample --steps 20 --attention-impl cudnn --profile /tmp/wm_profile"
   [wm_profile_xla]="150 world_model --size gpu --skip-sample --steps 20 --attention-impl xla --profile /tmp/wm_profile_xla"
   [wm_attn]="240 world_model --size gpu --skip-sample --steps 40 --attention-impl jax,xla,cudnn --rounds 2"
-  [dinov2]="60 dinov2 --batch 512 --dtype bfloat16 float32"
+  [dinov2]="90 dinov2 --batch 512 --dtype bfloat16 float32 --attention-impl auto,xla"
+  [dinov2_b2048]="90 dinov2 --batch 2048 --dtype bfloat16 --attention-impl auto,xla"
   [policy]="150 policy --config push:gpu --batch 256 --episodes 256"
   [policy_latency]="60 policy --config push:gpu --batch 256"
   [sim]="120 sim --envs 4096 --steps 50"

@@ -5,7 +5,7 @@
   python -m wmdagger_jax.bench synthesis   --config push:gpu --num_clips 1500   (synthesis + filter)
   python -m wmdagger_jax.bench sim         --task push --envs 1024 4096 --image 64 --steps 50
   python -m wmdagger_jax.bench policy      --config push:gpu [--batch 256]
-  python -m wmdagger_jax.bench dinov2      [--batch 256] [--dtype bfloat16]
+  python -m wmdagger_jax.bench dinov2      [--batch 256] [--dtype bfloat16] [--attention-impl auto,xla]
 
 world_model is self-contained (no tfds / mujoco / ml_collections import): random latents and random
 valid actions.
@@ -41,7 +41,7 @@ from flax import nnx
 
 from wmdagger_jax import geometry, parallel, profiling
 from wmdagger_jax.data import windows
-from wmdagger_jax.models import dinov2
+from wmdagger_jax.models import dinov2, layers
 from wmdagger_jax.models.dit import DiTSpec, VideoDiT, count_params, flops_per_clip
 from wmdagger_jax.models.tokenizer import LatentStats, TokenizerSpec
 from wmdagger_jax.models.world_model import WorldModel, WorldModelSpec, flow_training_loss
@@ -256,10 +256,12 @@ def bench_policy(config_spec: str, batch: int = 256, calls: int = 200, episodes:
   return out
 
 
-def bench_dinov2(batch: int = 256, dtype: str = "float32", steps: int = 10, image: int = 64) -> dict:
+def bench_dinov2(batch: int = 256, dtype: str = "float32", steps: int = 10, image: int = 64,
+                 attention_impl: str | None = "auto") -> dict:
   """Images/s of DINOv2 ViT-S/14 at 224 px (random weights) on uint8 frames of `image` px (resized
-  inside, as the filter does)."""
-  cfg = dinov2.Dinov2Config(dtype=dtype)
+  inside, as the filter does), with the attention `attention_impl` (layers.attention_implementation:
+  "auto" is cuDNN's on a GPU in bf16; None is JAX's own default)."""
+  cfg = dinov2.Dinov2Config(dtype=dtype, attention_impl=attention_impl)
   graphdef, state = nnx.split(dinov2.Dinov2(cfg, rngs=nnx.Rngs(0)))
   frames = jnp.asarray(np.random.default_rng(0).integers(0, 256, (batch, image, image, 3), dtype=np.uint8))
   fn = jax.jit(dinov2.embed_fn, static_argnums=0)
@@ -267,7 +269,9 @@ def bench_dinov2(batch: int = 256, dtype: str = "float32", steps: int = 10, imag
   jax.block_until_ready(fn(graphdef, state, frames))
   first = time.perf_counter() - t0
   sec = _time(lambda: fn(graphdef, state, frames), steps)
-  return {"dtype": dtype, "batch": batch, "image": image, "images_per_s": batch / sec, "first_call_s": first}
+  resolved = layers.attention_implementation(attention_impl, jnp.dtype(dtype), cfg.hidden_size // cfg.num_heads)
+  return {"dtype": dtype, "attention_impl": attention_impl or "jax", "resolved": resolved or "jax", "batch": batch,
+          "image": image, "images_per_s": batch / sec, "first_call_s": first}
 
 
 COMMANDS = ("world_model", "synthesis", "sim", "policy", "dinov2")
@@ -308,6 +312,9 @@ def _main_other(argv):
   ap.add_argument("--batch", type=int, default=256)
   ap.add_argument("--episodes", type=int, default=0)
   ap.add_argument("--dtype", nargs="+", default=["float32", "bfloat16"])
+  ap.add_argument("--attention-impl", type=_attention_impls, default=["auto"],
+                  help="dinov2: comma-separated attention implementations, each timed per --dtype "
+                       f"({', '.join(ATTENTION_IMPLS)}; 'jax' is JAX's own default)")
   a = ap.parse_args(argv)
   dev = jax.devices()[0]
   print(f"device: {dev.platform} {getattr(dev, 'device_kind', '')} x{jax.device_count()}, jax {jax.__version__}")
@@ -316,7 +323,7 @@ def _main_other(argv):
   elif a.what == "policy":
     res = [bench_policy(a.config, a.batch, episodes=a.episodes)]
   else:
-    res = [bench_dinov2(a.batch, dt) for dt in a.dtype]
+    res = [bench_dinov2(a.batch, dt, attention_impl=_impl_arg(impl)) for dt in a.dtype for impl in a.attention_impl]
   for r in res:
     print(json.dumps({"what": a.what, "device": getattr(dev, "device_kind", dev.platform), **r}), flush=True)
   return res

@@ -205,3 +205,26 @@ def test_bfloat16_compute_keeps_the_embeddings():
   cos = (a * b).sum(-1) / np.linalg.norm(a, axis=-1) / np.linalg.norm(b, axis=-1)
   assert cos.min() > 0.999, cos
   assert not np.array_equal(a, b)  # it did compute in bf16
+
+
+@pytest.mark.parametrize("impl", ["auto", "xla", None])
+def test_attention_matches_numpy_softmax_attention(impl):
+  """The DINOv2 attention through the shared attention path (layers.dot_product_attention: "auto" is
+  cuDNN's on a GPU in 16 bits, XLA's here; None is JAX's own default) against a numpy reference of
+  softmax(q k^T / sqrt(Dh)) v per head, from the module's own weights (float64)."""
+  cfg = dinov2.Dinov2Config(hidden_size=64, num_heads=4, attention_impl=impl)
+  attn = dinov2.Attention(cfg, nnx.Rngs(3))
+  for i, lin in enumerate((attn.query, attn.key, attn.value, attn.out)):  # non-zero biases (nnx's are 0)
+    lin.bias.value = jax.random.normal(jax.random.key(i), lin.bias.value.shape)
+  x = np.random.default_rng(0).normal(size=(2, 11, 64)).astype(np.float32)
+  got = np.asarray(attn(jnp.asarray(x)))
+  w = lambda lin: (np.asarray(lin.kernel.value, np.float64), np.asarray(lin.bias.value, np.float64))  # noqa: E731
+  proj = lambda lin, y: y @ w(lin)[0] + w(lin)[1]  # noqa: E731
+  heads = lambda y: y.reshape(2, 11, 4, 16).transpose(0, 2, 1, 3)  # noqa: E731  [B, H, N, Dh]
+  q, k, v = (heads(proj(lin, x.astype(np.float64))) for lin in (attn.query, attn.key, attn.value))
+  s = q @ k.transpose(0, 1, 3, 2) / np.sqrt(16)
+  p = np.exp(s - s.max(-1, keepdims=True))
+  p /= p.sum(-1, keepdims=True)
+  want = proj(attn.out, (p @ v).transpose(0, 2, 1, 3).reshape(2, 11, 64))
+  np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+  assert np.abs(want).max() > 0.1  # the reference is not trivially small

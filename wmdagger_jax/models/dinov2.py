@@ -15,11 +15,12 @@ Functional use (docs/DESIGN.md): `graphdef, state = nnx.split(model)` once, then
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
+
+from wmdagger_jax.models import layers
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -37,6 +38,7 @@ class Dinov2Config:
   num_registers: int = 0      # 4 for the with-registers variant
   layer_norm_eps: float = 1e-6
   dtype: str = "float32"      # compute dtype ("bfloat16" on a GPU: ~2x the images/s); parameters stay float32
+  attention_impl: str = "auto"  # layers.attention_implementation: cuDNN's flash attention on a GPU in 16 bits
 
   @property
   def grid(self) -> int:
@@ -56,6 +58,7 @@ class Attention(nnx.Module):
   def __init__(self, cfg: Dinov2Config, rngs: nnx.Rngs):
     d = cfg.hidden_size
     self.num_heads = cfg.num_heads
+    self.implementation = cfg.attention_impl
     dt = cfg.dtype
     self.query, self.key, self.value = _dense(d, d, rngs, dt), _dense(d, d, rngs, dt), _dense(d, d, rngs, dt)
     self.out = _dense(d, d, rngs, dt)
@@ -65,9 +68,8 @@ class Attention(nnx.Module):
     h = self.num_heads
     split = lambda y: y.reshape(b, n, h, d // h)  # noqa: E731
     q, k, v = split(self.query(x)), split(self.key(x)), split(self.value(x))
-    logits = jnp.einsum("bqhd,bkhd->bhqk", q, k) / math.sqrt(d // h)
-    w = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(v.dtype)
-    return self.out(jnp.einsum("bhqk,bkhd->bqhd", w, v).reshape(b, n, d))
+    impl = layers.attention_implementation(self.implementation, q.dtype, d // h)
+    return self.out(layers.dot_product_attention(q, k, v, impl).reshape(b, n, d))
 
 
 class Block(nnx.Module):
