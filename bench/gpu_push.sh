@@ -15,19 +15,29 @@ python - <<'PY' | tee "$OUT/device.txt"
 import jax; d = jax.devices()[0]
 print("device:", d.platform, d.device_kind, "x", jax.device_count(), "jax", jax.__version__)
 PY
+# small artefacts back as one archive (the device tool returns files of at most 16 MB): summaries,
+# reports, figures, the plan and the filter's similarities (for analysis here); no videos, datasets,
+# checkpoints, parameters or shards. Written anew every 30 s while the pipeline runs (through a temporary
+# name, so the archive in $OUT is always a whole one): a call the device tool stops before this script
+# ends still returns the stages that finished.
+snapshot() {
+  mkdir -p "$W"
+  (cd "$W" && find . -type f \( -name '*.json' -o -name '*.jsonl' -o -name '*.md' -o -name '*.png' \
+     -o -name '*.txt' -o -name 'plan.npz' -o -name 'filter.npz' \) -size -8M \
+     -not -path '*/checkpoints/*' -not -path '*/ckpt/*' -not -path '*/params/*' -not -path '*/shards/*' \
+     -not -path '*/demos/*' -not -path '*/play/*' -not -path '*/d_virtual/*' | tar -czf "$OUT/.run.tgz.part" -T - ) \
+    && mv -f "$OUT/.run.tgz.part" "$OUT/run.tgz"
+}
+( while sleep 30; do snapshot 2>/dev/null; done ) &
+snapper=$!
 start=$(date +%s)
 timeout "$LIMIT" python -m wmdagger_jax.train --config push:gpu --workdir "$W" "$@" \
   > >(tee "$OUT/train.log" | grep --line-buffered -v "it/s]$" | tail -c 20000) 2> "$OUT/train.err"
 rc=$?
+kill "$snapper" 2>/dev/null; wait "$snapper" 2>/dev/null
 echo "rc=$rc wall=$(( $(date +%s) - start ))s" | tee -a "$OUT/train.log"
 tail -c 6000 "$OUT/train.err"
-# small artefacts back as one archive (the device tool returns files of at most 16 MB): summaries,
-# reports, figures, the plan and the filter's similarities (for analysis here); no videos, datasets,
-# checkpoints, parameters or shards
-(cd "$W" && find . -type f \( -name '*.json' -o -name '*.jsonl' -o -name '*.md' -o -name '*.png' \
-   -o -name '*.txt' -o -name 'plan.npz' -o -name 'filter.npz' \) -size -8M \
-   -not -path '*/checkpoints/*' -not -path '*/ckpt/*' -not -path '*/params/*' -not -path '*/shards/*' \
-   -not -path '*/demos/*' -not -path '*/play/*' -not -path '*/d_virtual/*' | tar -czf "$OUT/run.tgz" -T - )
+snapshot
 ls -la "$OUT/run.tgz"
 for f in "$W"/*/_stage.json; do python -c "
 import json,sys; d=json.load(open('$f')); print('$f'.split('/')[-2], round(d.get('seconds',0),1), json.dumps(d.get('summary',{}))[:600])"; done
