@@ -33,6 +33,7 @@ for variant in "$@"; do
     [ -f "$W/$s/_stage.json" ] && cp "$W/$s/_stage.json" "/tmp/levers/$tag/${s}_stage.json"
   done
   cp "$W"/report/*.json "$W"/report/*.md "$W"/filter/filter.npz "$W"/filter/filter.json "$W"/policy/methods.json \
+     "$W"/evaluate/results.json \
      "/tmp/levers/$tag/" 2>/dev/null
   tar -czf "$OUT/levers.tgz" -C /tmp levers
 done

@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from report_cases import synthetic_report
@@ -91,3 +92,31 @@ def test_sweep_plot_draws_the_paper_curves(tmp_path):
   ref = plots.plot_sweep("demos", sweep, tmp_path / "ref.png", xlabel="demos", paper=paper.PUSH_DEMOS)
   a, b = cv2.imread(str(plain)), cv2.imread(str(ref))
   assert a.shape == b.shape and (a != b).any(axis=-1).mean() > 0.01  # two more curves and legend rows
+
+
+def test_paired_section_against_bc_on_the_same_episodes(tmp_path):
+  """report.json's "paired" from evaluate/results.json's per-episode flags: each method against BC,
+  the 2 x 2 counts by numpy, the p-value by scipy's exact binomial test of the discordant split, and
+  the row in report.md; no section without BC, none for a method on other episodes."""
+  scipy_stats = pytest.importorskip("scipy.stats")
+  rng = np.random.default_rng(1)
+  flags = {"bc": rng.random(64) < 0.4, "wm_dagger": rng.random(64) < 0.7, "oracle_wm": rng.random(64) < 0.8}
+  results = {"methods": {m: {"success": f.tolist(), "length": [10] * 64} for m, f in flags.items()}}
+  results["methods"]["dmd"] = {"success": [True] * 10, "length": [5] * 10}  # other episodes: left out
+  paired = report.paired_section(results)
+  assert paired["reference"] == "bc" and sorted(paired["methods"]) == ["oracle_wm", "wm_dagger"]
+  for m in ("wm_dagger", "oracle_wm"):
+    a, b, c = flags[m], flags["bc"], paired["methods"][m]
+    assert (c["a_only"], c["b_only"], c["both"], c["neither"]) == (
+        int(np.sum(a & ~b)), int(np.sum(~a & b)), int(np.sum(a & b)), int(np.sum(~a & ~b)))
+    want = scipy_stats.binomtest(c["a_only"], c["a_only"] + c["b_only"], 0.5).pvalue
+    assert c["p_value"] == pytest.approx(want, rel=1e-12)
+  assert report.paired_section({"methods": {"wm_dagger": results["methods"]["wm_dagger"]}}) == {}
+  rep = synthetic_report()
+  rep["paired"] = paired
+  text = report.write_report(rep, tmp_path)[1].read_text()
+  c = paired["methods"]["wm_dagger"]
+  row = next(l for l in text.splitlines() if l.startswith("| WM-DAgger (ours) | ") and "points" in l)
+  assert row == (f"| WM-DAgger (ours) | {c['a_only']} | {c['b_only']} | {c['both']} | {c['neither']} | "
+                 f"{100 * c['difference']:+.1f} points | {c['p_value']:.2g} |")
+  assert "## Paired with Standard BC (the same initial states)" in text

@@ -1,5 +1,6 @@
 """Wilson interval vs an independent closed form (quadratic root solve) and vs scipy."""
 
+import itertools
 import math
 
 import numpy as np
@@ -54,3 +55,31 @@ def test_errors_and_summary():
   s = stats.success_summary([True, False, True, True])
   assert s["successes"] == 3 and s["n_episodes"] == 4 and s["success_rate"] == 0.75
   assert s["ci95"] == list(stats.wilson_interval(3, 4))
+
+
+@pytest.mark.parametrize("k,n", [(0, 0), (0, 1), (3, 10), (7, 10), (5, 10), (12, 51), (40, 51), (0, 30)])
+def test_two_sided_binomial_matches_scipy(k, n):
+  """The exact McNemar p-value's binomial tail against scipy.stats.binomtest(k, n, 0.5) (two-sided)."""
+  scipy_stats = pytest.importorskip("scipy.stats")
+  want = 1.0 if n == 0 else scipy_stats.binomtest(k, n, 0.5).pvalue
+  assert stats.binomial_two_sided_half(k, n) == pytest.approx(want, rel=1e-12, abs=1e-15)
+
+
+def test_paired_comparison_counts_and_mcnemar_by_brute_force():
+  """The 2 x 2 table counted by brute force over random paired flags, and the p-value equal to the
+  fraction of the 2^d sign assignments of the d discordant episodes at least as lopsided (the exact
+  McNemar test written out: each discordant episode is a fair coin under the null)."""
+  rng = np.random.default_rng(0)
+  for n in (1, 7, 16):
+    a, b = rng.random(n) < 0.6, rng.random(n) < 0.4
+    r = stats.paired_comparison(a.tolist(), b.tolist())
+    assert (r["both"], r["a_only"], r["b_only"], r["neither"]) == (
+        int(np.sum(a & b)), int(np.sum(a & ~b)), int(np.sum(~a & b)), int(np.sum(~a & ~b)))
+    assert r["difference"] == pytest.approx(a.mean() - b.mean())
+    d = r["a_only"] + r["b_only"]
+    dev = abs(r["a_only"] - d / 2)
+    signs = np.array(list(itertools.product([0, 1], repeat=d))).reshape(-1, d)
+    want = float(np.mean(np.abs(signs.sum(1) - d / 2) >= dev - 1e-12)) if d else 1.0
+    assert r["p_value"] == pytest.approx(want, rel=1e-12)
+  with pytest.raises(ValueError, match="same episodes"):
+    stats.paired_comparison([True, False], [True])

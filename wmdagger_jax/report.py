@@ -7,6 +7,8 @@ report.json:
    "methods": {method: {"success_rate", "ci95": [lo, hi], "successes", "n_episodes", "train": {...}}},
    "stages": {stage: summary of its _stage.json} (tokenizer, world_model, synthesize, filter, ...),
    "sweeps": {"demos" | "samples" | ...: {method: [{"x", "success_rate", "ci95", "n_episodes"}]}},
+   "paired": {"reference": "bc", "methods": {method: stats.paired_comparison(method, reference)}}
+             (every method evaluated on the same episodes as the reference; {} without the reference),
    "videos": {"rollouts": {method: [relpath]}, "synthesis": [relpath]}}
 
 `build_report(config, workdir, out_dir)` gathers a run directory's results (rundir.py) into
@@ -187,6 +189,7 @@ def render_markdown(report: dict, out_dir) -> str:
     abl_ref = ref if any(m in ref[0] and methods_registry.REGISTRY[m].table == "ablation" for m in ablation) \
         else ({}, "")
     lines += success_table(methods, ablation, "Ablations", paper=abl_ref)
+  lines += paired_table(report.get("paired") or {})
   for axis, sweep in (report.get("sweeps") or {}).items():
     if not sweep:
       continue
@@ -313,6 +316,36 @@ def _copy_media(run: RunDir, out_dir: pathlib.Path) -> dict:
   return media
 
 
+PAIRED_REFERENCE = "bc"
+
+
+def paired_section(results: dict, reference: str = PAIRED_REFERENCE) -> dict:
+  """report.json's "paired": each method against `reference` on the same episodes (evaluate/results.json's
+  per-episode flags, one initial state per index for every method: stats.paired_comparison); {} when
+  the reference was not evaluated."""
+  flags = {m: r["success"] for m, r in results.get("methods", {}).items()}
+  if reference not in flags:
+    return {}
+  return {"reference": reference,
+          "methods": {m: stats.paired_comparison(f, flags[reference]) for m, f in flags.items()
+                      if m != reference and len(f) == len(flags[reference])}}
+
+
+def paired_table(paired: dict) -> list[str]:
+  """report.md's paired comparisons (empty without them)."""
+  if not paired or not paired.get("methods"):
+    return []
+  ref = methods_registry.label(paired["reference"])
+  lines = [f"## Paired with {ref} (the same initial states)", "",
+           f"Episodes only this method solves, only {ref} solves, and the exact McNemar p-value of that split "
+           "(episodes both solve or both fail say nothing about which is better).", "",
+           f"| Method | only this | only {ref} | both | neither | difference | McNemar p |", "|---|---:|---:|---:|---:|---:|---:|"]
+  for m, c in paired["methods"].items():
+    lines.append(f"| {methods_registry.label(m)} | {c['a_only']} | {c['b_only']} | {c['both']} | {c['neither']} | "
+                 f"{100 * c['difference']:+.1f} points | {c['p_value']:.2g} |")
+  return lines + [""]
+
+
 def build_report(config, root, out_dir, log_clip=None) -> dict:
   """The report.json dict of the run directory `root` (videos/figures copied under out_dir);
   log_clip(i, frames) receives each synthesised-vs-true clip."""
@@ -331,8 +364,8 @@ def build_report(config, root, out_dir, log_clip=None) -> dict:
   return {"task": config.sim.task, "variant": config.variant, "name": config.name,
           "num_demos": int(config.data.num_demos), "objects": wm_config.eval_objects(config),
           "num_episodes": results.get("num_episodes"), "eval_seed": results.get("seed"),
-          "methods": methods, "stages": stages, "fidelity": load_fidelity(run), "sweeps": load_sweeps(run.root),
-          "videos": videos}
+          "methods": methods, "paired": paired_section(results), "stages": stages, "fidelity": load_fidelity(run),
+          "sweeps": load_sweeps(run.root), "videos": videos}
 
 
 def copy_to_workdir(rep: dict, root, md_dir=None) -> None:

@@ -1,0 +1,47 @@
+"""bench/paired.py: methods of several runs paired on the same episodes, against numpy counts; it
+refuses runs whose episodes start from other initial states."""
+
+import json
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "bench"))
+import paired  # noqa: E402
+
+
+def _write(path, flags, seed=12345):
+  path.parent.mkdir(parents=True, exist_ok=True)
+  n = len(next(iter(flags.values())))
+  path.write_text(json.dumps({"seed": seed, "num_episodes": n, "methods": {
+      m: {"success": [bool(x) for x in f], "length": [1] * n} for m, f in flags.items()}}))
+  return path
+
+
+def test_cross_run_pairs_match_numpy(tmp_path, capsys):
+  r = np.random.default_rng(0)
+  bc = r.random(50) < 0.4
+  one = {"bc": bc, "wm": r.random(50) < 0.6}
+  two = {"bc": bc ^ (r.random(50) < 0.1), "oracle": r.random(50) < 0.8}
+  p1, p2 = _write(tmp_path / "a" / "results.json", one), _write(tmp_path / "b" / "results.json", two)
+  out = paired.main([str(p1), str(p2), "--reference", "a:wm"])
+  assert json.loads(capsys.readouterr().out) == json.loads(json.dumps(out))
+  ref = one["wm"]
+  for key, f in (("a:bc", one["bc"]), ("b:bc", two["bc"]), ("b:oracle", two["oracle"])):
+    c = out["paired"][key]
+    assert (c["a_only"], c["b_only"], c["both"]) == (int(np.sum(f & ~ref)), int(np.sum(~f & ref)), int(np.sum(f & ref)))
+    assert out["success"][key] == int(f.sum())
+  assert out["solved_by_none"] == int(np.sum(~(one["bc"] | one["wm"] | two["bc"] | two["oracle"])))
+  assert out["bc_agreement_with_first_run"] == {"a": 1.0, "b": round(float(np.mean(one["bc"] == two["bc"])), 4)}
+  assert out["reference"] == "a:wm" and "a:wm" not in out["paired"]
+
+
+def test_refuses_runs_of_other_initial_states(tmp_path):
+  p1 = _write(tmp_path / "a" / "results.json", {"bc": [True, False]})
+  p2 = _write(tmp_path / "b" / "results.json", {"bc": [True, False]}, seed=1)
+  with pytest.raises(ValueError, match=r"eval seed / episodes \(1, 2\) differ .* cannot be paired"):
+    paired.load_runs([p1, p2])
+  with pytest.raises(ValueError, match="reference 'a:dmd' is not among"):
+    paired.main([str(p1), "--reference", "a:dmd"])
