@@ -45,3 +45,23 @@ def test_refuses_runs_of_other_initial_states(tmp_path):
     paired.load_runs([p1, p2])
   with pytest.raises(ValueError, match="reference 'a:dmd' is not among"):
     paired.main([str(p1), "--reference", "a:dmd"])
+
+
+def test_goal_coverage_table_by_brute_force():
+  """bench/goal_coverage.py's per-bin success rates against a loop over the episodes."""
+  import goal_coverage  # noqa: PLC0415  (bench/, on the path above)
+  r = np.random.default_rng(2)
+  ang = r.uniform(-45, 45, 300)
+  demo = np.array([-20.0, 10.0, 31.0])
+  ok = r.random(300) < (ang > -20)  # a direction the demos cover less fails more
+  out = goal_coverage.coverage_table({"m": ok}, ang, demo)
+  for i, lo in enumerate(range(-45, 45, 15)):
+    sel = [j for j in range(300) if lo <= ang[j] < lo + 15]
+    assert out["angle_bin_episodes"][i] == len(sel)
+    assert out["success_by_angle"]["m"][i] == pytest.approx(np.mean(ok[sel]), abs=5e-4)
+  near = [min(abs(a - d) for d in demo) for a in ang]
+  for i, (lo, hi) in enumerate([(0, 5), (5, 10), (10, 15), (15, 90)]):
+    sel = [j for j in range(300) if lo <= near[j] < hi]
+    assert out["nearest_demo_bin_episodes"][i] == len(sel)
+    if sel:
+      assert out["success_by_nearest_demo"]["m"][i] == pytest.approx(np.mean(ok[sel]), abs=5e-4)

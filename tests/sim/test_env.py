@@ -162,3 +162,22 @@ def test_synthesis_workspace_is_the_envs_box(env):
   lo, hi = synthesize.plan_workspace(cfg, sim_demos)
   assert lo == pytest.approx((-0.4, -0.4, 0.002)) and hi == pytest.approx((0.4, 0.4, 0.45))
   assert synthesize.plan_workspace(cfg, [{"image": None}]) is None  # not sim data: no box
+
+
+def test_goal_coverage_recomputes_push_resets(env):
+  """bench/goal_coverage.py recomputes push's initial states from the reset keys alone: its goals equal
+  env.reset's task goal and its bag centres the bag's mean particle position at reset, for the
+  evaluation's own keys (sim/evaluate.episode_keys)."""
+  import pathlib
+  import sys
+  sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2] / "bench"))
+  import goal_coverage  # noqa: PLC0415
+  from wmdagger_jax.sim import evaluate  # noqa: PLC0415
+  keys = evaluate.episode_keys(12345, B)
+  np.testing.assert_array_equal(np.asarray(keys), np.asarray(goal_coverage.eval_reset_keys(12345, B)))
+  s = jax.vmap(env.reset)(keys)
+  draws = goal_coverage.push_draws(keys)
+  np.testing.assert_allclose(draws["goal"], np.asarray(s.info["task"]["goal"]), atol=1e-6)
+  centre = np.asarray(jax.vmap(lambda d: env.task.object_xy(env, d))(s.data))
+  np.testing.assert_allclose(draws["centre"], centre, atol=1e-4)
+  assert np.ptp(draws["angle"]) > 0.1  # distinct episodes

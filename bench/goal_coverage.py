@@ -1,0 +1,99 @@
+"""Push: closed-loop success by the goal's direction and by how far it lies from the demos' directions
+(issue 15's analysis of the oracle's ceiling at 5 demos).
+
+  python bench/goal_coverage.py RESULTS.json [RESULTS2.json ...] [--label a,b] [--seed 12345]
+      [--config-seed 0] [--num-envs 256] [--demos 5]
+
+Every evaluation episode i starts from env.reset(fold_in(PRNGKey(eval.seed), i)) (sim/evaluate.py) and
+the collect stage's demos from its first batch of expert keys (stages/collect.py: the first num_demos
+successful episodes of batch 0, assumed here to be its first num_demos envs: the gpu expert succeeds in
+255 of 256). The push task draws its bag centre, the goal's direction and distance and the bag's yaw from
+the reset key alone (sim/tasks/push.py, randomize), so both sets of initial states are recomputed here
+without the simulator; tests/sim/test_env.py checks `push_draws` against env.reset. Prints one JSON object:
+per method the success rate per 15-degree bin of the goal's direction and per bin of the distance (in
+degrees) from the nearest demo's direction.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ANGLE_BINS = np.arange(-45, 46, 15)        # degrees: push draws the goal's direction in [-45, 45]
+NEAREST_BINS = np.array([0, 5, 10, 15, 90])  # degrees from the nearest demo's direction
+
+
+def push_draws(reset_keys) -> dict[str, np.ndarray]:
+  """What push's env.reset(key) draws, per key [N]: bag centre [N, 2], goal [N, 2], goal direction (rad)
+  and distance (m), bag yaw (rad); the same splits as Env.reset and PushTask.randomize."""
+  def one(key):
+    _, k_task = jax.random.split(key)
+    k1, k2, k3, k4, _ = jax.random.split(k_task, 5)
+    c = jax.random.uniform(k1, (2,), minval=jnp.array([-0.13, -0.09]), maxval=jnp.array([-0.03, 0.09]))
+    ang = jax.random.uniform(k2, (), minval=-np.pi / 4, maxval=np.pi / 4)
+    dist = jax.random.uniform(k3, (), minval=0.12, maxval=0.2)
+    yaw = jax.random.uniform(k4, (), minval=-np.pi, maxval=np.pi)
+    return c, c + dist * jnp.stack([jnp.cos(ang), jnp.sin(ang)]), ang, dist, yaw
+  c, goal, ang, dist, yaw = (np.asarray(x) for x in jax.vmap(one)(reset_keys))
+  return {"centre": c, "goal": goal, "angle": ang, "distance": dist, "yaw": yaw}
+
+
+def eval_reset_keys(seed: int, num_episodes: int):
+  base = jax.random.PRNGKey(seed)
+  return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(num_episodes))
+
+
+def demo_reset_keys(config_seed: int, num_envs: int, count: int):
+  """The reset keys of the collect stage's first `count` expert envs of batch 0 (stages/collect.py's rng,
+  collect.collect_demos' batch key, sim/expert.batch_keys, rollout_fn's split into reset/control/perturb)."""
+  rng = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(config_seed), 7), 0)
+  keys = jax.random.split(jax.random.fold_in(jax.random.fold_in(rng, 0), 0), num_envs)[:count]
+  return jax.vmap(lambda k: jax.random.split(k, 3)[0])(keys)
+
+
+def coverage_table(success: dict[str, np.ndarray], eval_angle_deg, demo_angle_deg) -> dict:
+  a = np.asarray(eval_angle_deg, np.float64)
+  near = np.abs(a[:, None] - np.asarray(demo_angle_deg, np.float64)[None]).min(1)
+  by_angle = np.digitize(a, ANGLE_BINS[1:-1])
+  by_near = np.digitize(near, NEAREST_BINS[1:-1])
+
+  def rates(flags, which, n):
+    return [round(float(flags[which == i].mean()), 3) if np.any(which == i) else None for i in range(n)]
+
+  return {"demo_angles_deg": [round(float(x), 1) for x in demo_angle_deg],
+          "angle_bins_deg": [f"{ANGLE_BINS[i]}..{ANGLE_BINS[i + 1]}" for i in range(len(ANGLE_BINS) - 1)],
+          "angle_bin_episodes": [int(np.sum(by_angle == i)) for i in range(len(ANGLE_BINS) - 1)],
+          "nearest_demo_bins_deg": [f"{NEAREST_BINS[i]}..{NEAREST_BINS[i + 1]}" for i in range(len(NEAREST_BINS) - 1)],
+          "nearest_demo_bin_episodes": [int(np.sum(by_near == i)) for i in range(len(NEAREST_BINS) - 1)],
+          "success_by_angle": {m: rates(f, by_angle, len(ANGLE_BINS) - 1) for m, f in success.items()},
+          "success_by_nearest_demo": {m: rates(f, by_near, len(NEAREST_BINS) - 1) for m, f in success.items()}}
+
+
+def main(argv=None) -> dict:
+  ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  ap.add_argument("results", nargs="+", help="evaluate stages' results.json (one eval seed and episode count)")
+  ap.add_argument("--label", default="")
+  ap.add_argument("--seed", type=int, default=12345, help="the runs' eval.seed")
+  ap.add_argument("--config-seed", type=int, default=0, help="the runs' seed (the collect stage's keys)")
+  ap.add_argument("--num-envs", type=int, default=256, help="the runs' sim.num_envs (the collect batch)")
+  ap.add_argument("--demos", type=int, default=5, help="the runs' data.num_demos")
+  a = ap.parse_args(argv)
+  import paired  # noqa: PLC0415  (bench/paired.py beside this file: the same loading and its checks)
+  flags = paired.load_runs(a.results, [x for x in a.label.split(",") if x] or None)
+  n = len(next(iter(flags.values())))
+  ev = push_draws(eval_reset_keys(a.seed, n))
+  demo = push_draws(demo_reset_keys(a.config_seed, a.num_envs, a.demos))
+  out = coverage_table(flags, np.degrees(ev["angle"]), np.degrees(demo["angle"]))
+  print(json.dumps(out, indent=1))
+  return out
+
+
+if __name__ == "__main__":
+  import sys
+  sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+  main()
