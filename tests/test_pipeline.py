@@ -223,8 +223,8 @@ def test_world_model_window_sizes_do_not_invalidate_collect_or_the_tokenizer():
 
 def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it():
   """eval.objects, world_model.context_noise, world_model.target, policy.image_roundtrip,
-  tokenizer.kind, filter.groups and filter.phase_bins (added after runs existed; inert 'same', 0,
-  'frame', False, 'vae', 'none' and 4): a config without them, as an earlier run's,
+  tokenizer.kind, filter.groups, filter.phase_bins and data.demo_selection (added after runs existed;
+  inert 'same', 0, 'frame', False, 'vae', 'none', 4 and 'first'): a config without them, as an earlier run's,
   and one with them at those values fingerprint every stage alike, the saved section omits it, and
   another value changes only the stages from the first that reads the key on (eval.objects: evaluate;
   policy.image_roundtrip: policy)."""
@@ -232,7 +232,8 @@ def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it(
   cfg = wm_config.base_config("pick_place", "tiny")
   assert wm_config.keys.inert_values() == {"eval.objects": "same", "world_model.context_noise": 0.0,
                                            "world_model.target": "frame", "policy.image_roundtrip": False,
-                                           "tokenizer.kind": "vae", "filter.groups": "none", "filter.phase_bins": 4}
+                                           "tokenizer.kind": "vae", "filter.groups": "none", "filter.phase_bins": 4,
+                                           "data.demo_selection": "first"}
   assert cfg.eval.objects == "same" and cfg.world_model.context_noise == 0.0 and cfg.world_model.target == "frame"
   before = cfg.copy_and_resolve_references()
   before.unlock()
@@ -243,6 +244,7 @@ def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it(
   del before.tokenizer["kind"]
   del before.filter["groups"]
   del before.filter["phase_bins"]
+  del before.data["demo_selection"]  # a single key of collect's sections (stages/collect.py COLLECT_KEYS)
   assert "objects" not in before.eval and "context_noise" not in before.world_model
   assert pipeline.fingerprints(before, specs) == pipeline.fingerprints(cfg, specs)
   assert "objects" not in pipeline._section_values(cfg, specs["evaluate"])["eval"]
@@ -255,6 +257,12 @@ def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it(
   rt.policy.image_roundtrip = True
   a, b = pipeline.fingerprints(cfg, specs), pipeline.fingerprints(rt, specs)
   assert {s for s in a if a[s] != b[s]} == {"policy", "evaluate", "report"}
+  assert "data.demo_selection" not in pipeline._section_values(cfg, specs["collect"])
+  spread = cfg.copy_and_resolve_references()
+  spread.data.demo_selection = "spread"
+  a, b = pipeline.fingerprints(cfg, specs), pipeline.fingerprints(spread, specs)
+  assert {s for s in a if a[s] != b[s]} == set(a)  # other demos: every stage from collect on
+  assert pipeline._section_values(spread, specs["collect"])["data.demo_selection"] == "spread"
   px = cfg.copy_and_resolve_references()
   px.tokenizer.kind = "pixels"
   a, b = pipeline.fingerprints(cfg, specs), pipeline.fingerprints(px, specs)

@@ -132,6 +132,11 @@ class StageContext:
     return wm_workdir.write_json(self.out_dir / relpath, obj)
 
 
+def _flat_keys(config) -> set[str]:
+  """The dotted names of a config's section keys ("data.num_demos", ...)."""
+  return {f"{sec}.{k}" for sec, v in config.items() if hasattr(v, "keys") for k in v.keys()}
+
+
 def _section_values(config, spec: StageSpec) -> dict[str, Any]:
   """The stage's config sections as saved in its _stage.json and fingerprinted; a key at its inert value
   (config/keys.py Key.inert: a key added later, set to "as before") is left out, so that runs made
@@ -139,6 +144,8 @@ def _section_values(config, spec: StageSpec) -> dict[str, Any]:
   inert = wm_config.keys.inert_values()
   out = {}
   for sec in spec.sections:
+    if sec in inert and (sec not in _flat_keys(config) or config[sec] == inert[sec]):
+      continue  # a single key named as a section (collect's data keys), absent or at its inert value
     value = config[sec]
     value = value.to_dict() if hasattr(value, "to_dict") else value
     if isinstance(value, dict):

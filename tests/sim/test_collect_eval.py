@@ -162,3 +162,33 @@ def test_the_evaluate_stage_builds_its_env_with_eval_objects(monkeypatch):
   evaluate_stage.sim_harness(c)
   evaluate_stage.sim_harness(wm_configs.load("push:tiny"))
   assert seen == ["unseen", "seen", None]
+
+
+def test_select_demos_first_and_farthest_point_spread():
+  """collect.select_demos: 'first' keeps key order; 'spread' is greedy farthest-point sampling of the
+  standardised TCP paths, checked against a brute-force greedy over every candidate; its choices are
+  nested (the first k of 4 are the choice of k) and reach a direction 'first' misses."""
+  from wmdagger_jax.sim import collect  # noqa: PLC0415
+  r = np.random.default_rng(0)
+  eps = []
+  for i in range(30):  # 27 paths heading +x, 3 heading -y (like push's rarely drawn goal directions)
+    d = np.array([0.0, -1.0, 0.0]) if i in (7, 18, 25) else np.array([1.0, r.normal(0, 0.1), 0.0])
+    n = int(r.integers(20, 40))
+    xyz = np.linspace(0, 1, n)[:, None] * d * 0.2 + r.normal(0, 0.002, (n, 3))
+    eps.append({"pose": np.concatenate([xyz, np.tile([1.0, 0, 0, 0], (n, 1))], 1).astype(np.float32)})
+  assert collect.select_demos(eps, 4, "first") == [0, 1, 2, 3]
+  got = collect.select_demos(eps, 4, "spread")
+  x = np.stack([collect.path_descriptor(e) for e in eps])
+  x = (x - x.mean(0)) / x.std(0)
+  want = [0]
+  for _ in range(3):  # brute force: the candidate whose nearest chosen path is farthest
+    best = max((i for i in range(30) if i not in want), key=lambda i: min(np.linalg.norm(x[i] - x[j]) for j in want))
+    want.append(best)
+  assert got == want
+  assert set(got) & {7, 18, 25} and not {0, 1, 2, 3} & {7, 18, 25}
+  assert collect.select_demos(eps, 2, "spread") == got[:2]
+  # the descriptor: positions at evenly spaced fractions of the episode, whatever its length
+  e = {"pose": np.concatenate([np.linspace(0, 1, 5)[:, None] * np.ones(3), np.zeros((5, 4))], 1)}
+  np.testing.assert_allclose(collect.path_descriptor(e, points=3).reshape(3, 3), [[0] * 3, [0.5] * 3, [1] * 3])
+  with pytest.raises(ValueError, match="want 31 demos of 30"):
+    collect.select_demos(eps, 31, "spread")

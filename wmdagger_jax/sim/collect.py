@@ -121,7 +121,43 @@ def collect_demos(env, config, rng, *, log=None, progress=None, prog: Program | 
     b += 1
   if bar is not None:
     bar.close()
-  return kept[:want], {"attempted": attempted, "succeeded": succeeded, "diverged": diverged}
+  chosen = select_demos(kept, want, config.data.demo_selection)
+  return [kept[i] for i in chosen], {"attempted": attempted, "succeeded": succeeded, "diverged": diverged}
+
+
+PATH_POINTS = 8  # points of each TCP path compared by select_demos('spread')
+
+
+def path_descriptor(episode: dict, points: int = PATH_POINTS) -> np.ndarray:
+  """f64 [points * 3]: the TCP's positions (episode["pose"][:, :3]) at `points` evenly spaced fractions
+  of the episode, linearly interpolated: what the demo did, whatever its length."""
+  xyz = np.asarray(episode["pose"], np.float64)[:, :3]
+  t = np.linspace(0.0, len(xyz) - 1, points)
+  return np.stack([np.interp(t, np.arange(len(xyz)), xyz[:, j]) for j in range(3)], axis=1).reshape(-1)
+
+
+def select_demos(episodes: list[dict], want: int, mode: str) -> list[int]:
+  """Indices of the `want` episodes that become D. "first": the first `want`. "spread": greedy
+  farthest-point sampling of `path_descriptor` (each coordinate over the pool's standard deviation),
+  starting from the first episode: each next demo is the episode whose path is farthest from every
+  demo chosen so far, so few demos cover the pool's variety (of the goals' directions, the objects'
+  places) instead of whatever the first keys drew. The order is the choice order: the first k of a
+  larger selection from the same pool are the selection of k."""
+  if want > len(episodes):
+    raise ValueError(f"select_demos: want {want} demos of {len(episodes)} episodes")
+  if mode == "first":
+    return list(range(want))
+  if mode != "spread":
+    raise ValueError(f"data.demo_selection={mode!r}: expected 'first' or 'spread'")
+  x = np.stack([path_descriptor(e) for e in episodes])
+  x = (x - x.mean(0)) / np.maximum(x.std(0), 1e-9)
+  chosen = [0]
+  dist = np.linalg.norm(x - x[0], axis=1)
+  while len(chosen) < want:
+    nxt = int(np.argmax(np.where(np.isin(np.arange(len(x)), chosen), -1.0, dist)))
+    chosen.append(nxt)
+    dist = np.minimum(dist, np.linalg.norm(x - x[nxt], axis=1))
+  return chosen
 
 
 def collect_play(env, config, rng, *, progress=None, prog: Program | None = None) -> tuple[list[dict], int]:
