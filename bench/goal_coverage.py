@@ -8,8 +8,8 @@ Every evaluation episode i starts from env.reset(fold_in(PRNGKey(eval.seed), i))
 the collect stage's demos from its first batch of expert keys (stages/collect.py: the first num_demos
 successful episodes of batch 0, assumed here to be its first num_demos envs: the gpu expert succeeds in
 255 of 256). The push task draws its bag centre, the goal's direction and distance and the bag's yaw from
-the reset key alone (sim/tasks/push.py, randomize), so both sets of initial states are recomputed here
-without the simulator; tests/sim/test_env.py checks `push_draws` against env.reset. Prints one JSON object:
+the reset key alone (sim/tasks/push.draw_layout), so both sets of initial states are recomputed here
+without stepping the simulator; tests/sim/test_env.py checks `push_draws` against env.reset. Prints one JSON object:
 per method the success rate per 15-degree bin of the goal's direction and per bin of the distance (in
 degrees) from the nearest demo's direction.
 """
@@ -24,23 +24,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from wmdagger_jax.sim.tasks import push
+
 ANGLE_BINS = np.arange(-45, 46, 15)        # degrees: push draws the goal's direction in [-45, 45]
 NEAREST_BINS = np.array([0, 5, 10, 15, 90])  # degrees from the nearest demo's direction
 
 
 def push_draws(reset_keys) -> dict[str, np.ndarray]:
   """What push's env.reset(key) draws, per key [N]: bag centre [N, 2], goal [N, 2], goal direction (rad)
-  and distance (m), bag yaw (rad); the same splits as Env.reset and PushTask.randomize."""
+  and distance (m), bag yaw (rad): the task key split off as Env.reset does, then the task's own
+  draws (sim/tasks/push.draw_layout)."""
   def one(key):
-    _, k_task = jax.random.split(key)
-    k1, k2, k3, k4, _ = jax.random.split(k_task, 5)
-    c = jax.random.uniform(k1, (2,), minval=jnp.array([-0.13, -0.09]), maxval=jnp.array([-0.03, 0.09]))
-    ang = jax.random.uniform(k2, (), minval=-np.pi / 4, maxval=np.pi / 4)
-    dist = jax.random.uniform(k3, (), minval=0.12, maxval=0.2)
-    yaw = jax.random.uniform(k4, (), minval=-np.pi, maxval=np.pi)
-    return c, c + dist * jnp.stack([jnp.cos(ang), jnp.sin(ang)]), ang, dist, yaw
-  c, goal, ang, dist, yaw = (np.asarray(x) for x in jax.vmap(one)(reset_keys))
-  return {"centre": c, "goal": goal, "angle": ang, "distance": dist, "yaw": yaw}
+    lay = push.draw_layout(jax.random.split(key)[1])
+    return {k: lay[k] for k in ("centre", "goal", "angle", "distance", "yaw")}
+  return {k: np.asarray(v) for k, v in jax.vmap(one)(reset_keys).items()}
 
 
 def eval_reset_keys(seed: int, num_episodes: int):

@@ -25,6 +25,19 @@ PUSH_Z = 0.014          # TCP height while pushing (finger bottoms ~1 cm above t
 STOP_TOL = 0.02         # expert stops pushing within this distance of the zone centre
 
 
+def draw_layout(rng) -> dict:
+  """What one episode's randomisation draws from its task key (PushTask.randomize): the bag's centre
+  xy [2], the goal's direction (rad, within 45 degrees of +x) and distance (m) from it, the goal xy [2],
+  the bag's yaw, and the key the hand's start is drawn from. Pure, so that the layouts of a run's
+  episodes can be recomputed without the simulator (bench/goal_coverage.py)."""
+  k1, k2, k3, k4, k5 = jax.random.split(rng, 5)
+  c = jax.random.uniform(k1, (2,), minval=jnp.array([-0.13, -0.09]), maxval=jnp.array([-0.03, 0.09]))
+  ang = jax.random.uniform(k2, (), minval=-np.pi / 4, maxval=np.pi / 4)
+  dist = jax.random.uniform(k3, (), minval=0.12, maxval=0.2)
+  return {"centre": c, "angle": ang, "distance": dist, "goal": c + dist * jnp.stack([jnp.cos(ang), jnp.sin(ang)]),
+          "yaw": jax.random.uniform(k4, (), minval=-np.pi, maxval=np.pi), "hand_key": k5}
+
+
 def lattice_xml(stiffness=60.0, damping=0.6) -> tuple[str, str]:
   """(bodies, tendons) MJCF snippets of the N x N particle lattice centred at the origin."""
   bodies, tendons = [], []
@@ -74,14 +87,11 @@ class PushTask(Task):
     return d.xpos[self.particle_bodies]
 
   def randomize(self, env, rng, d):
-    k1, k2, k3, k4, k5 = jax.random.split(rng, 5)
-    c = jax.random.uniform(k1, (2,), minval=jnp.array([-0.13, -0.09]), maxval=jnp.array([-0.03, 0.09]))
-    ang = jax.random.uniform(k2, (), minval=-np.pi / 4, maxval=np.pi / 4)
-    dist = jax.random.uniform(k3, (), minval=0.12, maxval=0.2)
-    goal = c + dist * jnp.stack([jnp.cos(ang), jnp.sin(ang)])
-    d = self.place(env, d, c, jax.random.uniform(k4, (), minval=-np.pi, maxval=np.pi))
+    lay = draw_layout(rng)
+    goal = lay["goal"]
+    d = self.place(env, d, lay["centre"], lay["yaw"])
     d = d.replace(mocap_pos=d.mocap_pos.at[self.target_mocap].set(jnp.concatenate([goal, jnp.zeros(1)])))
-    d = self.place_hand(env, d, k5, jax.random.fold_in(k5, 1), 0.0)
+    d = self.place_hand(env, d, lay["hand_key"], jax.random.fold_in(lay["hand_key"], 1), 0.0)
     return d, {"goal": goal}
 
   def place(self, env, d, centre, yaw):
