@@ -132,9 +132,10 @@ class StageContext:
     return wm_workdir.write_json(self.out_dir / relpath, obj)
 
 
-def _flat_keys(config) -> set[str]:
-  """The dotted names of a config's section keys ("data.num_demos", ...)."""
-  return {f"{sec}.{k}" for sec, v in config.items() if hasattr(v, "keys") for k in v.keys()}
+def _has_key(config, name: str) -> bool:
+  """Whether the config holds the dotted key `name` ("data.num_demos"; ConfigDict's `in` reads no dots)."""
+  sec, _, key = name.partition(".")
+  return sec in config and hasattr(config[sec], "keys") and key in config[sec]
 
 
 def _section_values(config, spec: StageSpec) -> dict[str, Any]:
@@ -144,7 +145,7 @@ def _section_values(config, spec: StageSpec) -> dict[str, Any]:
   inert = wm_config.keys.inert_values()
   out = {}
   for sec in spec.sections:
-    if sec in inert and (sec not in _flat_keys(config) or config[sec] == inert[sec]):
+    if sec in inert and (not _has_key(config, sec) or config[sec] == inert[sec]):
       continue  # a single key named as a section (collect's data keys), absent or at its inert value
     value = config[sec]
     value = value.to_dict() if hasattr(value, "to_dict") else value
