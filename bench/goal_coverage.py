@@ -21,9 +21,9 @@ import json
 import pathlib
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
+from wmdagger_jax.sim import evaluate, expert
 from wmdagger_jax.sim.tasks import push
 
 ANGLE_BINS = np.arange(-45, 46, 15)        # degrees: push draws the goal's direction in [-45, 45]
@@ -40,16 +40,12 @@ def push_draws(reset_keys) -> dict[str, np.ndarray]:
   return {k: np.asarray(v) for k, v in jax.vmap(one)(reset_keys).items()}
 
 
-def eval_reset_keys(seed: int, num_episodes: int):
-  base = jax.random.PRNGKey(seed)
-  return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(num_episodes))
-
-
 def demo_reset_keys(config_seed: int, num_envs: int, count: int):
   """The reset keys of the collect stage's first `count` expert envs of batch 0 (stages/collect.py's rng,
-  collect.collect_demos' batch key, sim/expert.batch_keys, rollout_fn's split into reset/control/perturb)."""
+  collect.collect_demos' batch key and its sim/expert.batch_keys, rollout_fn's split into
+  reset/control/perturb)."""
   rng = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(config_seed), 7), 0)
-  keys = jax.random.split(jax.random.fold_in(jax.random.fold_in(rng, 0), 0), num_envs)[:count]
+  keys = expert.batch_keys(jax.random.fold_in(rng, 0), num_envs, num_envs)[:count]
   return jax.vmap(lambda k: jax.random.split(k, 3)[0])(keys)
 
 
@@ -83,7 +79,7 @@ def main(argv=None) -> dict:
   import paired  # noqa: PLC0415  (bench/paired.py beside this file: the same loading and its checks)
   flags = paired.load_runs(a.results, [x for x in a.label.split(",") if x] or None)
   n = len(next(iter(flags.values())))
-  ev = push_draws(eval_reset_keys(a.seed, n))
+  ev = push_draws(evaluate.episode_keys(a.seed, n))
   demo = push_draws(demo_reset_keys(a.config_seed, a.num_envs, a.demos))
   out = coverage_table(flags, np.degrees(ev["angle"]), np.degrees(demo["angle"]))
   print(json.dumps(out, indent=1))

@@ -174,7 +174,6 @@ def test_goal_coverage_recomputes_push_resets(env):
   import goal_coverage  # noqa: PLC0415
   from wmdagger_jax.sim import evaluate  # noqa: PLC0415
   keys = evaluate.episode_keys(12345, B)
-  np.testing.assert_array_equal(np.asarray(keys), np.asarray(goal_coverage.eval_reset_keys(12345, B)))
   s = jax.jit(jax.vmap(env.reset))(keys)  # one program: the reset traced eagerly op by op took minutes
   draws = goal_coverage.push_draws(keys)
   np.testing.assert_allclose(draws["goal"], np.asarray(s.info["task"]["goal"]), atol=1e-6)
