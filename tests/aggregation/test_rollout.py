@@ -49,6 +49,26 @@ def _hand_plan(m=3, k=2):
               deviation_scale=np.ones(1, np.float32), step_length=np.float32(0.01), min_angle_deg=np.float32(120))
 
 
+def test_psnr_against_opencv_with_broadcast_and_identical_frames():
+  """rollout.psnr (integer sums, chunked) against cv2.PSNR frame by frame, across chunk borders, with a
+  copy of one frame broadcast against a clip's frames, and 100 dB for identical frames."""
+  rng = np.random.default_rng(0)
+  pred = rng.integers(0, 256, (5, 3, 8, 8, 3), dtype=np.uint8)
+  true = np.clip(pred.astype(np.int32) + rng.integers(-40, 41, pred.shape), 0, 255).astype(np.uint8)
+  true[0, 0] = pred[0, 0]
+  ref = np.array([[cv2.PSNR(p, t, 255.0) if not np.array_equal(p, t) else 100.0 for p, t in zip(pc, tc)]
+                  for pc, tc in zip(pred, true)])
+  for rows in (1, 4, 64):  # chunks of one frame, chunks across clips' borders, one chunk
+    np.testing.assert_allclose(rollout.psnr(pred, true, rows=rows), ref, rtol=1e-10)
+  assert rollout.psnr(pred, true)[0, 0] == 100.0
+  pivot = pred[:, 0]
+  ref_b = np.array([[cv2.PSNR(pivot[n], t, 255.0) if not np.array_equal(pivot[n], t) else 100.0 for t in true[n]]
+                    for n in range(5)])
+  np.testing.assert_allclose(rollout.psnr(pivot[:, None], true), ref_b, rtol=1e-10)
+  with pytest.raises(ValueError):
+    rollout.psnr(pred[:2], true)
+
+
 def test_rollout_inputs_by_hand():
   ep, plan = _hand_episode(), _hand_plan(m=3, k=2)
   acts = rollout.rollout_actions([ep], plan.episode, plan.pivot, plan.actions, context=2)  # condition_source="pose"
@@ -288,6 +308,9 @@ def test_change_fidelity_measures_how_much_of_the_true_change_a_frame_carries():
   both = fidelity.change_fidelity({"half": half, "noisy": noisy}, true, m)  # blurred by default; one pass
   assert both["half"]["recovery_change_gain"] == pytest.approx(0.5, abs=1e-4)  # linear
   assert both["noisy"] == fidelity.change_fidelity({"noisy": noisy}, true, m)["noisy"]  # sources do not mix
+  still = noisy[:, 1]  # one frame a clip held at every j, given as [N, H, W, 3], blurred once: as its repeat
+  assert fidelity.change_fidelity({"x": still}, true, m) == \
+      fidelity.change_fidelity({"x": np.repeat(still[:, None], two_k, 1)}, true, m)
   rf = fidelity.recovery_fidelity(noisy, true, m)
   assert rf["change_gain_per_frame"][:2] == [None, None]
   assert rf["recovery_change_gain"] == pytest.approx(both["noisy"]["recovery_change_gain"])

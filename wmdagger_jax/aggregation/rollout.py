@@ -140,9 +140,24 @@ def make_replay(env, batch_size: int):
   return replay
 
 
-def psnr(pred, true) -> np.ndarray:
-  """PSNR (dB) of uint8 frames [..., H, W, 3] -> [...] (peak 255; identical frames -> 100 dB)."""
-  mse = np.mean((np.asarray(pred, np.float64) - np.asarray(true, np.float64)) ** 2, axis=(-3, -2, -1))
+def psnr(pred, true, rows: int = 64) -> np.ndarray:
+  """PSNR (dB) of uint8 frames [..., H, W, 3] -> [...] (peak 255; identical frames -> 100 dB); the
+  leading shapes broadcast (e.g. a copy of I_m against every frame of a clip).
+
+  The squared errors are summed exactly in integers, `rows` frames at a time: the same mean squared
+  error as float64 arithmetic over the whole array (every partial sum of squared uint8 differences is
+  an integer below 2**53), without its 16 bytes a pixel of temporaries (2.4 GB for the gpu config's
+  1500 clips x 16 frames: 6.0 s against 0.24 s on 2 CPU cores, BENCHMARKS.md)."""
+  pred, true = np.asarray(pred), np.asarray(true)
+  shape = np.broadcast_shapes(pred.shape, true.shape)
+  lead, pixels = shape[:-3], int(np.prod(shape[-3:]))
+  p = np.broadcast_to(pred, shape).reshape((-1,) + shape[-3:])
+  t = np.broadcast_to(true, shape).reshape((-1,) + shape[-3:])
+  sse = np.empty(len(p), np.int64)
+  for i in range(0, len(p), rows):
+    d = p[i:i + rows].astype(np.int32) - t[i:i + rows]
+    sse[i:i + rows] = (d * d).reshape(len(d), -1).sum(axis=1, dtype=np.int64)
+  mse = (sse / pixels).reshape(lead)
   return np.where(mse > 0, 10.0 * np.log10(255.0 ** 2 / np.maximum(mse, 1e-12)), 100.0)
 
 
