@@ -21,6 +21,7 @@ similarity at ranking them and its Spearman correlation with the terminal PSNR.
 from __future__ import annotations
 
 import pathlib
+import time
 
 import jax
 import jax.numpy as jnp
@@ -72,8 +73,9 @@ def change_fidelity(sources: dict, true_frames, pivot_frames, frame_indices=None
     change_cosine  the mean over clips (where |t| > 0) of cos(c, t): whether it moves the right way.
   Pooled over the recovery frames j = k+1..2k (of those given) too. PSNR does not tell these apart: a
   frame that stays near I_m scores well wherever the true change is small. sources {name: frames
-  [N, 2k, H, W, 3] uint8}, true_frames likewise, pivot_frames [N, H, W, 3]; the truth and the pivots are
-  blurred once for all sources, one frame index at a time. Returns {name: entries}."""
+  [N, 2k, H, W, 3] uint8, or [N, H, W, 3]: one frame a clip held at every j, blurred once (a copy of
+  I_m)}, true_frames [N, 2k, H, W, 3], pivot_frames [N, H, W, 3]; the truth and the pivots are blurred
+  once for all sources, one frame index at a time. Returns {name: entries}."""
   import cv2  # lazy, as the data readers' (its import is slow)
   two_k = true_frames.shape[1]
   k = two_k // 2
@@ -83,13 +85,14 @@ def change_fidelity(sources: dict, true_frames, pivot_frames, frame_indices=None
       [cv2.GaussianBlur(np.asarray(f, np.float32), (0, 0), sigma) for f in x])
   m = blur(pivot_frames).reshape(len(pivot_frames), -1)
   acc = {name: {"gain": {}, "cos": {}, "num": 0.0, "den": 0.0, "cs": []} for name in sources}
+  held = {name: blur(f).reshape(len(m), -1) - m for name, f in sources.items() if np.ndim(f) == 4}
   for j in js:
     t = blur(true_frames[:, j]).reshape(len(m), -1) - m
     tt = (t * t).sum(1, dtype=np.float64)
     moved = tt > 0
     for name, frames in sources.items():
       a = acc[name]
-      c = blur(frames[:, j]).reshape(len(m), -1) - m
+      c = held[name] if name in held else blur(frames[:, j]).reshape(len(m), -1) - m
       dot, cc = (c * t).sum(1, dtype=np.float64), (c * c).sum(1, dtype=np.float64)
       a["gain"][j] = float(dot.sum() / tt.sum()) if tt.sum() > 0 else None
       cj = dot[moved] / np.sqrt(np.maximum(tt[moved] * cc[moved], 1e-12))
@@ -151,7 +154,7 @@ def fidelity_sources(frames, true_frames, pivot_frames, wm_bundle=None, batch: i
     wm, params = wm_bundle()
     flat = true_frames.reshape((-1,) + true_frames.shape[2:])
     sources["tokenizer"] = wm.reconstruct(params, flat, batch).reshape(true_frames.shape)
-  change = change_fidelity(sources, true_frames, pivot_frames)
+  change = change_fidelity({**sources, "copy_pivot": pivot_frames}, true_frames, pivot_frames)
   return {name: {**fidelity(f, true_frames), **change[name]} for name, f in sources.items()}
 
 
@@ -227,15 +230,21 @@ def per_clip(frames, true_frames) -> dict[str, np.ndarray]:
 
 def ground_truth(config, frames, true_frames, real, keep, wm_bundle, fig_dir) -> dict:
   """filter.json's "ground_truth" for the clips' frames [N, 2k, H, W, 3], the simulator's
-  true_frames, the real pivot frames [N, H, W, 3] and the filter's keep [N]; writes the figures."""
+  true_frames, the real pivot frames [N, H, W, 3] and the filter's keep [N]; writes the figures. Its
+  "seconds" holds the wall seconds of the frame sources' fidelity, the candidates' and the figures."""
   f = config.filter
+  t0 = time.time()
   sources = fidelity_sources(frames, true_frames, real, wm_bundle, f.batch_size)
   fid = {**sources["world_model"], "sources": sources}
+  t1 = time.time()
   names = [x.strip() for x in f.candidates.split(",") if x.strip()]
   cand = evaluate_candidates(config, names, frames[:, -1], real, true_frames[:, -1], wm_bundle)
+  t2 = time.time()
   figures(fig_dir, fid, cand)
   pr_used = filtering.precision_recall(~keep, cand["_term_psnr"] < cand["divergence_psnr"])
-  return {"fidelity": fid, "filter_used": pr_used, **{k: v for k, v in cand.items() if not k.startswith("_")}}
+  seconds = {"sources": round(t1 - t0, 2), "candidates": round(t2 - t1, 2), "figures": round(time.time() - t2, 2)}
+  return {"fidelity": fid, "filter_used": pr_used, **{k: v for k, v in cand.items() if not k.startswith("_")},
+          "seconds": seconds}
 
 
 def summary_of(gt: dict) -> dict:

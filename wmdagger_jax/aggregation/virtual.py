@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 import pathlib
 import shutil
+import time
 from typing import Sequence
 
 import numpy as np
@@ -107,14 +108,24 @@ def clip_groups(f, demos, plan: Plan):
 def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
   """Filters the clips of the synthesis in synth_dir and writes out_dir (module docstring); returns
   the summary (encoder, threshold statistics, D_virtual's size, and with ground truth the terminal
-  PSNR and the precision/recall of the filter used). wm_bundle() -> (WorldModel, params): called
-  only when the tokenizer encoder or the ground-truth evaluation needs it."""
+  PSNR and the precision/recall of the filter used, and the wall seconds of each part: reading the
+  shards, the similarities and threshold, writing D_virtual, the ground-truth evaluation).
+  wm_bundle() -> (WorldModel, params): called only when the tokenizer encoder or the ground-truth
+  evaluation needs it."""
   f, s = config.filter, config.synthesis
+  t0 = time.time()
+  seconds = {}
+
+  def lap(part: str) -> None:
+    nonlocal t0
+    seconds[f"{part}_seconds"], t0 = round(time.time() - t0, 2), time.time()
+
   synth_dir, out_dir = pathlib.Path(synth_dir), pathlib.Path(out_dir)
   plan = Plan.load(synth_dir / synthesis.PLAN_FILE)
   shards = synthesis.read_shards(synth_dir, len(plan), s.shard_size)
   frames = shards["frames"]  # [N, 2k, H, W, 3]
   terminal, real = frames[:, -1], rollout.real_frames(demos, plan.episode, plan.pivot)
+  lap("read")
   name = filtering.resolve_encoder(f)
   enc = fidelity.make_encoder(name, config, wm_bundle)
   sim = filtering.similarities(enc, terminal, real, f.batch_size)
@@ -122,6 +133,7 @@ def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
   keep, stats = filtering.filter_clips(sim, f.threshold, quantile=f.quantile, value=f.value,
                                       groups=clip_groups(f, demos, plan))
   check_kept(keep, f)
+  lap("similarity")
   truth = fidelity.per_clip(frames, shards["true_frames"]) if "true_frames" in shards else {}
   workdir.write_npz(out_dir / SCORES_FILE, similarity=sim, keep=keep, **truth)
 
@@ -132,6 +144,7 @@ def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
     shutil.rmtree(d_virtual)
   if virtual:
     rlds.write_episodes(str(d_virtual), virtual)
+  lap("d_virtual")
   summary = {"encoder": name, **stats, "num_virtual_episodes": len(virtual),
              "virtual_frames": int(sum(len(v["image"]) for v in virtual))}
   report = {"summary": summary}
@@ -139,5 +152,7 @@ def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
     report["ground_truth"] = fidelity.ground_truth(config, frames, shards["true_frames"], real, keep, wm_bundle,
                                                    out_dir / FIGURES_DIR)
     summary.update(fidelity.summary_of(report["ground_truth"]))
+    lap("ground_truth")
+  summary.update(seconds)
   workdir.write_json(out_dir / REPORT_FILE, report)
   return summary
