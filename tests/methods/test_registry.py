@@ -23,7 +23,8 @@ def test_state_labeller_tasks_are_those_with_a_state_phase():
 def test_the_registry_orders_the_tables_and_the_defaults():
   assert methods.in_table("main") == ("bc", "dmd", "wm_dagger", "dagger_oracle", "oracle_wm")
   assert methods.in_table("ablation") == ("wm_dagger", "wm_dagger_no_play", "wm_dagger_no_filter", "wm_dagger_no_dir")
-  assert methods.in_table("diagnostic") == ("oracle_wm_roundtrip", "copy_pivot", "oracle_wm_kept")
+  assert methods.in_table("diagnostic") == ("wm_dagger_phase_filter", "oracle_wm_roundtrip", "copy_pivot",
+                                            "oracle_wm_kept")
   for task in sim_tasks.TASKS:  # every method of the tables the task supports; no diagnostics
     want = [m.name for m in methods.REGISTRY.values() if m.table != "diagnostic" and task in m.tasks]
     assert methods.default_methods(task).split(",") == want
@@ -75,3 +76,21 @@ def test_a_methods_reuse_key_covers_the_stages_it_reads(monkeypatch):
   monkeypatch.setitem(methods.REGISTRY, bad.name, bad)
   with pytest.raises(ValueError, match=r"reads=\('nope',\) names unknown stages \['nope'\]"):
     pipeline.method_fingerprint(cfg, "policy", "nope_reader")
+
+
+def test_the_phase_filter_row_recomputes_only_the_filter():
+  """wm_dagger_phase_filter's nested run: its config validates, and of the stages it links from the run
+  (collect .. synthesize: stages/policy.SHARED_STAGES) none changes its fingerprint; the filter's does,
+  and its filter thresholds per phase at the 10 % quantile."""
+  from wmdagger_jax import pipeline
+  from wmdagger_jax.stages import policy as policy_stage
+  cfg = wm_config.base_config("push", "tiny")
+  var = cfg.copy_and_resolve_references()
+  for key, value in methods.get("wm_dagger_phase_filter").overrides.items():
+    sec, name = key.split(".")
+    var[sec][name] = value
+  wm_config.validate_config(var)
+  assert (var.filter.groups, var.filter.threshold, var.filter.quantile) == ("phase", "quantile", 0.1)
+  specs = pipeline.registered_stages()
+  a, b = pipeline.fingerprints(cfg, specs), pipeline.fingerprints(var, specs)
+  assert all(a[s] == b[s] for s in policy_stage.SHARED_STAGES) and a["filter"] != b["filter"]

@@ -7,6 +7,12 @@ The ablations of the paper's Table 3 change one part of the method:
   wm_dagger_no_dir     deviations drawn without the direction constraint (synthesis.min_angle_deg=0)
 The two with config overrides are built by a nested run of collect..filter with the override
 (policy/variants/<name>/, sharing every stage of the run the override leaves unchanged).
+
+A departure from the paper, as a row of its own beside the paper's filter (a diagnostic, not in the
+default lists):
+  wm_dagger_phase_filter  the filter's threshold computed within each quarter of the demos
+                          (filter.groups=phase) at that quarter's 10 % quantile: the measured best
+                          filter on 5-shot push (RESULTS.md); a nested run that recomputes only the filter
 """
 
 from __future__ import annotations
@@ -26,6 +32,8 @@ def with_every_clip(inputs: Inputs) -> tuple[list, dict]:
   return list(inputs.demos) + virtual, inputs.facts(virtual)
 
 
+PHASE_FILTER = {"filter.groups": "phase", "filter.threshold": "quantile", "filter.quantile": 0.1}
+
 METHODS = (
     Method("wm_dagger", label="WM-DAgger (ours)", table="main", build=with_d_virtual,
            help="D + the world model's recovery clips kept by the consistency filter (ours)"),
@@ -37,4 +45,7 @@ METHODS = (
     Method("wm_dagger_no_dir", label="w/o Dir.", table="ablation", ablates="wm_dagger", build=with_d_virtual,
            overrides={"synthesis.min_angle_deg": 0.0},
            help="ablation: deviations drawn without the direction constraint (min angle 0)"),
+    Method("wm_dagger_phase_filter", label="WM-DAgger, per-phase 10 % filter (departure)", table="diagnostic",
+           build=with_d_virtual, overrides=PHASE_FILTER,
+           help="departure: the filter's threshold per quarter of the demo (filter.groups=phase) at its 10 % quantile"),
 )
