@@ -29,8 +29,10 @@ import jax  # noqa: E402
 from wmdagger_jax import bench as wm_bench  # noqa: E402  (the implementation: `python -m wmdagger_jax.bench sim`)
 
 
-def bench(task: str, num_envs: int, steps: int, image: int, render: bool, substeps: int) -> dict:
-  return {**wm_bench.bench_sim(task, num_envs, steps, image, render, substeps), "device": str(jax.devices()[0])}
+def bench(task: str, num_envs: int, steps: int, image: int, render: bool, substeps: int,
+          palm_contacts: bool = True) -> dict:
+  return {**wm_bench.bench_sim(task, num_envs, steps, image, render, substeps, palm_contacts),
+          "device": str(jax.devices()[0])}
 
 
 def main(argv=None):
@@ -38,7 +40,7 @@ def main(argv=None):
   wm_bench.add_sim_arguments(p)
   a = p.parse_args(argv)
   for n in a.envs:
-    print(json.dumps(bench(a.task, n, a.steps, a.image, not a.no_render, a.substeps)), flush=True)
+    print(json.dumps(bench(a.task, n, a.steps, a.image, not a.no_render, a.substeps, not a.no_palm_contacts)), flush=True)
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@
   python -m wmdagger_jax.bench world_model --size tiny|gpu [--image-size 64] [--attention-impl cudnn|xla,jax]
                                            [--profile DIR]
   python -m wmdagger_jax.bench synthesis   --config push:gpu --num_clips 1500   (synthesis + filter)
-  python -m wmdagger_jax.bench sim         --task push --envs 1024 4096 --image 64 --steps 50
+  python -m wmdagger_jax.bench sim         --task push --envs 1024 4096 --image 64 --steps 50 [--no-palm-contacts]
   python -m wmdagger_jax.bench policy      --config push:gpu [--batch 256]
   python -m wmdagger_jax.bench dinov2      [--batch 256] [--dtype bfloat16] [--attention-impl auto,xla]
 
@@ -177,14 +177,21 @@ def bench_sample(size, reps=3, **kw) -> dict:
           "seconds": sec, "frames_per_s": b * horizon / sec, "first_call_s": first}
 
 
-def bench_sim(task: str, num_envs: int, steps: int, image: int, render: bool = True, substeps: int = 10) -> dict:
+def bench_sim(task: str, num_envs: int, steps: int, image: int, render: bool = True, substeps: int = 10,
+              palm_contacts: bool = True) -> dict:
   """Env-steps/s of `num_envs` envs for `steps` control steps (one jitted reset + the sim's one closed
-  loop, sim/rollout.py, of one plan of `steps` steps, the scripted expert acting), timed on a second call."""
+  loop, sim/rollout.py, of one plan of `steps` steps, the scripted expert acting), timed on a second call.
+  palm_contacts=False (push only): the scene without its 9 palm-particle pairs
+  (tasks/push.drop_palm_contacts), to measure what they cost. The result counts the candidate contacts
+  and constraint rows."""
   # lazy: mujoco/mjx, which the world_model command does without (module docstring)
   from wmdagger_jax.sim import env as sim_env
   from wmdagger_jax.sim import expert, rollout, tasks  # lazy: the same
   env = sim_env.Env(tasks.get_task(task), image_size=(image, image), render=render, substeps=substeps,
                     max_episode_steps=10 ** 6)
+  if not palm_contacts:
+    from wmdagger_jax.sim.tasks import push  # lazy: the same
+    push.drop_palm_contacts(env)
   init, act = expert.expert_controller(env, {"waypoint": 0.01, "timing": 0.1})
 
   def run(keys):
@@ -207,7 +214,9 @@ def bench_sim(task: str, num_envs: int, steps: int, image: int, render: bool = T
   jax.block_until_ready(fn(jax.random.split(jax.random.PRNGKey(1), num_envs)))
   dt = time.perf_counter() - t0
   return {"task": task, "envs": num_envs, "steps": steps, "image": image if render else 0, "substeps": substeps,
-          "env_steps_per_s": num_envs * steps / dt, "seconds": dt, "first_call_s": first}
+          "env_steps_per_s": num_envs * steps / dt, "seconds": dt, "first_call_s": first,
+          "palm_contacts": palm_contacts, "contacts": int(env._data0._impl.ncon),
+          "constraint_rows": int(env._data0._impl.efc_J.shape[0])}
 
 
 def bench_policy(config_spec: str, batch: int = 256, calls: int = 200, episodes: int = 0) -> dict:
@@ -302,6 +311,8 @@ def add_sim_arguments(ap: argparse.ArgumentParser) -> None:
   ap.add_argument("--image", type=int, default=64)
   ap.add_argument("--substeps", type=int, default=10)
   ap.add_argument("--no-render", action="store_true")
+  ap.add_argument("--no-palm-contacts", action="store_true",
+                  help="push: the scene without its palm-particle contact pairs (an A/B of what they cost)")
 
 
 def _main_other(argv):
@@ -319,7 +330,8 @@ def _main_other(argv):
   dev = jax.devices()[0]
   print(f"device: {dev.platform} {getattr(dev, 'device_kind', '')} x{jax.device_count()}, jax {jax.__version__}")
   if a.what == "sim":
-    res = [bench_sim(a.task, n, a.steps, a.image, not a.no_render, a.substeps) for n in a.envs]
+    res = [bench_sim(a.task, n, a.steps, a.image, not a.no_render, a.substeps, not a.no_palm_contacts)
+           for n in a.envs]
   elif a.what == "policy":
     res = [bench_policy(a.config, a.batch, episodes=a.episodes)]
   else:

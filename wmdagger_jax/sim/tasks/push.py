@@ -6,6 +6,10 @@ target zone shrunk by `SUCCESS_MARGIN` (|dx|, |dy| < 0.04 m). The scripted exper
 privileged object state) lowers its closed fingers behind the bag, pushes it towards the zone centre
 correcting laterally every step, approaches again from above if it slipped around the bag, stops
 near the centre and lifts.
+
+MJX evaluates every candidate contact pair every substep (sim/scenes/push.xml lists them);
+`drop_palm_contacts` removes the palm's 9 for an A/B of what they cost (bench.py's
+`sim --no-palm-contacts`).
 """
 
 from __future__ import annotations
@@ -189,6 +193,21 @@ class PushTask(Task):
     nxt = jnp.where((phase == 2) & (nxt == 2) & g["lost"], 0, nxt)
     action = jnp.concatenate([pos, quat, jnp.zeros(1)])
     return action, dict(es, phase=nxt)
+
+
+def drop_palm_contacts(env) -> None:
+  """Removes the palm's collision bits in `env` (a push Env) and rebuilds its MJX model and initial
+  data: 27 candidate contacts instead of 36 (116 constraint rows instead of 152), a 1.33x cheaper
+  control step on 2 CPU cores at 64 envs. Not the default, because it is not the same physics to the
+  bit: the constraint arrays' sizes change XLA's rounding, and the contact-rich pushing amplifies it
+  (over 64 full expert episodes 15 drifted apart by mm to cm from step 24, with the same 64 successes,
+  while the palm never came within 2.7 cm of a particle); and a hand tilted more than about 28 degrees
+  at the lowest TCP height would pass the palm through the bag. For bench.py's `sim
+  --no-palm-contacts` and tests/sim/test_push_contacts.py."""
+  palm = mujoco.mj_name2id(env.mj_model, mujoco.mjtObj.mjOBJ_GEOM, "palm")
+  env.mj_model.geom_contype[palm], env.mj_model.geom_conaffinity[palm] = 0, 0
+  env.model = sim_env.mjx.put_model(env.mj_model)
+  env._data0 = sim_env.mjx.make_data(env.model)
 
 
 def make_task(**kwargs):
