@@ -1,7 +1,7 @@
 <!-- Push a soft 3x3 lattice "bag" into a target zone with a floating two-finger gripper.
      World frame: table top at z = 0, metres. Collision bits: 1 = table, 2 = object, 4 = gripper.
      Candidate contact pairs (MJX tests every one each substep, it has no broadphase): table x 9
-     particles (plane-sphere) and palm, 2 fingers x 9 particles (sphere-box): 36; the particles do not
+     particles (plane-sphere), and the palm and 2 fingers x 9 particles (sphere-box): 36; the particles do not
      collide with each other, the fingers and the palm not with the table. The palm's 9 are a quarter
      of the contact constraint rows and were never active in 64 expert episodes (closest 2.7 cm);
      tasks/push.drop_palm_contacts drops them for an A/B (not the default: see there).
