@@ -330,3 +330,20 @@ def test_change_fidelity_measures_how_much_of_the_true_change_a_frame_carries():
   default = lambda x: fidelity.change_fidelity({"x": x}, shifted, piv)["x"]["recovery_change_gain"]  # noqa: E731
   raw = lambda x: fidelity.change_fidelity({"x": x}, shifted, piv, sigma=0)["x"]["recovery_change_gain"]  # noqa: E731
   assert default(copy_b) < 0.15 < raw(copy_b) and default(shift_b) > 0.85 > raw(shift_b)  # 0.12 / 0.19, 0.88 / 0.80
+
+
+def test_candidates_reuse_the_filters_own_similarities():
+  """evaluate_candidates with `known` similarities of an encoder gives what computing them again gives,
+  and uses them (a made-up similarity, minus the terminal PSNR, ranks the clips exactly backwards)."""
+  r = np.random.default_rng(1)
+  true_term = r.integers(0, 256, (12, 16, 16, 3), dtype=np.uint8)
+  noise = r.integers(-60, 61, true_term.shape) * (np.arange(12) % 4)[:, None, None, None]
+  terminal = np.clip(true_term.astype(np.int32) + noise, 0, 255).astype(np.uint8)
+  cfg = wm_config.base_config("push", "tiny")
+  cfg.filter.divergence, cfg.filter.divergence_psnr = "absolute", 20.0
+  args = (cfg, ["pixels"], terminal, true_term, true_term, None)
+  fresh = fidelity.evaluate_candidates(*args)
+  reused = fidelity.evaluate_candidates(*args, known={"pixels": fresh["_sims"]["pixels"]})
+  assert reused["candidates"] == fresh["candidates"]
+  made_up = fidelity.evaluate_candidates(*args, known={"pixels": -rollout.psnr(terminal, true_term)})
+  assert made_up["candidates"]["pixels"]["spearman_sim_psnr"] == pytest.approx(-1.0)

@@ -170,10 +170,12 @@ def divergence_threshold(f, true_terminal, wm_bundle, batch: int = 256) -> tuple
   return ceiling - float(f.divergence_margin_db), ceiling
 
 
-def evaluate_candidates(config, names, terminal, real, true_terminal, wm_bundle) -> dict:
+def evaluate_candidates(config, names, terminal, real, true_terminal, wm_bundle, known=None) -> dict:
   """Precision/recall, AUROC and Spearman of each candidate encoder in `names` on the clips with
   terminal frames [N, H, W, 3], the real pivot frames `real` and the true terminal frames; the
-  keys starting with "_" hold arrays for the figures (similarities per encoder, terminal PSNR)."""
+  keys starting with "_" hold arrays for the figures (similarities per encoder, terminal PSNR).
+  known: {encoder name: similarities [N]} already computed on these clips (the filter's own encoder),
+  used instead of building and running that encoder again."""
   f = config.filter
   mode = f.threshold if f.threshold != "none" else "mean"  # "none" rejects nothing: judge at the mean
   term_psnr = rollout.psnr(terminal, true_terminal)
@@ -186,8 +188,10 @@ def evaluate_candidates(config, names, terminal, real, true_terminal, wm_bundle)
     if name == "dinov2" and not f.dinov2_weights:
       out["candidates"][name] = {"skipped": "no filter.dinov2_weights"}
       continue
-    enc = make_encoder(name, config, wm_bundle)
-    sim = filtering.similarities(enc, terminal, real, f.batch_size)
+    if known and name in known:
+      sim = np.asarray(known[name])
+    else:
+      sim = filtering.similarities(make_encoder(name, config, wm_bundle), terminal, real, f.batch_size)
     keep, st = filtering.filter_clips(sim, mode, quantile=f.quantile, value=f.value)
     pr = filtering.precision_recall(~keep, bad)
     rho = stats.spearmanr(sim, term_psnr).statistic if len(sim) > 2 else None
@@ -228,9 +232,10 @@ def per_clip(frames, true_frames) -> dict[str, np.ndarray]:
   return {"true_terminal_psnr": ps[:, -1].astype(np.float32), "true_recovery_psnr": ps.mean(axis=1).astype(np.float32)}
 
 
-def ground_truth(config, frames, true_frames, real, keep, wm_bundle, fig_dir) -> dict:
+def ground_truth(config, frames, true_frames, real, keep, wm_bundle, fig_dir, known=None) -> dict:
   """filter.json's "ground_truth" for the clips' frames [N, 2k, H, W, 3], the simulator's
-  true_frames, the real pivot frames [N, H, W, 3] and the filter's keep [N]; writes the figures. Its
+  true_frames, the real pivot frames [N, H, W, 3] and the filter's keep [N] (known: the similarities
+  already computed, as `evaluate_candidates` takes them); writes the figures. Its
   "seconds" holds the wall seconds of the frame sources' fidelity, the candidates' and the figures."""
   f = config.filter
   t0 = time.time()
@@ -238,7 +243,7 @@ def ground_truth(config, frames, true_frames, real, keep, wm_bundle, fig_dir) ->
   fid = {**sources["world_model"], "sources": sources}
   t1 = time.time()
   names = [x.strip() for x in f.candidates.split(",") if x.strip()]
-  cand = evaluate_candidates(config, names, frames[:, -1], real, true_frames[:, -1], wm_bundle)
+  cand = evaluate_candidates(config, names, frames[:, -1], real, true_frames[:, -1], wm_bundle, known)
   t2 = time.time()
   figures(fig_dir, fid, cand)
   pr_used = filtering.precision_recall(~keep, cand["_term_psnr"] < cand["divergence_psnr"])

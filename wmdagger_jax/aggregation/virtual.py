@@ -150,7 +150,7 @@ def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
   report = {"summary": summary}
   if "true_frames" in shards:
     report["ground_truth"] = fidelity.ground_truth(config, frames, shards["true_frames"], real, keep, wm_bundle,
-                                                   out_dir / FIGURES_DIR)
+                                                   out_dir / FIGURES_DIR, known={name: sim})
     summary.update(fidelity.summary_of(report["ground_truth"]))
     lap("ground_truth")
   summary.update(seconds)
