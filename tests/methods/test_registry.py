@@ -79,16 +79,13 @@ def test_a_methods_reuse_key_covers_the_stages_it_reads(monkeypatch):
 
 
 def test_the_phase_filter_row_recomputes_only_the_filter():
-  """wm_dagger_phase_filter's nested run: its config validates, and of the stages it links from the run
-  (collect .. synthesize: stages/policy.SHARED_STAGES) none changes its fingerprint; the filter's does,
-  and its filter thresholds per phase at the 10 % quantile."""
+  """wm_dagger_phase_filter's nested run (stages/policy.variant_config): its config validates, and of
+  the stages it links from the run (collect .. synthesize: stages/policy.SHARED_STAGES) none changes its
+  fingerprint; the filter's does, and its filter thresholds per phase at the 10 % quantile."""
   from wmdagger_jax import pipeline
   from wmdagger_jax.stages import policy as policy_stage
   cfg = wm_config.base_config("push", "tiny")
-  var = cfg.copy_and_resolve_references()
-  for key, value in methods.get("wm_dagger_phase_filter").overrides.items():
-    sec, name = key.split(".")
-    var[sec][name] = value
+  var = policy_stage.variant_config(cfg, methods.get("wm_dagger_phase_filter"))
   wm_config.validate_config(var)
   assert (var.filter.groups, var.filter.threshold, var.filter.quantile) == ("phase", "quantile", 0.1)
   specs = pipeline.registered_stages()

@@ -34,11 +34,9 @@ def variant_dir(out_dir, method: str) -> pathlib.Path:
   return pathlib.Path(out_dir) / rundir.VARIANTS_DIR / method
 
 
-def run_variant(ctx, method: methods.Method) -> RunDir:
-  """Runs collect..filter of this config with `method.overrides` in out_dir/variants/<method>/,
-  linking this run's completed stages whose fingerprint the override does not change; returns the
-  variant's RunDir."""
-  cfg = ctx.config.copy_and_resolve_references()
+def variant_config(config, method: methods.Method):
+  """The config of `method`'s nested run: `config` with `method.overrides`, running collect..filter."""
+  cfg = config.copy_and_resolve_references()
   cfg.unlock()
   for key, value in method.overrides.items():
     sec, name = key.split(".")
@@ -46,6 +44,14 @@ def run_variant(ctx, method: methods.Method) -> RunDir:
   cfg.run.stages = "collect,tokenizer,world_model,synthesize,filter"
   cfg.run.overwrite, cfg.run.rerun = False, ""
   cfg.lock()
+  return cfg
+
+
+def run_variant(ctx, method: methods.Method) -> RunDir:
+  """Runs collect..filter of this config with `method.overrides` (`variant_config`) in
+  out_dir/variants/<method>/, linking this run's completed stages whose fingerprint the override does
+  not change; returns the variant's RunDir."""
+  cfg = variant_config(ctx.config, method)
   sub = variant_dir(ctx.out_dir, method.name)
   rundir.link_matching_stages(cfg, [ctx.workdir], sub, SHARED_STAGES)
   pipeline.run(cfg, sub, echo=lambda msg: print(f"[policy/{method.name}] {msg}"))
