@@ -223,17 +223,17 @@ def test_world_model_window_sizes_do_not_invalidate_collect_or_the_tokenizer():
 
 def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it():
   """eval.objects, world_model.context_noise, world_model.target, policy.image_roundtrip,
-  tokenizer.kind, filter.groups, filter.phase_bins and data.demo_selection (added after runs existed;
-  inert 'same', 0, 'frame', False, 'vae', 'none', 4 and 'first'): a config without them, as an earlier run's,
+  tokenizer.kind, filter.groups, filter.phase_bins, data.demo_selection and synthesis.guidance (added after
+  runs existed; inert 'same', 0, 'frame', False, 'vae', 'none', 4, 'first' and 0): a config without them, as an earlier run's,
   and one with them at those values fingerprint every stage alike, the saved section omits it, and
   another value changes only the stages from the first that reads the key on (eval.objects: evaluate;
-  policy.image_roundtrip: policy)."""
+  policy.image_roundtrip: policy; synthesis.guidance: synthesize)."""
   specs = pipeline.registered_stages()
   cfg = wm_config.base_config("pick_place", "tiny")
   assert wm_config.keys.inert_values() == {"eval.objects": "same", "world_model.context_noise": 0.0,
                                            "world_model.target": "frame", "policy.image_roundtrip": False,
                                            "tokenizer.kind": "vae", "filter.groups": "none", "filter.phase_bins": 4,
-                                           "data.demo_selection": "first"}
+                                           "data.demo_selection": "first", "synthesis.guidance": 0.0}
   assert cfg.eval.objects == "same" and cfg.world_model.context_noise == 0.0 and cfg.world_model.target == "frame"
   before = cfg.copy_and_resolve_references()
   before.unlock()
@@ -244,6 +244,7 @@ def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it(
   del before.tokenizer["kind"]
   del before.filter["groups"]
   del before.filter["phase_bins"]
+  del before.synthesis["guidance"]
   del before.data["demo_selection"]  # a single key of collect's sections (stages/collect.py COLLECT_KEYS)
   assert "objects" not in before.eval and "context_noise" not in before.world_model
   assert pipeline.fingerprints(before, specs) == pipeline.fingerprints(cfg, specs)
@@ -271,6 +272,12 @@ def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it(
   grouped.filter.groups = "phase"
   a, b = pipeline.fingerprints(cfg, specs), pipeline.fingerprints(grouped, specs)
   assert {s for s in a if a[s] != b[s]} == {"filter", "policy", "evaluate", "report"}
+  guided = cfg.copy_and_resolve_references()
+  guided.world_model.cond_dropout = 0.1  # (a world model that can be guided: its own fingerprint)
+  strong = guided.copy_and_resolve_references()
+  strong.synthesis.guidance = 2.0  # sampling only: the world model is not trained again
+  a, b = pipeline.fingerprints(guided, specs), pipeline.fingerprints(strong, specs)
+  assert {s for s in a if a[s] != b[s]} == {"synthesize", "filter", "policy", "evaluate", "report"}
 
 
 def test_compilation_cache_opens_under_the_workdir_only_when_stages_run(tmp_path, monkeypatch):

@@ -126,6 +126,7 @@ class PlaneWorld:
 
   def rollout(self, params, context, actions, camera, hand_eye, rng, num_steps, sampler, guidance=1.0):
     self.calls += 1
+    self.guidance = guidance
     p = self.spec.context_frames
     acts = np.asarray(actions)
     out = np.stack([sp.render(a[p:, :7], camera, np.asarray(hand_eye), self.texture) for a in acts])
@@ -159,6 +160,20 @@ def _config(tmp_threshold="mean"):
   c.filter.update(encoder="pixels", threshold=tmp_threshold, batch_size=8, candidates="pixels",
                   divergence="absolute", divergence_psnr=15.0)
   return c
+
+
+def test_synthesis_samples_with_its_own_guidance_or_the_world_models(plane_demos, tmp_path):
+  """synthesis.guidance reaches the world model's rollout (and synthesis.json); at 0 the world model's
+  own world_model.guidance does."""
+  cam, he = sp.make_camera(SIZE), np.eye(4, dtype=np.float32)
+  for own, wm_guidance, expected in ((2.5, 1.5, 2.5), (0.0, 1.5, 1.5), (0.0, 1.0, 1.0)):
+    cfg = _config()
+    cfg.synthesis.update(num_samples=4, shard_size=4, guidance=own)
+    cfg.world_model.update(cond_dropout=0.1, guidance=wm_guidance)
+    wm_config.validate_config(cfg)
+    world = PlaneWorld(2)
+    info = synthesis.synthesize(cfg, plane_demos, tmp_path / f"s{own}_{wm_guidance}", world_model=(world, {}, cam, he))
+    assert world.calls == 1 and world.guidance == expected and info["guidance"] == expected
 
 
 def test_synthesize_and_filter_on_plane(plane_demos, tmp_path):

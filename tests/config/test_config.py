@@ -100,3 +100,25 @@ def test_eval_objects_is_pick_places_evaluation_object_set():
   p.eval.objects = "unseen"
   with pytest.raises(wm_config.ConfigError, match="eval.objects other than 'same' needs sim.task='pick_place'"):
     wm_config.validate_config(p)
+
+
+def test_synthesis_guidance_defaults_to_the_world_models_and_needs_a_null_condition():
+  """synthesis.guidance: 0 takes world_model.guidance, any other value is the clips' own; a value other
+  than 1 without cond_dropout (no unconditional model to guide from) is refused before any work,
+  naming the key, and a config saved before the key existed resolves to world_model.guidance."""
+  c = wm_configs.load("push:tiny")
+  assert c.synthesis.guidance == 0.0 and wm_config.synthesis_guidance(c) == 1.0
+  c.synthesis.guidance = 2.5
+  with pytest.raises(wm_config.ConfigError, match=r"synthesis\.guidance != 1 needs world_model\.cond_dropout > 0"):
+    wm_config.validate_config(c)
+  c.world_model.cond_dropout = 0.1
+  wm_config.validate_config(c)
+  assert wm_config.synthesis_guidance(c) == 2.5
+  c.synthesis.guidance = 0.0
+  c.world_model.guidance = 1.5
+  wm_config.validate_config(c)
+  assert wm_config.synthesis_guidance(c) == 1.5
+  old = c.copy_and_resolve_references()
+  old.unlock()
+  del old.synthesis["guidance"]
+  assert wm_config.synthesis_guidance(old) == 1.5

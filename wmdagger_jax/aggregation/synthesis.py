@@ -89,7 +89,7 @@ def synthesize(config, demos, out_dir, *, world_model, replay=None, progress=Non
     raise ValueError(f"the world model uses {wm.spec.context_frames} context frames, data.context_frames={p}")
   roll = rollout.BatchedRollout(wm, params, camera, hand_eye, batch_size=s.batch_size,
                                 num_steps=config.world_model.sample_steps, sampler=config.world_model.sampler,
-                                guidance=config.world_model.guidance)
+                                guidance=wm_config.synthesis_guidance(config))
   num_shards = math.ceil(n / s.shard_size)
   todo = [i for i in range(num_shards) if not rollout.shard_path(out_dir / SHARDS_DIR, i).exists()]
   rng = jax.random.fold_in(jax.random.key(config.seed), 66)
@@ -118,7 +118,7 @@ def synthesize(config, demos, out_dir, *, world_model, replay=None, progress=Non
   info = {"num_clips": int(n), "num_shards": int(num_shards), "shards_computed_now": len(todo),
           "deviation_steps": int(s.deviation_steps), "context_frames": int(p),
           "continuation_steps": int(s.continuation_steps), "step_length_m": float(plan.step_length),
-          "min_angle_deg": float(s.min_angle_deg), "ground_truth": replay is not None,
+          "min_angle_deg": float(s.min_angle_deg), "guidance": roll.guidance, "ground_truth": replay is not None,
           "shortened_by_workspace": int(np.sum(plan.step_scale < plan.deviation_scale - 1e-6)),
           "world_model_seconds": round(t_wm, 2), "ground_truth_seconds": round(t_gt, 2),
           "world_model_clips_per_s": round(done / t_wm, 2) if done and t_wm else None}

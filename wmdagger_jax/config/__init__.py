@@ -76,6 +76,9 @@ def _relations() -> tuple[tuple[str, Callable[[Any], bool]], ...]:
        lambda c: c.world_model.hidden_size % c.world_model.num_heads == 0),
       ("world_model.guidance != 1 needs world_model.cond_dropout > 0 (an unconditional model to guide from)",
        lambda c: c.world_model.guidance == 1.0 or c.world_model.cond_dropout > 0),
+      ("synthesis.guidance != 1 needs world_model.cond_dropout > 0 (an unconditional model to guide from; "
+       "synthesis.guidance = 0 takes world_model.guidance)",
+       lambda c: synthesis_guidance(c) == 1.0 or c.world_model.cond_dropout > 0),
       ("world_model.warmup_steps must be < world_model.steps",
        lambda c: c.world_model.warmup_steps < c.world_model.steps),
       ("tokenizer.warmup_steps must be < tokenizer.steps", lambda c: c.tokenizer.warmup_steps < c.tokenizer.steps),
@@ -198,6 +201,13 @@ def eval_objects(config) -> str | None:
   if config.sim.task != "pick_place":
     return None
   return config.sim.objects if config.eval.objects == "same" else config.eval.objects
+
+
+def synthesis_guidance(config) -> float:
+  """The classifier-free guidance the synthesised clips are sampled with: synthesis.guidance, or
+  world_model.guidance where that is 0 (configs made before the key have neither set: 1, none)."""
+  g = float(config.synthesis.get("guidance", 0.0))
+  return g if g > 0 else float(config.world_model.guidance)
 
 
 def methods(config) -> tuple[str, ...]:

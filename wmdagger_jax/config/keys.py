@@ -170,6 +170,9 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
         K("deviation_scale_min", 1.0, r.in_range(0.01, 1.0),
           "each clip's step = the mean expert step x a scale uniform in [this, 1]; 1 (the paper): every "
           "clip the full k steps"),
+        K("guidance", 0.0, r.in_range(0.0, 10.0),
+          "classifier-free guidance the clips are sampled with; 0 = world_model.guidance (a sampling-time "
+          "setting: changing it re-runs synthesis and what follows, not the world model's training)", inert=0.0),
         K("batch_size", 256, r.positive_int, "clips per batched world-model call", tiny=32),
         K("shard_size", 512, r.positive_int, "clips per shard written (restart skips complete shards)", tiny=64),
         K("continuation_steps", 15, r.nonneg_int,
