@@ -178,14 +178,15 @@ class RunDir:
   def clips(self, config, demos, frames: np.ndarray | None = None, kept_only: bool = False) -> list[dict]:
     """The recovery phase of EVERY synthesised clip (no filtering; kept_only: only those the filter
     kept) as virtual episodes, with the world model's frames or `frames` [N, 2k, H, W, 3] given for
-    the same plan (the simulator's, ...); each carries the filter's similarity and encoder name in its
-    meta."""
+    the same plan (the simulator's, ...), the recovery poses' frames taken as synthesis.recovery_frames
+    says; each carries the filter's similarity and encoder name in its meta."""
     plan = self.plan()
     if frames is None:
       frames = self.shards(config.synthesis.shard_size)["frames"]
     sim, keep, encoder = self.filter_scores()
     return virtual.virtual_episodes(demos, plan, frames, np.flatnonzero(keep) if kept_only else None,
-                                    continuation=config.synthesis.continuation_steps, similarity=sim, encoder=encoder)
+                                    continuation=config.synthesis.continuation_steps, similarity=sim, encoder=encoder,
+                                    recovery=virtual.recovery_source(config))
 
   # -------------------------------------------------------------------------------- policy, evaluate
   def policy_dir(self, method: str) -> pathlib.Path:

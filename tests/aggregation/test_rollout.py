@@ -162,6 +162,33 @@ def _config(tmp_threshold="mean"):
   return c
 
 
+def test_recovery_images_by_hand():
+  """'rollout': Î_{k+1..2k}; 'mirror': Î_{k-1} .. Î_1 then I_m (k = 1: I_m alone); another name refused."""
+  for k in (1, 2, 4):
+    frames = np.broadcast_to(np.arange(1, 2 * k + 1, dtype=np.uint8)[:, None, None, None], (2 * k, 3, 3, 3))
+    pivot = np.full((3, 3, 3), 99, np.uint8)
+    np.testing.assert_array_equal(virtual.recovery_images(frames, pivot)[:, 0, 0, 0], np.arange(k + 1, 2 * k + 1))
+    np.testing.assert_array_equal(virtual.recovery_images(frames, pivot, "mirror")[:, 0, 0, 0],
+                                  list(range(k - 1, 0, -1)) + [99])
+  with pytest.raises(ValueError, match="synthesis.recovery_frames='reversed'"):
+    virtual.recovery_images(frames, pivot, "reversed")
+
+
+def test_virtual_episode_mirrored_by_hand():
+  """recovery='mirror': the images at a'_3, a'_4 are Î_1 and the real I_m; poses, labels and the
+  continuation as with the rollout's frames; meta says which."""
+  ep, plan = _hand_episode(T=8), _hand_plan(m=3, k=2)
+  frames = np.broadcast_to((200 + np.arange(1, 5, dtype=np.uint8))[:, None, None, None], (4, 16, 16, 3))
+  a = virtual.virtual_episode(ep, plan, 0, frames, continuation=3, similarity=0.7, encoder="pixels")
+  b = virtual.virtual_episode(ep, plan, 0, frames, continuation=3, similarity=0.7, encoder="pixels", recovery="mirror")
+  ep_lib.validate_episode(b)
+  np.testing.assert_array_equal(b["image"][:, 0, 0, 0], [201, 3, 4, 5, 6])
+  for key in ("pose", "gripper", "action"):
+    np.testing.assert_array_equal(a[key], b[key])
+  np.testing.assert_array_equal(a["image"][2:], b["image"][2:])
+  assert a["meta"]["recovery_frames"] == "rollout" and b["meta"]["recovery_frames"] == "mirror"
+
+
 def test_synthesis_samples_with_its_own_guidance_or_the_world_models(plane_demos, tmp_path):
   """synthesis.guidance reaches the world model's rollout (and synthesis.json); at 0 the world model's
   own world_model.guidance does."""
@@ -198,6 +225,11 @@ def test_synthesize_and_filter_on_plane(plane_demos, tmp_path):
   rows_ok = [i for i in range(24) if (i % 10) % 4 % 3 != 0]
   np.testing.assert_array_equal(shards["frames"][rows_ok, -1], real[rows_ok])
   np.testing.assert_array_equal(shards["frames"][rows_ok], shards["true_frames"][rows_ok])
+  # A static scene rendered exactly at each pose: the deviation frames mirrored are the recovery frames
+  # themselves, and the last one is I_m (the recovery retraces the deviation back to the pivot pose).
+  for r in rows_ok:
+    np.testing.assert_array_equal(virtual.recovery_images(shards["frames"][r], real[r], "mirror"),
+                                  virtual.recovery_images(shards["frames"][r], real[r]))
 
   filt_dir.mkdir()
   summary = virtual.run_filter(cfg, plane_demos, synth_dir, filt_dir, wm_bundle=None)
@@ -362,3 +394,35 @@ def test_candidates_reuse_the_filters_own_similarities():
   assert reused["candidates"] == fresh["candidates"]
   made_up = fidelity.evaluate_candidates(*args, known={"pixels": -rollout.psnr(terminal, true_term)})
   assert made_up["candidates"]["pixels"]["spearman_sim_psnr"] == pytest.approx(-1.0)
+
+
+def test_filter_and_clips_take_the_mirrored_frames_when_configured(plane_demos, tmp_path):
+  """synthesis.recovery_frames='mirror' reaches D_virtual (the filter stage) and RunDir.clips (w/o
+  Filter, the oracle): a clip whose rollout ends in noise gets the real I_m at a'_2k instead, and the
+  filter still scores the rollout's own terminal frame (the noisy clips are still the ones it drops)."""
+  from wmdagger_jax import pipeline
+  from wmdagger_jax.rundir import RunDir
+  cam, he = sp.make_camera(SIZE), np.eye(4, dtype=np.float32)
+  cfg = _config()
+  cfg.synthesis.update(num_samples=12, recovery_frames="mirror")
+  synth_dir, filt_dir = tmp_path / "synthesize", tmp_path / "filter"
+  synthesis.synthesize(cfg, plane_demos, synth_dir, world_model=(PlaneWorld(2, corrupt_every=3), {}, cam, he))
+  filt_dir.mkdir()
+  summary = virtual.run_filter(cfg, plane_demos, synth_dir, filt_dir, wm_bundle=None)
+  for d, s in ((synth_dir, {}), (filt_dir, summary)):
+    (d / pipeline.MARKER).write_text(json.dumps({"summary": s}))
+  plan = Plan.load(synth_dir / "plan.npz")
+  real = rollout.real_frames(plane_demos, plan.episode, plan.pivot)
+  frames = rollout.read_shards(synth_dir / "shards", 2)["frames"]
+  corrupted = np.array([(i % 10) % 4 % 3 == 0 for i in range(12)])
+  np.testing.assert_array_equal(np.load(filt_dir / "filter.npz")["keep"], ~corrupted)
+  k = cfg.synthesis.deviation_steps
+  kept = rlds.read_episodes(str(filt_dir / "d_virtual"))
+  every = RunDir(tmp_path).clips(cfg, plane_demos)
+  assert len(kept) == int((~corrupted).sum()) and len(every) == 12
+  for ep in kept + every:
+    r = ep["meta"]["clip"]
+    assert ep["meta"]["recovery_frames"] == "mirror"
+    np.testing.assert_array_equal(ep["image"][:k], virtual.recovery_images(frames[r], real[r], "mirror"))
+    np.testing.assert_array_equal(ep["image"][k - 1], real[r])
+  assert any(not np.array_equal(frames[r, -1], real[r]) for r in np.flatnonzero(corrupted))  # the noise was there

@@ -4,7 +4,9 @@ picks them (the paper's "Consistency-Guided Filtering Module" applied to a synth
 A clip's D_virtual episode (`virtual_episode`) keeps its recovery phase only: frames Î_{k+1} .. Î_2k
 labelled a'_{k+2} .. a'_2k, a_m, followed by the expert's next `continuation` frames I_{m+1} .. with
 their actions, so a policy chunk of horizon H <= continuation + 1 starting inside the recovery holds
-real labels only. `meta.num_recovery_frames` = k says where the recovery ends.
+real labels only. `meta.num_recovery_frames` = k says where the recovery ends. With
+`synthesis.recovery_frames='mirror'` (a departure, `recovery_images`) the frames at the recovery poses
+are the deviation frames at the same poses in reverse and the real I_m at a'_2k.
 
     summary = run_filter(config, demos, synth_dir, out_dir, wm_bundle)
 
@@ -39,14 +41,32 @@ REPORT_FILE = "filter.json"
 FIGURES_DIR = "figures"
 
 
+RECOVERY_FRAMES = ("rollout", "mirror")
+
+
+def recovery_images(frames: np.ndarray, pivot_image: np.ndarray, recovery: str = "rollout") -> np.ndarray:
+  """The k frames of a clip's recovery phase, at the poses a'_{k+1} .. a'_2k. frames: [2k, H, W, 3] =
+  Î_{1..2k}; pivot_image: the real I_m. 'rollout' (the paper): Î_{k+1} .. Î_2k. 'mirror' (a departure):
+  the deviation frames at the same poses in reverse, Î_{k-1} .. Î_1, then I_m itself at a'_2k (the
+  recovery retraces the deviation: a'_{k+j} = a'_{k-j}, a'_2k = the pivot pose; corrective.recovery_actions)."""
+  k = frames.shape[0] // 2
+  if recovery == "rollout":
+    return frames[k:]
+  if recovery == "mirror":
+    return np.concatenate([frames[k - 2::-1] if k >= 2 else frames[:0], np.asarray(pivot_image)[None]])
+  raise ValueError(f"synthesis.recovery_frames={recovery!r}; expected one of {RECOVERY_FRAMES}")
+
+
 def virtual_episode(expert: dict, plan: Plan, row: int, frames: np.ndarray, *, continuation: int,
-                    similarity: float, encoder: str) -> dict:
-  """The D_virtual episode of clip `row` (module docstring). frames: uint8 [2k, H, W, 3] = Î_{1..2k}."""
+                    similarity: float, encoder: str, recovery: str = "rollout") -> dict:
+  """The D_virtual episode of clip `row` (module docstring). frames: uint8 [2k, H, W, 3] = Î_{1..2k};
+  recovery: which frames stand at the recovery poses (`recovery_images`)."""
   k = frames.shape[0] // 2
   m = int(plan.pivot[row])
   syn = np.asarray(plan.actions[row], np.float32)  # a'_{1..2k}
   c = max(0, min(continuation, len(expert["action"]) - 1 - m))
-  img = np.concatenate([frames[k:], np.asarray(expert["image"][m + 1:m + 1 + c])])
+  img = np.concatenate([recovery_images(frames, expert["image"][m], recovery),
+                        np.asarray(expert["image"][m + 1:m + 1 + c])])
   pose = np.concatenate([syn[k:, :7], np.asarray(expert["pose"][m + 1:m + 1 + c], np.float32)])
   grip = np.concatenate([syn[k:, 7], np.asarray(expert["gripper"][m + 1:m + 1 + c], np.float32)])
   act = np.concatenate([syn[k + 1:], np.asarray(expert["action"][m:m + 1 + c], np.float32)])
@@ -54,6 +74,7 @@ def virtual_episode(expert: dict, plan: Plan, row: int, frames: np.ndarray, *, c
           "direction": [float(x) for x in plan.direction[row]],
           "next_motion": [float(x) for x in plan.next_motion[row]],
           "similarity": float(similarity), "encoder": encoder, "num_recovery_frames": int(k),
+          "recovery_frames": recovery,
           "step_length": float(plan.step_length)}
   return {"image": img.astype(np.uint8), "pose": pose, "gripper": grip, "action": act,
           "task": expert["task"], "source": "virtual", "camera": expert["camera"],
@@ -61,13 +82,18 @@ def virtual_episode(expert: dict, plan: Plan, row: int, frames: np.ndarray, *, c
 
 
 def virtual_episodes(demos: Sequence[dict], plan: Plan, frames: np.ndarray, rows=None, *, continuation: int,
-                     similarity, encoder: str) -> list[dict]:
+                     similarity, encoder: str, recovery: str = "rollout") -> list[dict]:
   """`virtual_episode` of every clip in `rows` (default: all) with frames [N, 2k, H, W, 3] of the
   whole plan and similarity [N] (or one number for every clip)."""
   rows = range(len(plan)) if rows is None else rows
   sim = np.broadcast_to(np.asarray(similarity, np.float64), (len(plan),))
   return [virtual_episode(demos[plan.episode[r]], plan, r, frames[r], continuation=continuation,
-                          similarity=float(sim[r]), encoder=encoder) for r in rows]
+                          similarity=float(sim[r]), encoder=encoder, recovery=recovery) for r in rows]
+
+
+def recovery_source(config) -> str:
+  """synthesis.recovery_frames ('rollout' for configs made before the key)."""
+  return config.synthesis.get("recovery_frames", "rollout")
 
 
 def check_similarities(sim, encoder: str) -> None:
@@ -138,7 +164,7 @@ def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
   workdir.write_npz(out_dir / SCORES_FILE, similarity=sim, keep=keep, **truth)
 
   virtual = virtual_episodes(demos, plan, frames, np.flatnonzero(keep), continuation=s.continuation_steps,
-                             similarity=sim, encoder=name)
+                             similarity=sim, encoder=name, recovery=recovery_source(config))
   d_virtual = out_dir / D_VIRTUAL_DIR
   if d_virtual.exists():  # an interrupted earlier attempt: the filter is recomputed whole
     shutil.rmtree(d_virtual)

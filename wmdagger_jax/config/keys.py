@@ -173,6 +173,11 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
         K("guidance", 0.0, r.in_range(0.0, 10.0),
           "classifier-free guidance the clips are sampled with; 0 = world_model.guidance (a sampling-time "
           "setting: changing it re-runs synthesis and what follows, not the world model's training)", inert=0.0),
+        K("recovery_frames", "rollout", r.one_of("rollout", "mirror"),
+          "the frames D_virtual holds at the recovery poses: 'rollout' (the paper: the world model's "
+          "Î_{k+1..2k}) or 'mirror' (a departure: the deviation frames at the same poses in reverse, "
+          "Î_{k-1..1}, then the real I_m at a'_2k; the filter still scores the rollout's own Î_2k; "
+          "aggregation/virtual.py)", inert="rollout"),
         K("batch_size", 256, r.positive_int, "clips per batched world-model call", tiny=32),
         K("shard_size", 512, r.positive_int, "clips per shard written (restart skips complete shards)", tiny=64),
         K("continuation_steps", 15, r.nonneg_int,
