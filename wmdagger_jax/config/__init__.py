@@ -205,7 +205,7 @@ def eval_objects(config) -> str | None:
 
 def synthesis_guidance(config) -> float:
   """The classifier-free guidance the synthesised clips are sampled with: synthesis.guidance, or
-  world_model.guidance where that is 0 (configs made before the key have neither set: 1, none)."""
+  world_model.guidance where that is 0 or absent (a config saved before synthesis.guidance existed)."""
   g = float(config.synthesis.get("guidance", 0.0))
   return g if g > 0 else float(config.world_model.guidance)
 
