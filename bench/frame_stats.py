@@ -1,0 +1,125 @@
+"""What else than PSNR tells two sources of recovery frames apart (issue 15: the DMD-style generator's
+frames train a policy as good as the simulator's, the world model's 10-14 points worse, at equal PSNR).
+
+  python bench/frame_stats.py WORKDIR [--clips 512] [--no-dmd]
+
+For the recovery frames Î_{k+1..2k} of the first `--clips` clips of WORKDIR's synthesis, against the
+simulator's frames of the same clips (synthesize/shards' true_frames: a run with synthesis.ground_truth),
+per source: the world model (the shards' frames), the DMD-style generator (its frames generated again
+from policy/dmd_generator for the same plans, as the policy stage made them, when that generator is
+there and --no-dmd is not given), copies of I_m, and the simulator itself. Per recovery frame j:
+  psnr              against the simulator's frame (rollout.psnr)
+  sharpness         the frame's Laplacian energy (mean squared 3x3 Laplacian of its grey image) over
+                    the simulator frame's: below 1 = blurrier than the truth
+  error_correlation Pearson correlation of the error (frame - truth, grey) of frame j with that of
+                    frame j + 1 of the same clip: near 1 = one error shared by the clip's frames (one
+                    draw), near 0 = independent errors
+Prints one JSON object ({source: {per-frame lists, and their means}}).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+
+import numpy as np
+
+GREY = np.array([0.299, 0.587, 0.114])
+
+
+def grey(frames: np.ndarray) -> np.ndarray:
+  """float64 [..., H, W] of uint8 [..., H, W, 3] (ITU-R 601 luma)."""
+  return np.asarray(frames, np.float64) @ GREY
+
+
+def laplacian_energy(frames: np.ndarray) -> np.ndarray:
+  """[...] mean squared 3x3 Laplacian (4-neighbour, the interior pixels) of each grey frame."""
+  g = grey(frames)
+  lap = (g[..., :-2, 1:-1] + g[..., 2:, 1:-1] + g[..., 1:-1, :-2] + g[..., 1:-1, 2:] - 4.0 * g[..., 1:-1, 1:-1])
+  return (lap ** 2).mean(axis=(-2, -1))
+
+
+def error_correlation(frames: np.ndarray, truth: np.ndarray) -> np.ndarray:
+  """[N, F - 1] Pearson correlation between the grey errors of frames j and j + 1 of each clip
+  (frames, truth: uint8 [N, F, H, W, 3]); 0 where either error is constant."""
+  e = grey(frames) - grey(truth)
+  e = e.reshape(e.shape[:2] + (-1,))
+  e = e - e.mean(-1, keepdims=True)
+  a, b = e[:, :-1], e[:, 1:]
+  den = np.sqrt((a ** 2).sum(-1) * (b ** 2).sum(-1))
+  return np.where(den > 0, (a * b).sum(-1) / np.maximum(den, 1e-300), 0.0)
+
+
+def frame_stats(frames: np.ndarray, truth: np.ndarray) -> dict:
+  """The module docstring's figures of `frames` against `truth` (uint8 [N, F, H, W, 3], F recovery frames)."""
+  from wmdagger_jax.aggregation import rollout
+  if frames.shape != truth.shape:
+    raise ValueError(f"frames {frames.shape} and truth {truth.shape} differ in shape")
+  psnr = rollout.psnr(frames, truth).mean(0)
+  sharp = (laplacian_energy(frames) / np.maximum(laplacian_energy(truth), 1e-12)).mean(0)
+  corr = error_correlation(frames, truth).mean(0)
+  r = lambda v: [round(float(x), 4) for x in v]  # noqa: E731
+  return {"psnr_per_frame": r(psnr), "sharpness_per_frame": r(sharp), "error_correlation_per_pair": r(corr),
+          "psnr_mean": round(float(psnr.mean()), 3), "sharpness_mean": round(float(sharp.mean()), 4),
+          "error_correlation_mean": round(float(corr.mean()), 4) if corr.size else None}
+
+
+def dmd_frames(run, config, demos, plan) -> np.ndarray | None:
+  """The DMD-style generator's frames [N, 2k, ...] for `plan`, as the policy stage generates them
+  (methods/dmd); None when the run has no trained generator."""
+  from wmdagger_jax.baselines import dmd
+  from wmdagger_jax.training import world_model as world_model_lib
+  gdir = run.root / "policy" / dmd.GENERATOR_DIR
+  if not (gdir / world_model_lib.META_FILE).exists():
+    return None
+  wm, params, camera, hand_eye = world_model_lib.load_world_model(gdir, run.stage_dir("tokenizer"))
+  return dmd.generate_recovery_frames(wm, params, camera, hand_eye, demos, plan,
+                                      batch_size=config.synthesis.batch_size, num_steps=config.world_model.sample_steps,
+                                      sampler=config.world_model.sampler, seed=config.seed + 17)
+
+
+def head(plan, n: int):
+  """The plan's first n clips (a Plan of its per-clip rows [:n])."""
+  import dataclasses
+  rows = {f.name: getattr(plan, f.name)[:n] for f in dataclasses.fields(plan)
+          if np.ndim(getattr(plan, f.name)) and len(getattr(plan, f.name)) == len(plan)}
+  return dataclasses.replace(plan, **rows)
+
+
+def main(argv=None) -> dict:
+  ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  ap.add_argument("workdir", help="a run directory with a complete synthesize stage run with ground truth")
+  ap.add_argument("--clips", type=int, default=512, help="the first this many clips of the plan")
+  ap.add_argument("--no-dmd", action="store_true", help="do not generate the DMD-style generator's frames")
+  a = ap.parse_args(argv)
+  import ml_collections
+  from wmdagger_jax.aggregation import rollout
+  from wmdagger_jax.rundir import RunDir
+  root = pathlib.Path(a.workdir)
+  if not (root / "config.json").exists():
+    raise SystemExit(f"{root}: no config.json: not a run directory (python -m wmdagger_jax.train --workdir ...)")
+  config = ml_collections.ConfigDict(json.loads((root / "config.json").read_text()))
+  run = RunDir(root, reader="bench/frame_stats.py")
+  shards = run.shards(config.synthesis.shard_size)
+  if "true_frames" not in shards:
+    raise SystemExit(f"{root}: the synthesis holds no simulator frames (synthesis.ground_truth was off)")
+  plan = head(run.plan(), a.clips)
+  n, k = len(plan), plan.deviation_steps
+  truth = shards["true_frames"][:n, k:]
+  demos = run.demos()
+  real = rollout.real_frames(demos, plan.episode, plan.pivot)
+  out = {"workdir": str(root), "clips": int(n), "recovery_frames": int(k), "sources": {
+      "world_model": frame_stats(shards["frames"][:n, k:], truth),
+      "copy_pivot": frame_stats(np.ascontiguousarray(np.broadcast_to(real[:, None], truth.shape)), truth),
+      "simulator": frame_stats(truth, truth)}}
+  if not a.no_dmd:
+    frames = dmd_frames(run, config, demos, plan)
+    if frames is not None:
+      out["sources"]["dmd"] = frame_stats(frames[:, k:], truth)
+  print(json.dumps(out, indent=1))
+  return out
+
+
+if __name__ == "__main__":
+  main()

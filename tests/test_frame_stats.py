@@ -1,0 +1,58 @@
+"""bench/frame_stats.py: the Laplacian energy against OpenCV's Laplacian, the errors' correlation against
+numpy's corrcoef, the PSNR against OpenCV's, and its command's refusal of a folder that is no run."""
+
+import pathlib
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "bench"))
+import frame_stats  # noqa: E402
+
+
+def _clips(n=3, f=4, size=12, seed=0):
+  r = np.random.default_rng(seed)
+  truth = r.integers(0, 256, (n, f, size, size, 3), dtype=np.uint8)
+  frames = np.clip(truth.astype(int) + r.integers(-40, 40, truth.shape), 0, 255).astype(np.uint8)
+  return frames, truth
+
+
+def test_laplacian_energy_is_opencvs_laplacian_over_the_interior():
+  frames, _ = _clips()
+  got = frame_stats.laplacian_energy(frames)
+  for idx in np.ndindex(frames.shape[:2]):
+    g = cv2.cvtColor(frames[idx].astype(np.float32), cv2.COLOR_RGB2GRAY).astype(np.float64)
+    lap = cv2.Laplacian(g, cv2.CV_64F, ksize=1)[1:-1, 1:-1]  # ksize 1: the 4-neighbour 3x3 kernel
+    assert got[idx] == pytest.approx((lap ** 2).mean(), rel=1e-5)
+
+
+def test_error_correlation_is_corrcoef_of_consecutive_errors():
+  frames, truth = _clips()
+  got = frame_stats.error_correlation(frames, truth)
+  assert got.shape == (3, 3)
+  e = frame_stats.grey(frames) - frame_stats.grey(truth)
+  for n in range(3):
+    for j in range(3):
+      assert got[n, j] == pytest.approx(np.corrcoef(e[n, j].ravel(), e[n, j + 1].ravel())[0, 1], abs=1e-12)
+  same = np.repeat(frames[:, :1], 4, 1), np.repeat(truth[:, :1], 4, 1)
+  np.testing.assert_allclose(frame_stats.error_correlation(*same), 1.0)  # one error shared by every frame
+  assert (frame_stats.error_correlation(truth, truth) == 0).all()  # no error at all
+
+
+def test_frame_stats_psnr_and_sharpness_by_reference():
+  frames, truth = _clips()
+  out = frame_stats.frame_stats(frames, truth)
+  ref = [np.mean([cv2.PSNR(frames[n, j], truth[n, j], 255.0) for n in range(3)]) for j in range(4)]
+  np.testing.assert_allclose(out["psnr_per_frame"], ref, atol=1e-4)
+  ratio = frame_stats.laplacian_energy(frames) / frame_stats.laplacian_energy(truth)
+  np.testing.assert_allclose(out["sharpness_per_frame"], ratio.mean(0), atol=1e-4)
+  assert frame_stats.frame_stats(truth, truth)["sharpness_mean"] == 1.0
+  with pytest.raises(ValueError, match="differ in shape"):
+    frame_stats.frame_stats(frames[:, :3], truth)
+
+
+def test_the_command_refuses_a_folder_that_is_no_run(tmp_path):
+  with pytest.raises(SystemExit, match="no config.json: not a run directory"):
+    frame_stats.main([str(tmp_path)])
