@@ -73,10 +73,7 @@ def dmd_frames(run, config, demos, plan) -> np.ndarray | None:
   gdir = run.root / "policy" / dmd.GENERATOR_DIR
   if not (gdir / world_model_lib.META_FILE).exists():
     return None
-  wm, params, camera, hand_eye = world_model_lib.load_world_model(gdir, run.stage_dir("tokenizer"))
-  return dmd.generate_recovery_frames(wm, params, camera, hand_eye, demos, plan,
-                                      batch_size=config.synthesis.batch_size, num_steps=config.world_model.sample_steps,
-                                      sampler=config.world_model.sampler, seed=config.seed + 17)
+  return dmd.plan_frames(config, gdir, run.stage_dir("tokenizer"), demos, plan)
 
 
 def head(plan, n: int):

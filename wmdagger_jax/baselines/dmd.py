@@ -109,16 +109,22 @@ def generate_recovery_frames(wm, params, camera, hand_eye, demos, plan, *, batch
   return frames
 
 
+def plan_frames(config, generator_dir, tokenizer_dir, demos, plan) -> np.ndarray:
+  """`generate_recovery_frames` of the trained generator in generator_dir for `plan`, with the run
+  config's sampling settings and seed: the frames the policy stage trains on."""
+  wm, params, camera, hand_eye = world_model_lib.load_world_model(generator_dir, tokenizer_dir)
+  return generate_recovery_frames(wm, params, camera, hand_eye, demos, plan,
+                                  batch_size=config.synthesis.batch_size,
+                                  num_steps=config.world_model.sample_steps, sampler=config.world_model.sampler,
+                                  seed=config.seed + 17)
+
+
 def training_set(inputs) -> tuple[list[dict], dict]:
   """D ∪ the DMD-style virtual episodes of every plan row (inputs: methods.Inputs)."""
   config, run, demos = inputs.config, inputs.run, inputs.demos
   gdir = train_generator(inputs, run.training_episodes(include_play=config.world_model.use_play_data))
-  wm, params, camera, hand_eye = world_model_lib.load_world_model(gdir, run.stage_dir("tokenizer"))
   plan = run.plan()
-  frames = generate_recovery_frames(wm, params, camera, hand_eye, demos, plan,
-                                    batch_size=config.synthesis.batch_size,
-                                    num_steps=config.world_model.sample_steps, sampler=config.world_model.sampler,
-                                    seed=config.seed + 17)
+  frames = plan_frames(config, gdir, run.stage_dir("tokenizer"), demos, plan)
   shards = run.shards(config.synthesis.shard_size)
   if "true_frames" in shards:
     pivots = frames[:, 0]  # the deviation entries are I_m itself (generate_recovery_frames)
