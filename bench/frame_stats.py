@@ -7,7 +7,10 @@ For the recovery frames Î_{k+1..2k} of the first `--clips` clips of WORKDIR's s
 simulator's frames of the same clips (synthesize/shards' true_frames: a run with synthesis.ground_truth),
 per source: the world model (the shards' frames), the DMD-style generator (its frames generated again
 from policy/dmd_generator for the same plans, as the policy stage made them, when that generator is
-there and --no-dmd is not given), copies of I_m, and the simulator itself. Per recovery frame j:
+there and --no-dmd is not given), copies of I_m, the simulator itself, and the frames
+synthesis.recovery_frames='mirror' would put there (the world model's and the simulator's deviation
+frames in reverse, then I_m: "*_mirror"); under "deviation", the deviation frames Î_1..Î_k of the world
+model and the DMD-style generator against the simulator's. Per frame j:
   psnr              against the simulator's frame (rollout.psnr)
   sharpness         the frame's Laplacian energy (mean squared 3x3 Laplacian of its grey image) over
                     the simulator frame's: below 1 = blurrier than the truth
@@ -65,6 +68,13 @@ def frame_stats(frames: np.ndarray, truth: np.ndarray) -> dict:
           "error_correlation_mean": round(float(corr.mean()), 4) if corr.size else None}
 
 
+def mirrored(frames: np.ndarray, real: np.ndarray) -> np.ndarray:
+  """[N, k, ...] the frames synthesis.recovery_frames='mirror' puts at the recovery poses
+  (aggregation/virtual.recovery_images) of clips frames [N, 2k, ...] with real pivot frames [N, ...]."""
+  from wmdagger_jax.aggregation import virtual
+  return np.stack([virtual.recovery_images(f, r, "mirror") for f, r in zip(frames, real)])
+
+
 def dmd_frames(run, config, demos, plan) -> np.ndarray | None:
   """The DMD-style generator's frames [N, 2k, ...] for `plan`, as the policy stage generates them
   (methods/dmd); None when the run has no trained generator."""
@@ -106,14 +116,19 @@ def main(argv=None) -> dict:
   truth = shards["true_frames"][:n, k:]
   demos = run.demos()
   real = rollout.real_frames(demos, plan.episode, plan.pivot)
+  wm, sim = shards["frames"][:n], shards["true_frames"][:n]
   out = {"workdir": str(root), "clips": int(n), "recovery_frames": int(k), "sources": {
-      "world_model": frame_stats(shards["frames"][:n, k:], truth),
+      "world_model": frame_stats(wm[:, k:], truth),
+      "world_model_mirror": frame_stats(mirrored(wm, real), truth),
       "copy_pivot": frame_stats(np.ascontiguousarray(np.broadcast_to(real[:, None], truth.shape)), truth),
-      "simulator": frame_stats(truth, truth)}}
+      "simulator": frame_stats(truth, truth),
+      "simulator_mirror": frame_stats(mirrored(sim, real), truth)},
+      "deviation": {"world_model": frame_stats(wm[:, :k], sim[:, :k])}}
   if not a.no_dmd:
     frames = dmd_frames(run, config, demos, plan)
     if frames is not None:
       out["sources"]["dmd"] = frame_stats(frames[:, k:], truth)
+      out["deviation"]["dmd"] = frame_stats(frames[:, :k], sim[:, :k])
   print(json.dumps(out, indent=1))
   return out
 

@@ -56,3 +56,11 @@ def test_frame_stats_psnr_and_sharpness_by_reference():
 def test_the_command_refuses_a_folder_that_is_no_run(tmp_path):
   with pytest.raises(SystemExit, match="no config.json: not a run directory"):
     frame_stats.main([str(tmp_path)])
+
+
+def test_mirrored_is_the_deviation_frames_reversed_then_the_pivot_frame():
+  frames, _ = _clips(n=2, f=6)  # k = 3: Î_1..Î_6
+  real = np.full((2, 12, 12, 3), 7, np.uint8)
+  got = frame_stats.mirrored(frames, real)
+  for n in range(2):  # at a'_4, a'_5, a'_6 = a'_2, a'_1, the pivot: Î_2, Î_1, I_m
+    np.testing.assert_array_equal(got[n], np.stack([frames[n, 1], frames[n, 0], real[n]]))
