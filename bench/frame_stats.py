@@ -9,8 +9,8 @@ per source: the world model (the shards' frames), the DMD-style generator (its f
 from policy/dmd_generator for the same plans, as the policy stage made them, when that generator is
 there and --no-dmd is not given), copies of I_m, the simulator itself, and the frames
 synthesis.recovery_frames='mirror' would put there (the world model's and the simulator's deviation
-frames in reverse, then I_m: "*_mirror"); under "deviation", the deviation frames Î_1..Î_k of the world
-model and the DMD-style generator against the simulator's. Per frame j:
+frames in reverse, then I_m: "*_mirror"); under "deviation", the world model's deviation frames Î_1..Î_k
+against the simulator's (the DMD-style generator makes none: its deviation entries are I_m itself). Per frame j:
   psnr              against the simulator's frame (rollout.psnr)
   sharpness         the frame's Laplacian energy (mean squared 3x3 Laplacian of its grey image) over
                     the simulator frame's: below 1 = blurrier than the truth
@@ -128,7 +128,6 @@ def main(argv=None) -> dict:
     frames = dmd_frames(run, config, demos, plan)
     if frames is not None:
       out["sources"]["dmd"] = frame_stats(frames[:, k:], truth)
-      out["deviation"]["dmd"] = frame_stats(frames[:, :k], sim[:, :k])
   print(json.dumps(out, indent=1))
   return out
 
