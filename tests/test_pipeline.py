@@ -233,6 +233,7 @@ def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it(
   cfg = wm_config.base_config("pick_place", "tiny")
   assert wm_config.keys.inert_values() == {"eval.objects": "same", "world_model.context_noise": 0.0,
                                            "world_model.target": "frame", "policy.image_roundtrip": False,
+                                           "policy.roundtrip_augment": False,
                                            "tokenizer.kind": "vae", "filter.groups": "none", "filter.phase_bins": 4,
                                            "data.demo_selection": "first", "synthesis.guidance": 0.0,
                                            "synthesis.recovery_frames": "rollout"}
@@ -243,6 +244,7 @@ def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it(
   del before.world_model["context_noise"]
   del before.world_model["target"]
   del before.policy["image_roundtrip"]
+  del before.policy["roundtrip_augment"]
   del before.tokenizer["kind"]
   del before.filter["groups"]
   del before.filter["phase_bins"]
@@ -257,10 +259,11 @@ def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it(
   a, b = pipeline.fingerprints(cfg, specs), pipeline.fingerprints(unseen, specs)
   assert {s for s in a if a[s] != b[s]} == {"evaluate", "report"}
   assert pipeline._section_values(unseen, specs["evaluate"])["eval"]["objects"] == "unseen"
-  rt = cfg.copy_and_resolve_references()
-  rt.policy.image_roundtrip = True
-  a, b = pipeline.fingerprints(cfg, specs), pipeline.fingerprints(rt, specs)
-  assert {s for s in a if a[s] != b[s]} == {"policy", "evaluate", "report"}
+  for key in ("image_roundtrip", "roundtrip_augment"):
+    rt = cfg.copy_and_resolve_references()
+    rt.policy[key] = True
+    a, b = pipeline.fingerprints(cfg, specs), pipeline.fingerprints(rt, specs)
+    assert {s for s in a if a[s] != b[s]} == {"policy", "evaluate", "report"}
   assert "data.demo_selection" not in pipeline._section_values(cfg, specs["collect"])
   spread = cfg.copy_and_resolve_references()
   spread.data.demo_selection = "spread"

@@ -102,6 +102,15 @@ def test_eval_objects_is_pick_places_evaluation_object_set():
     wm_config.validate_config(p)
 
 
+def test_the_two_round_trip_options_exclude_each_other():
+  c = wm_configs.load("push:tiny")
+  c.policy.roundtrip_augment = True
+  wm_config.validate_config(c)
+  c.policy.image_roundtrip = True
+  with pytest.raises(wm_config.ConfigError, match="policy.roundtrip_augment and policy.image_roundtrip exclude"):
+    wm_config.validate_config(c)
+
+
 def test_synthesis_guidance_defaults_to_the_world_models_and_needs_a_null_condition():
   """synthesis.guidance: 0 takes world_model.guidance, any other value is the clips' own; a value other
   than 1 without cond_dropout (no unconditional model to guide from) is refused before any work,

@@ -62,16 +62,18 @@ def test_a_methods_reuse_key_covers_the_stages_it_reads(monkeypatch):
     assert key(cfg, "wm_dagger") != key(other, "wm_dagger")
     assert key(cfg, "bc") != key(cfg, "wm_dagger")
   # with policy.image_roundtrip every policy's images go through the tokenizer: BC's key covers it too
-  rt = cfg.copy_and_resolve_references()
-  rt.policy.image_roundtrip = True
-  rt_tok = rt.copy_and_resolve_references()
-  rt_tok.tokenizer.steps += 1
+  # (and with policy.roundtrip_augment: the demos' round-tripped copies)
   tok = cfg.copy_and_resolve_references()
   tok.tokenizer.steps += 1
-  for stage in ("policy", "evaluate"):
-    key = lambda c: pipeline.method_fingerprint(c, stage, "bc")  # noqa: E731
-    assert key(tok) == key(cfg)
-    assert key(rt) != key(cfg) and key(rt_tok) != key(rt)
+  for option in ("image_roundtrip", "roundtrip_augment"):
+    rt = cfg.copy_and_resolve_references()
+    rt.policy[option] = True
+    rt_tok = rt.copy_and_resolve_references()
+    rt_tok.tokenizer.steps += 1
+    for stage in ("policy", "evaluate"):
+      key = lambda c: pipeline.method_fingerprint(c, stage, "bc")  # noqa: E731
+      assert key(tok) == key(cfg)
+      assert key(rt) != key(cfg) and key(rt_tok) != key(rt)
   bad = methods.Method("nope_reader", label="x", help="x", table="main", build=lambda inputs: ([], {}), reads=("nope",))
   monkeypatch.setitem(methods.REGISTRY, bad.name, bad)
   with pytest.raises(ValueError, match=r"reads=\('nope',\) names unknown stages \['nope'\]"):

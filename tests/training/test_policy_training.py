@@ -163,6 +163,33 @@ def test_image_roundtrip_alike_in_training_and_when_acting(tmp_path):
   assert np.abs(np.asarray(rt.jitted(img, pose)) - np.asarray(plain.jitted(img, pose))).max() > 1e-3
 
 
+def test_roundtrip_augment_adds_round_tripped_copies_of_the_camera_episodes_only(tmp_path):
+  """policy.roundtrip_augment: the same weights as the option off on the episodes plus a round-tripped
+  copy of each one that is no D_virtual clip (meta "clip"), appended after them; the policy carries no
+  tokenizer and acts on the raw frames."""
+  r = np.random.default_rng(7)
+  demo, dagger = make_episode(r), make_episode(r, T=9)
+  clip = {**make_episode(r, T=10), "meta": {"clip": 3, "pivot": 2}}
+  vae = _random_tokenizer(tmp_path / "tok")
+  cfg = tiny_config(steps=20)
+  cfg.policy.roundtrip_augment = True
+  with pytest.raises(ValueError, match="roundtrip_augment=True: train_policy needs tokenizer_dir"):
+    pt.train_policy([demo], tmp_path / "no_tok", cfg, seed=0)
+  assert not pt.is_synthesised(demo) and pt.is_synthesised(clip)
+  aug = pt.train_policy([demo, clip, dagger], tmp_path / "aug", cfg, seed=0, tokenizer_dir=tmp_path / "tok")
+  copies = [{**ep, "image": _reference_round_trip(vae, ep["image"])} for ep in (demo, dagger)]
+  plain = pt.train_policy([demo, clip, dagger, *copies], tmp_path / "plain", tiny_config(steps=20), seed=0)
+  assert aug["episodes"] == plain["episodes"] == 5 and aug["samples"] == plain["samples"]
+  shutil.rmtree(tmp_path / "tok")
+  a, b = pt.load_policy(tmp_path / "aug"), pt.load_policy(tmp_path / "plain")
+  assert a.meta["roundtrip_augment"] and not a.meta["image_roundtrip"] and "roundtrip_augment" not in b.meta
+  assert a.tokenizer_graphdef is None and not (tmp_path / "aug" / pt.TOKENIZER_DIR).exists()
+  # the round trip's float ties (<= 1 grey level in < 0.1 % of pixels) move the weights a little at most
+  chex.assert_trees_all_close(nnx.to_pure_dict(a.params), nnx.to_pure_dict(b.params), atol=1e-3)
+  img, pose = demo["image"][:4], demo["pose"][:4]
+  np.testing.assert_allclose(np.asarray(a.jitted(img, pose)), np.asarray(b.jitted(img, pose)), atol=1e-3)
+
+
 def test_image_roundtrip_through_a_pixels_tokenizer_is_the_identity(tmp_path):
   """tokenizer.kind='pixels' has no weights: the policy saves its tokenizer.json alone, loads without
   the run's tokenizer directory, and acts as the same policy trained without the round trip."""

@@ -79,6 +79,9 @@ def _relations() -> tuple[tuple[str, Callable[[Any], bool]], ...]:
       ("synthesis.guidance != 1 needs world_model.cond_dropout > 0 (an unconditional model to guide from; "
        "synthesis.guidance = 0 takes world_model.guidance)",
        lambda c: synthesis_guidance(c) == 1.0 or c.world_model.cond_dropout > 0),
+      ("policy.roundtrip_augment and policy.image_roundtrip exclude each other (augment the raw frames with "
+       "round-tripped copies, or round-trip every image)",
+       lambda c: not (c.policy.image_roundtrip and c.policy.get("roundtrip_augment", False))),
       ("world_model.warmup_steps must be < world_model.steps",
        lambda c: c.world_model.warmup_steps < c.world_model.steps),
       ("tokenizer.warmup_steps must be < tokenizer.steps", lambda c: c.tokenizer.warmup_steps < c.tokenizer.steps),

@@ -222,6 +222,12 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
           "through the tokenizer's round trip decode(encode(x)) first, so real and generated frames come from "
           "one distribution (a departure from the paper; the tokenizer is saved with the policy)",
           inert=False),
+        K("roundtrip_augment", False, r.boolean,
+          "training only: every training episode whose images come from the camera (the demos, DAgger's "
+          "episodes; not the D_virtual clips) is added a second time with its images through the tokenizer's "
+          "round trip, so that the decoder's look is no cue only the synthesised recovery data carries; "
+          "acting sees the raw frames (a departure from the paper; exclusive with image_roundtrip)",
+          inert=False),
         K("encoder_channels", (32, 64, 128, 256), r.int_tuple, tiny=(16, 32, 64, 64)),
         K("hidden_size", 512, r.positive_int, tiny=256),
         K("steps", 3000, r.positive_int, tiny=600),

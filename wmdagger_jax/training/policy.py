@@ -83,6 +83,12 @@ def make_loss(graphdef, policy_cfg) -> Callable:
   return loss
 
 
+def is_synthesised(episode: dict) -> bool:
+  """Whether an episode is a D_virtual clip (aggregation/virtual.py marks each with meta["clip"]), as
+  opposed to one whose images came from the camera (a demo, a DAgger episode)."""
+  return "clip" in (episode.get("meta") or {})
+
+
 def round_trip_episodes(episodes: Sequence[dict], vae) -> list[dict]:
   """The episodes with every image replaced by the round trip of the tokenizer `vae` (training/tokenizer.py
   round_trip_frames: the same models/tokenizer.round_trip the loaded policy applies when acting)."""
@@ -111,19 +117,27 @@ def train_policy(episodes: Sequence[dict], out_dir, config, *, seed: int = 0, lo
   config: the run config (reads policy.*, data.action_mode/rotation_repr, sim.image_size).
   log(step, values): the logged metrics. tokenizer_dir: a trained tokenizer's directory, needed (and
   read) only with policy.image_roundtrip: every training image goes through its round trip, and it is
-  saved with the policy, which applies the same round trip when acting. Returns the summary (also in
+  saved with the policy, which applies the same round trip when acting. With policy.roundtrip_augment
+  (read from tokenizer_dir too) every episode that is no D_virtual clip (`is_synthesised`) is added once
+  more through that round trip, and the policy acts on the raw frames. Returns the summary (also in
   policy.json): steps, samples, episodes, parameter count, final loss.
   """
   pc, dc = config.policy, config.data
   roundtrip = bool(pc.get("image_roundtrip", False))
-  if roundtrip and tokenizer_dir is None:
-    raise ValueError("policy.image_roundtrip=True: train_policy needs tokenizer_dir (a trained tokenizer's "
-                     "directory, e.g. <workdir>/tokenizer), whose round trip the images go through")
+  augment = bool(pc.get("roundtrip_augment", False))
+  for name, on in (("image_roundtrip", roundtrip), ("roundtrip_augment", augment)):
+    if on and tokenizer_dir is None:
+      raise ValueError(f"policy.{name}=True: train_policy needs tokenizer_dir (a trained tokenizer's "
+                       "directory, e.g. <workdir>/tokenizer), whose round trip the images go through")
   out_dir = pathlib.Path(out_dir)
   out_dir.mkdir(parents=True, exist_ok=True)
-  if roundtrip:
+  if roundtrip or augment:
     vae, _ = tokenizer_lib.load_tokenizer(tokenizer_dir)  # read once: round trip and copy alike
+  if roundtrip:
     episodes = round_trip_episodes(episodes, vae)
+  if augment:
+    real = [ep for ep in episodes if not is_synthesised(ep)]
+    episodes = [*episodes, *round_trip_episodes(real, vae)] if real else list(episodes)
   image_size = tuple(np.shape(episodes[0]["image"])[1:3]) if episodes else tuple(config.sim.image_size)
   arrays, stats = make_samples(episodes, pc.horizon, dc.action_mode, dc.rotation_repr)
   n = len(arrays["actions"])
@@ -145,7 +159,7 @@ def train_policy(episodes: Sequence[dict], out_dir, config, *, seed: int = 0, lo
              "episodes": len(episodes), "params": result.num_params, "final_loss": result.last_metrics.get("loss")}
   meta = {"model": spec.to_dict(), "action_mode": dc.action_mode, "rotation_repr": dc.rotation_repr,
           "execute_steps": int(pc.execute_steps), "flow_steps": int(pc.flow_steps),
-          "image_roundtrip": roundtrip, "stats": _jsonable(stats), "summary": summary, **(extra_meta or {})}
+          "image_roundtrip": roundtrip, **({"roundtrip_augment": True} if augment else {}), "stats": _jsonable(stats), "summary": summary, **(extra_meta or {})}
   if roundtrip:
     _save_tokenizer(vae, tokenizer_dir, out_dir)
   if jax.process_index() == 0:  # policy.json last: its presence marks a complete policy
