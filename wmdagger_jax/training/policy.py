@@ -159,7 +159,8 @@ def train_policy(episodes: Sequence[dict], out_dir, config, *, seed: int = 0, lo
              "episodes": len(episodes), "params": result.num_params, "final_loss": result.last_metrics.get("loss")}
   meta = {"model": spec.to_dict(), "action_mode": dc.action_mode, "rotation_repr": dc.rotation_repr,
           "execute_steps": int(pc.execute_steps), "flow_steps": int(pc.flow_steps),
-          "image_roundtrip": roundtrip, **({"roundtrip_augment": True} if augment else {}), "stats": _jsonable(stats), "summary": summary, **(extra_meta or {})}
+          "image_roundtrip": roundtrip, **({"roundtrip_augment": True} if augment else {}),
+          "stats": _jsonable(stats), "summary": summary, **(extra_meta or {})}
   if roundtrip:
     _save_tokenizer(vae, tokenizer_dir, out_dir)
   if jax.process_index() == 0:  # policy.json last: its presence marks a complete policy
