@@ -50,3 +50,43 @@ def test_dmd_generates_each_recovery_frame_from_the_pivot_frame():
     m, ep = plan.pivot[r], demos[plan.episode[r]]
     np.testing.assert_array_equal(frames[r, 3:], render(plan.actions[r, 3:, :7], cam, he, tex))
     np.testing.assert_array_equal(frames[r, :3], np.repeat(ep["image"][m][None], 3, 0))
+
+
+def test_a_policy_lever_links_the_last_generator_and_a_world_model_change_retrains_it(tmp_path, monkeypatch):
+  """train_generator: a generator of the last complete policy stage made with the same generator_key
+  is linked into the new stage's directory (policy keys are not in the key); a world-model key that
+  the generator reads, or a generator without its key file, trains a new one."""
+  import json
+  import types
+
+  from wmdagger_jax import configs as wm_configs
+  from wmdagger_jax.training import world_model as world_model_lib
+  trained = []
+
+  def fake_train(cfg, pairs, tokenizer_dir, out, **kw):
+    trained.append(out)
+    (out / world_model_lib.META_FILE).write_text("{}")
+  monkeypatch.setattr(world_model_lib, "train_world_model", fake_train)
+  eps = make_episodes(1, 10, size=16, seed=1, source="expert")
+  run = types.SimpleNamespace(root=tmp_path, stage_dir=lambda name: tmp_path / name)
+
+  def inputs(cfg, out_dir):
+    return types.SimpleNamespace(config=cfg, run=run, out_dir=out_dir, progress=None, log=lambda *a: None)
+
+  cfg = wm_configs.load("push:tiny")
+  first = dmd.train_generator(inputs(cfg, tmp_path / "policy"), eps)  # the first policy stage: trains
+  assert trained == [first] and json.loads((first / dmd.KEY_FILE).read_text())["key"] == dmd.generator_key(cfg)
+  lever = cfg.copy_and_resolve_references()
+  lever.policy.steps += 1
+  lever.policy.roundtrip_augment = True
+  assert dmd.generator_key(lever) == dmd.generator_key(cfg)
+  linked = dmd.train_generator(inputs(lever, tmp_path / "policy.partial"), eps)
+  assert trained == [first] and (linked / world_model_lib.META_FILE).samefile(first / world_model_lib.META_FILE)
+  other = cfg.copy_and_resolve_references()
+  other.world_model.steps += 1
+  assert dmd.generator_key(other) != dmd.generator_key(cfg)
+  new = dmd.train_generator(inputs(other, tmp_path / "policy.other"), eps)
+  assert trained == [first, new]
+  (first / dmd.KEY_FILE).unlink()  # a generator from before the key file: not taken
+  again = dmd.train_generator(inputs(cfg, tmp_path / "policy.again"), eps)
+  assert trained == [first, new, again]

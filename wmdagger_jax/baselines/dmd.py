@@ -16,7 +16,8 @@ relative camera pose, then labels it with an action back toward the expert traje
   pose a'_j; the labels are the recovery actions back to the pivot and the expert's continuation
   (`aggregation.rollout.virtual_episode`). No consistency filter (DMD has none).
 
-Outputs (policy/dmd_generator/): the generator's world_model.json, params/, checkpoints/, samples/, and
+Outputs (policy/dmd_generator/): the generator's world_model.json, params/, checkpoints/, samples/,
+generator_key.json (what its training read: a later policy stage with the same key links it), and
 fidelity.json: PSNR / SSIM of its recovery frames against the simulator's for the same plans (only
 frames k+1..2k are generated: the deviation entries are null), as the filter stage scores the world model
 (aggregation/fidelity.py's recovery_fidelity).
@@ -24,6 +25,7 @@ frames k+1..2k are generated: the deviation entries are null), as the filter sta
 
 from __future__ import annotations
 
+import json
 import pathlib
 
 import jax
@@ -35,6 +37,7 @@ from wmdagger_jax.training import world_model as world_model_lib
 
 GENERATOR_DIR = rundir.DMD_GENERATOR_DIR
 FIDELITY_FILE = rundir.DMD_FIDELITY_FILE  # its recovery frames against the simulator (when the shards hold the truth)
+KEY_FILE = "generator_key.json"  # generator_key of the config it was trained with (reuse across policy levers)
 
 
 def generator_config(config):
@@ -68,16 +71,45 @@ def pose_pair_episodes(episodes, max_stride: int) -> list[dict]:
   return out
 
 
+def generator_key(config) -> str:
+  """Everything the generator's training reads: the world_model stage's fingerprint under
+  `generator_config` (the seed, collect's and the tokenizer's outputs, the data and world-model keys,
+  play data or not) and the frame pairs' largest stride (synthesis.deviation_steps). The policy keys
+  are not in it: a policy-side change keeps the generator."""
+  from wmdagger_jax import pipeline  # lazy: pipeline imports the method registry
+  fp = pipeline.fingerprints(generator_config(config), pipeline.registered_stages())["world_model"]
+  return f"{fp}:{int(config.synthesis.deviation_steps)}"
+
+
 def train_generator(inputs, episodes) -> pathlib.Path:
-  """Trains (or resumes) the generator into the policy stage's dmd_generator/; returns that dir."""
+  """Trains (or resumes) the generator into the policy stage's dmd_generator/; returns that dir. A
+  generator of the last complete policy stage (workdir/policy/dmd_generator/) with the same
+  `generator_key` is linked instead of trained again (a lever that changes only the policy's keys
+  retrains the DMD-style policy, not its generator)."""
   out = pathlib.Path(inputs.out_dir) / GENERATOR_DIR
+  key = generator_key(inputs.config)
+  prev = pathlib.Path(inputs.run.root) / "policy" / GENERATOR_DIR
+  if (not (out / world_model_lib.META_FILE).exists() and prev.resolve() != out.resolve()
+      and _complete_generator(prev, key)):
+    workdir.link_outputs(prev.parent, out.parent, [GENERATOR_DIR])
   if not (out / world_model_lib.META_FILE).exists():
     out.mkdir(parents=True, exist_ok=True)
     cfg = generator_config(inputs.config)
     pairs = pose_pair_episodes(episodes, cfg.synthesis.deviation_steps)
     world_model_lib.train_world_model(cfg, pairs, inputs.run.stage_dir("tokenizer"), out, progress=inputs.progress,
                                       log=lambda step, values: inputs.log("policy.dmd_generator", step, values))
+  if jax.process_index() == 0 and not (out / KEY_FILE).exists():
+    workdir.write_json(out / KEY_FILE, {"key": key})
   return out
+
+
+def _complete_generator(directory: pathlib.Path, key: str) -> bool:
+  """A trained generator (its world_model.json) made with `key` (its generator_key.json)."""
+  try:
+    return (directory / world_model_lib.META_FILE).exists() and \
+        json.loads((directory / KEY_FILE).read_text()).get("key") == key
+  except (OSError, ValueError):
+    return False
 
 
 def generate_recovery_frames(wm, params, camera, hand_eye, demos, plan, *, batch_size: int, num_steps: int,

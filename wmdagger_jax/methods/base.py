@@ -17,8 +17,8 @@ class Inputs:
   demos: the task demos D (collect/demos); out_dir: the policy stage's output directory (a builder's
   own files go in `Method.outputs` there); log(name, step, values): the metric logger;
   progress: a tqdm-like progress(iterable=None, total=, desc=); tokenizer_dir: the tokenizer whose round
-  trip a policy's images go through (policy.image_roundtrip), for a builder that trains policies of its
-  own (DAgger's rounds), else None."""
+  trip a policy's images go through (policy.image_roundtrip or roundtrip_augment), for a builder that
+  trains policies of its own (DAgger's rounds), else None."""
 
   config: Any
   run: Any
