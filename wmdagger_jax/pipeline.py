@@ -185,8 +185,7 @@ def method_fingerprint(config, stage_name: str, method: str, specs: dict[str, St
   cfg.eval.methods = method
   specs = dict(registered_stages() if specs is None else specs)
   reads = methods_registry.get(method).reads
-  if reads is not None and (cfg.policy.get("image_roundtrip", False) or cfg.policy.get("roundtrip_augment", False)):
-    # its images (or copies of them) go through the tokenizer
+  if reads is not None and wm_config.policy_reads_tokenizer(cfg):  # its images (or copies) through the tokenizer
     reads = (*reads, "tokenizer")
   if reads is not None:
     unknown = set(reads) - set(wm_config.STAGES)

@@ -213,6 +213,12 @@ def synthesis_guidance(config) -> float:
   return g if g > 0 else float(config.world_model.guidance)
 
 
+def policy_reads_tokenizer(config) -> bool:
+  """Whether the policies' training images (or copies of them) go through the tokenizer's round trip:
+  policy.image_roundtrip or policy.roundtrip_augment (either absent in a config saved before it)."""
+  return bool(config.policy.get("image_roundtrip", False) or config.policy.get("roundtrip_augment", False))
+
+
 def methods(config) -> tuple[str, ...]:
   """The methods `eval.methods` names, in its order."""
   return tuple(s.strip() for s in config.eval.methods.split(",") if s.strip())

@@ -79,7 +79,7 @@ def train_methods(ctx, names) -> dict:
   base = methods.Inputs(config=ctx.config, run=RunDir(ctx.workdir, reader=ctx.name), demos=[],
                         out_dir=ctx.out_dir, log=ctx.log.write, progress=ctx.progress)
   base.demos = base.run.demos()
-  if ctx.config.policy.image_roundtrip or ctx.config.policy.roundtrip_augment:  # through this run's tokenizer
+  if wm_config.policy_reads_tokenizer(ctx.config):  # every method's images (or copies) through this run's tokenizer
     base.tokenizer_dir = base.run.stage_dir("tokenizer")
   out = {}
   for name in names:
