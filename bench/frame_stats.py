@@ -113,10 +113,10 @@ def main(argv=None) -> dict:
     raise SystemExit(f"{root}: the synthesis holds no simulator frames (synthesis.ground_truth was off)")
   plan = head(run.plan(), a.clips)
   n, k = len(plan), plan.deviation_steps
-  truth = shards["true_frames"][:n, k:]
+  wm, sim = shards["frames"][:n], shards["true_frames"][:n]
+  truth = sim[:, k:]
   demos = run.demos()
   real = rollout.real_frames(demos, plan.episode, plan.pivot)
-  wm, sim = shards["frames"][:n], shards["true_frames"][:n]
   out = {"workdir": str(root), "clips": int(n), "recovery_frames": int(k), "sources": {
       "world_model": frame_stats(wm[:, k:], truth),
       "world_model_mirror": frame_stats(mirrored(wm, real), truth),
