@@ -203,6 +203,56 @@ def test_synthesis_samples_with_its_own_guidance_or_the_world_models(plane_demos
     assert world.calls == 1 and world.guidance == expected and info["guidance"] == expected
 
 
+class KeyWorld(PlaneWorld):
+  """PlaneWorld whose frames also carry which sample they are: every future frame's first pixel holds a
+  number made from the rollout's key (its key data's sum mod 251), so a test can tell draws apart."""
+
+  def rollout(self, params, context, actions, camera, hand_eye, rng, num_steps, sampler, guidance=1.0):
+    out = super().rollout(params, context, actions, camera, hand_eye, rng, num_steps, sampler, guidance)
+    out[:, :, 0, 0, 0] = int(np.asarray(jax.random.key_data(rng), np.uint64).sum() % 251)
+    return out
+
+
+def test_frame_draws_by_hand():
+  """Deviation frames from draw 0, recovery frame k + j from draw j mod D; D outside [1, k] refused."""
+  np.testing.assert_array_equal(synthesis.frame_draws(4, 1), [0] * 8)
+  np.testing.assert_array_equal(synthesis.frame_draws(4, 3), [0, 0, 0, 0, 0, 1, 2, 0])
+  np.testing.assert_array_equal(synthesis.frame_draws(3, 3), [0, 0, 0, 0, 1, 2])
+  for bad in (0, 5):
+    with pytest.raises(ValueError, match=f"synthesis.draws={bad} must be in"):
+      synthesis.frame_draws(4, bad)
+
+
+def test_synthesis_draws_take_each_recovery_frame_from_its_own_sample(plane_demos, tmp_path):
+  """synthesis.draws = 3, k = 3: the world model is called three times a batch with distinct keys; the
+  deviation frames and Î_{k+1} are the first draw's, Î_{k+2} and Î_{k+3} the second's and third's, every
+  other pixel the same rendering as at draws = 1; draws = 1 (the default) calls it once and matches
+  the first draw; a draw count above k is refused by the config's validation."""
+  cam, he = sp.make_camera(SIZE), np.eye(4, dtype=np.float32)
+  out = {}
+  for draws in (1, 3):
+    cfg = _config()
+    cfg.synthesis.update(num_samples=4, shard_size=4, draws=draws)
+    wm_config.validate_config(cfg)
+    world = KeyWorld(2)
+    info = synthesis.synthesize(cfg, plane_demos, tmp_path / f"d{draws}", world_model=(world, {}, cam, he))
+    assert world.calls == draws and info["draws"] == draws
+    out[draws] = synthesis.read_shards(tmp_path / f"d{draws}", 4, 4)["frames"]
+  one, three = out[1], out[3]
+  tag1, tag3 = one[:, :, 0, 0, 0], three[:, :, 0, 0, 0]
+  first, second, third = tag3[0, 0], tag3[0, 4], tag3[0, 5]
+  assert len({int(first), int(second), int(third)}) == 3  # three distinct samples
+  np.testing.assert_array_equal(tag3, np.broadcast_to([first] * 4 + [second, third], tag3.shape))
+  np.testing.assert_array_equal(tag1, np.full(tag1.shape, first))  # draw 0 is the draws = 1 sample
+  mask = np.ones(one.shape, bool)
+  mask[:, :, 0, 0, 0] = False
+  np.testing.assert_array_equal(one[mask], three[mask])  # the same renderings elsewhere
+  bad = _config()
+  bad.synthesis.draws = 4  # k = 3
+  with pytest.raises(wm_config.ConfigError, match="synthesis.draws must be <= synthesis.deviation_steps"):
+    wm_config.validate_config(bad)
+
+
 def test_synthesize_and_filter_on_plane(plane_demos, tmp_path):
   cfg = _config()
   cam = sp.make_camera(SIZE)

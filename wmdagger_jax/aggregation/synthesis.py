@@ -8,6 +8,12 @@ Writes into out_dir:
                         (Î_1..Î_2k) and, for sim demos, true_frames (the simulator replayed from
                         sim_state at m with the same actions). A restarted call skips the shards on disk.
   synthesis.json        config-derived facts (k, step length, context, continuation) and timings
+
+With `synthesis.draws` = D > 1 (a departure) each shard is rolled out D times with independent noise
+and recovery frame Î_{k+j} (j = 0 .. k-1) comes from draw j mod D (`frame_draws`); the deviation frames,
+which D_virtual does not keep, are the first draw's. A clip's recovery frames then do not all carry one
+sample's errors (the DMD-style generator makes each of its frames alone). D = 1 is the paper's one
+sample a clip, the same frames as before the key existed.
 """
 
 from __future__ import annotations
@@ -73,6 +79,28 @@ def ground_truth_replay(config, demos):
   return rollout.make_replay(env, sim_expert.safe_batch(config.synthesis.batch_size))
 
 
+def frame_draws(deviation_steps: int, draws: int) -> np.ndarray:
+  """int [2k]: the draw each of Î_1 .. Î_2k is taken from: 0 for the k deviation frames, j mod draws for
+  the recovery frame Î_{k+j}. ValueError unless 1 <= draws <= k."""
+  k, d = int(deviation_steps), int(draws)
+  if not 1 <= d <= k:
+    raise ValueError(f"synthesis.draws={d} must be in [1, synthesis.deviation_steps={k}]")
+  return np.concatenate([np.zeros(k, np.int64), np.arange(k) % d])
+
+
+def roll_draws(roll, context, actions, key, deviation_steps: int, draws: int) -> np.ndarray:
+  """uint8 [n, 2k, H, W, 3]: `roll(context, actions, key)` (the first draw, the only one at draws = 1),
+  its frames replaced where `frame_draws` names draw d >= 1 by those of `roll(..., fold_in(key, d))`."""
+  frames = roll(context, actions, key)
+  source = frame_draws(deviation_steps, draws)
+  if draws > 1:
+    frames = np.array(frames)  # writable
+    for d in range(1, int(draws)):
+      cols = np.flatnonzero(source == d)
+      frames[:, cols] = roll(context, actions, jax.random.fold_in(key, d))[:, cols]
+  return frames
+
+
 def synthesize(config, demos, out_dir, *, world_model, replay=None, progress=None, log=None) -> dict:
   """Plans (or reloads) the clips and rolls out every shard not yet on disk; returns synthesis.json.
 
@@ -81,6 +109,8 @@ def synthesize(config, demos, out_dir, *, world_model, replay=None, progress=Non
   -> uint8 [n, 2k, H, W, 3]` giving the true frames (`rollout.make_replay`). log(step, values):
   clips per second, step = clips done."""
   s, p = config.synthesis, config.data.context_frames
+  draws = int(s.get("draws", 1))
+  frame_draws(s.deviation_steps, draws)  # refuses a bad value before any rollout
   out_dir = pathlib.Path(out_dir)
   plan = load_or_make_plan(out_dir, config, demos)
   n = len(plan)
@@ -102,7 +132,7 @@ def synthesize(config, demos, out_dir, *, world_model, replay=None, progress=Non
     ctx = rollout.context_frames(demos, ep, pv, p)
     acts = rollout.rollout_actions(demos, ep, pv, plan.actions[rows], p, wm.spec.condition_source)
     t0 = time.time()
-    frames = roll(ctx, acts, jax.random.fold_in(rng, i))
+    frames = roll_draws(roll, ctx, acts, jax.random.fold_in(rng, i), s.deviation_steps, draws)
     dt = time.time() - t0
     t_wm += dt
     arrays = {"rows": rows, "frames": frames}
@@ -118,7 +148,7 @@ def synthesize(config, demos, out_dir, *, world_model, replay=None, progress=Non
   info = {"num_clips": int(n), "num_shards": int(num_shards), "shards_computed_now": len(todo),
           "deviation_steps": int(s.deviation_steps), "context_frames": int(p),
           "continuation_steps": int(s.continuation_steps), "step_length_m": float(plan.step_length),
-          "min_angle_deg": float(s.min_angle_deg), "guidance": roll.guidance, "ground_truth": replay is not None,
+          "min_angle_deg": float(s.min_angle_deg), "guidance": roll.guidance, "draws": draws, "ground_truth": replay is not None,
           "shortened_by_workspace": int(np.sum(plan.step_scale < plan.deviation_scale - 1e-6)),
           "world_model_seconds": round(t_wm, 2), "ground_truth_seconds": round(t_gt, 2),
           "world_model_clips_per_s": round(done / t_wm, 2) if done and t_wm else None}

@@ -89,6 +89,8 @@ def _relations() -> tuple[tuple[str, Callable[[Any], bool]], ...]:
       ("sim.image_size must be divisible by tokenizer.downsample * world_model.patch_size (downsample 1 "
        "for tokenizer.kind='pixels')",
        lambda c: all(s % (_downsample(c) * c.world_model.patch_size) == 0 for s in c.sim.image_size)),
+      ("synthesis.draws must be <= synthesis.deviation_steps (one draw a recovery frame at most)",
+       lambda c: c.synthesis.get("draws", 1) <= c.synthesis.deviation_steps),
       ("synthesis.continuation_steps must be >= policy.horizon - 1 (complete action chunks in D_virtual)",
        lambda c: c.synthesis.continuation_steps >= c.policy.horizon - 1),
       ("filter.dinov2_weights must be set when filter.encoder='dinov2'",
