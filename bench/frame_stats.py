@@ -18,6 +18,15 @@ against the simulator's (the DMD-style generator makes none: its deviation entri
                     frame j + 1 of the same clip: near 1 = one error shared by the clip's frames (one
                     draw), near 0 = independent errors
 Prints one JSON object ({source: {per-frame lists, and their means}}).
+
+  --save PATH.npz [--save-clips 48]   also writes, compressed, for a look at the frames where they came
+                                      from (the GPU's files come back here): every clip's episode, pivot
+                                      and deviation direction, per source (world_model, dmd when
+                                      generated) its per-clip per-frame PSNR `psnr_<source>` [N, k] over
+                                      all --clips clips, and the first --save-clips clips' recovery
+                                      frames `frames_<source>` [S, k, H, W, 3] beside the simulator's
+                                      (`frames_simulator`) and I_m (`real_pivot` [S, H, W, 3]); about
+                                      30 kB a clip a source at 64 px and k = 4, compressed
 """
 
 from __future__ import annotations
@@ -86,6 +95,26 @@ def dmd_frames(run, config, demos, plan) -> np.ndarray | None:
   return dmd.plan_frames(config, gdir, run.stage_dir("tokenizer"), demos, plan)
 
 
+def save_frames(path, plan, real: np.ndarray, truth: np.ndarray, sources: dict, keep: int) -> dict:
+  """Writes the module docstring's --save arrays (np.savez_compressed) for `plan`'s N clips: real [N, H,
+  W, 3] their I_m, truth [N, k, H, W, 3] the simulator's recovery frames, sources {name: frames [N, k,
+  H, W, 3]}; the frames of the first `keep` clips only. Returns {"path", "clips", "frames_saved"}."""
+  from wmdagger_jax.aggregation import rollout
+  keep = int(min(keep, len(truth)))
+  arrays = {"episode": np.asarray(plan.episode), "pivot": np.asarray(plan.pivot),
+            "direction": np.asarray(plan.direction, np.float32),
+            "frames_simulator": truth[:keep], "real_pivot": real[:keep]}
+  for name, frames in sources.items():
+    if frames.shape != truth.shape:
+      raise ValueError(f"{name}'s frames {frames.shape} and the simulator's {truth.shape} differ in shape")
+    arrays[f"psnr_{name}"] = rollout.psnr(frames, truth).astype(np.float32)
+    arrays[f"frames_{name}"] = frames[:keep]
+  path = pathlib.Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  np.savez_compressed(path, **arrays)
+  return {"path": str(path), "clips": int(len(truth)), "frames_saved": keep}
+
+
 def head(plan, n: int):
   """The plan's first n clips (a Plan of its per-clip rows [:n])."""
   import dataclasses
@@ -99,7 +128,11 @@ def main(argv=None) -> dict:
   ap.add_argument("workdir", help="a run directory with a complete synthesize stage run with ground truth")
   ap.add_argument("--clips", type=int, default=512, help="the first this many clips of the plan")
   ap.add_argument("--no-dmd", action="store_true", help="do not generate the DMD-style generator's frames")
+  ap.add_argument("--save", default="", help="also write per-clip PSNRs and some clips' frames to this .npz")
+  ap.add_argument("--save-clips", type=int, default=48, help="with --save: the first this many clips' frames")
   a = ap.parse_args(argv)
+  if a.save and not a.save.endswith(".npz"):
+    raise SystemExit(f"--save {a.save!r}: expected a path ending in .npz")
   import ml_collections
   from wmdagger_jax.aggregation import rollout
   from wmdagger_jax.rundir import RunDir
@@ -124,10 +157,14 @@ def main(argv=None) -> dict:
       "simulator": frame_stats(truth, truth),
       "simulator_mirror": frame_stats(mirrored(sim, real), truth)},
       "deviation": {"world_model": frame_stats(wm[:, :k], sim[:, :k])}}
+  saved = {"world_model": wm[:, k:]}
   if not a.no_dmd:
     frames = dmd_frames(run, config, demos, plan)
     if frames is not None:
       out["sources"]["dmd"] = frame_stats(frames[:, k:], truth)
+      saved["dmd"] = frames[:, k:]
+  if a.save:
+    out["saved"] = save_frames(a.save, plan, real, truth, saved, a.save_clips)
   print(json.dumps(out, indent=1))
   return out
 

@@ -1,5 +1,6 @@
 """bench/frame_stats.py: the Laplacian energy against OpenCV's Laplacian, the errors' correlation against
-numpy's corrcoef, the PSNR against OpenCV's, and its command's refusal of a folder that is no run."""
+numpy's corrcoef, the PSNR against OpenCV's, its --save arrays against their inputs, and its command's
+refusal of a folder that is no run or a --save path that is no .npz."""
 
 import pathlib
 import sys
@@ -64,3 +65,34 @@ def test_mirrored_is_the_deviation_frames_reversed_then_the_pivot_frame():
   got = frame_stats.mirrored(frames, real)
   for n in range(2):  # at a'_4, a'_5, a'_6 = a'_2, a'_1, the pivot: Î_2, Î_1, I_m
     np.testing.assert_array_equal(got[n], np.stack([frames[n, 1], frames[n, 0], real[n]]))
+
+
+def test_save_frames_writes_the_inputs_and_opencvs_psnr_per_clip(tmp_path):
+  """--save: every clip's episode, pivot, direction and per-frame PSNR (OpenCV's), the first `keep` clips'
+  frames of each source, the simulator's and I_m unchanged; a source of another shape refused."""
+  import types
+  frames, truth = _clips(n=3, f=4)
+  other = np.roll(frames, 1, axis=0)
+  real = truth[:, 0]
+  plan = types.SimpleNamespace(episode=np.array([0, 1, 1]), pivot=np.array([4, 2, 9]),
+                               direction=np.eye(3, dtype=np.float32))
+  info = frame_stats.save_frames(tmp_path / "f.npz", plan, real, truth, {"world_model": frames, "dmd": other}, 2)
+  assert info == {"path": str(tmp_path / "f.npz"), "clips": 3, "frames_saved": 2}
+  with np.load(tmp_path / "f.npz") as z:
+    np.testing.assert_array_equal(z["episode"], plan.episode)
+    np.testing.assert_array_equal(z["pivot"], plan.pivot)
+    np.testing.assert_array_equal(z["direction"], plan.direction)
+    np.testing.assert_array_equal(z["frames_world_model"], frames[:2])
+    np.testing.assert_array_equal(z["frames_dmd"], other[:2])
+    np.testing.assert_array_equal(z["frames_simulator"], truth[:2])
+    np.testing.assert_array_equal(z["real_pivot"], real[:2])
+    for name, src in (("world_model", frames), ("dmd", other)):
+      ref = [[cv2.PSNR(src[i, j], truth[i, j]) for j in range(4)] for i in range(3)]
+      np.testing.assert_allclose(z[f"psnr_{name}"], ref, atol=1e-4)
+  with pytest.raises(ValueError, match="differ in shape"):
+    frame_stats.save_frames(tmp_path / "g.npz", plan, real, truth, {"world_model": frames[:, :3]}, 2)
+
+
+def test_the_command_refuses_a_save_path_that_is_no_npz(tmp_path):
+  with pytest.raises(SystemExit, match="expected a path ending in .npz"):
+    frame_stats.main([str(tmp_path), "--save", str(tmp_path / "frames.json")])
