@@ -11,9 +11,10 @@ Writes into out_dir:
 
 With `synthesis.draws` = D > 1 (a departure) each shard is rolled out D times with independent noise
 and recovery frame Î_{k+j} (j = 0 .. k-1) comes from draw j mod D (`frame_draws`); the deviation frames,
-which D_virtual does not keep, are the first draw's. A clip's recovery frames then do not all carry one
-sample's errors (the DMD-style generator makes each of its frames alone). D = 1 is the paper's one
-sample a clip, the same frames as before the key existed.
+which D_virtual does not keep, are the first draw's. A clip's recovery frames then do not all come from
+one sample (the DMD-style generator makes each of its frames alone). D = 1 is the paper's one sample a
+clip, the same frames as before the key existed. World-model time grows D-fold (2.1x for D = 4 at the
+tiny sizes on the CPU, where compilation is a large share: RESULTS.md).
 """
 
 from __future__ import annotations
@@ -148,7 +149,8 @@ def synthesize(config, demos, out_dir, *, world_model, replay=None, progress=Non
   info = {"num_clips": int(n), "num_shards": int(num_shards), "shards_computed_now": len(todo),
           "deviation_steps": int(s.deviation_steps), "context_frames": int(p),
           "continuation_steps": int(s.continuation_steps), "step_length_m": float(plan.step_length),
-          "min_angle_deg": float(s.min_angle_deg), "guidance": roll.guidance, "draws": draws, "ground_truth": replay is not None,
+          "min_angle_deg": float(s.min_angle_deg), "guidance": roll.guidance, "draws": draws,
+          "ground_truth": replay is not None,
           "shortened_by_workspace": int(np.sum(plan.step_scale < plan.deviation_scale - 1e-6)),
           "world_model_seconds": round(t_wm, 2), "ground_truth_seconds": round(t_gt, 2),
           "world_model_clips_per_s": round(done / t_wm, 2) if done and t_wm else None}

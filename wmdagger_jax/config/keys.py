@@ -181,8 +181,8 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
         K("draws", 1, r.positive_int,
           "world-model samples of each clip, each with its own noise; recovery frame Î_{k+j} is taken from "
           "draw j mod draws and the deviation frames from the first (a departure: a clip's recovery frames "
-          "no longer share one sample's errors, as a one-frame generator's do not; 1 = the paper, one "
-          "sample a clip; at most deviation_steps; aggregation/synthesis.py)", inert=1),
+          "no longer come from one sample, as a one-frame generator's do not; 1 = the paper, one sample "
+          "a clip; at most deviation_steps; aggregation/synthesis.py)", inert=1),
         K("batch_size", 256, r.positive_int, "clips per batched world-model call", tiny=32),
         K("shard_size", 512, r.positive_int, "clips per shard written (restart skips complete shards)", tiny=64),
         K("continuation_steps", 15, r.nonneg_int,
