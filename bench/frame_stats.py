@@ -133,6 +133,8 @@ def main(argv=None) -> dict:
   a = ap.parse_args(argv)
   if a.save and not a.save.endswith(".npz"):
     raise SystemExit(f"--save {a.save!r}: expected a path ending in .npz")
+  if a.save_clips < 0:
+    raise SystemExit(f"--save-clips {a.save_clips}: expected a count >= 0")
   import ml_collections
   from wmdagger_jax.aggregation import rollout
   from wmdagger_jax.rundir import RunDir

@@ -93,6 +93,8 @@ def test_save_frames_writes_the_inputs_and_opencvs_psnr_per_clip(tmp_path):
     frame_stats.save_frames(tmp_path / "g.npz", plan, real, truth, {"world_model": frames[:, :3]}, 2)
 
 
-def test_the_command_refuses_a_save_path_that_is_no_npz(tmp_path):
+def test_the_command_refuses_a_save_path_that_is_no_npz_or_a_negative_count(tmp_path):
   with pytest.raises(SystemExit, match="expected a path ending in .npz"):
     frame_stats.main([str(tmp_path), "--save", str(tmp_path / "frames.json")])
+  with pytest.raises(SystemExit, match="--save-clips -1: expected a count >= 0"):
+    frame_stats.main([str(tmp_path), "--save", str(tmp_path / "frames.npz"), "--save-clips", "-1"])
