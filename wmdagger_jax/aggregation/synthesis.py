@@ -89,14 +89,15 @@ def frame_draws(deviation_steps: int, draws: int) -> np.ndarray:
   return np.concatenate([np.zeros(k, np.int64), np.arange(k) % d])
 
 
-def roll_draws(roll, context, actions, key, deviation_steps: int, draws: int) -> np.ndarray:
-  """uint8 [n, 2k, H, W, 3]: `roll(context, actions, key)` (the first draw, the only one at draws = 1),
-  its frames replaced where `frame_draws` names draw d >= 1 by those of `roll(..., fold_in(key, d))`."""
+def roll_draws(roll, context, actions, key, source: np.ndarray) -> np.ndarray:
+  """uint8 [n, 2k, H, W, 3]: `roll(context, actions, key)` (the first draw, the only one when `source`,
+  a `frame_draws` array, names draw 0 alone), its frames replaced where `source` names draw d >= 1 by
+  those of `roll(..., fold_in(key, d))`."""
   frames = roll(context, actions, key)
-  source = frame_draws(deviation_steps, draws)
+  draws = int(source.max()) + 1
   if draws > 1:
     frames = np.array(frames)  # writable
-    for d in range(1, int(draws)):
+    for d in range(1, draws):
       cols = np.flatnonzero(source == d)
       frames[:, cols] = roll(context, actions, jax.random.fold_in(key, d))[:, cols]
   return frames
@@ -111,7 +112,7 @@ def synthesize(config, demos, out_dir, *, world_model, replay=None, progress=Non
   clips per second, step = clips done."""
   s, p = config.synthesis, config.data.context_frames
   draws = int(s.get("draws", 1))
-  frame_draws(s.deviation_steps, draws)  # refuses a bad value before any rollout
+  source = frame_draws(s.deviation_steps, draws)  # refuses a bad value before any rollout
   out_dir = pathlib.Path(out_dir)
   plan = load_or_make_plan(out_dir, config, demos)
   n = len(plan)
@@ -133,7 +134,7 @@ def synthesize(config, demos, out_dir, *, world_model, replay=None, progress=Non
     ctx = rollout.context_frames(demos, ep, pv, p)
     acts = rollout.rollout_actions(demos, ep, pv, plan.actions[rows], p, wm.spec.condition_source)
     t0 = time.time()
-    frames = roll_draws(roll, ctx, acts, jax.random.fold_in(rng, i), s.deviation_steps, draws)
+    frames = roll_draws(roll, ctx, acts, jax.random.fold_in(rng, i), source)
     dt = time.time() - t0
     t_wm += dt
     arrays = {"rows": rows, "frames": frames}
