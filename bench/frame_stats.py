@@ -2,6 +2,7 @@
 frames train a policy as good as the simulator's, the world model's 10-14 points worse, at equal PSNR).
 
   python bench/frame_stats.py WORKDIR [--clips 512] [--no-dmd]
+  python bench/frame_stats.py --from-npz FRAMES.npz [--task push]
 
 For the recovery frames Î_{k+1..2k} of the first `--clips` clips of WORKDIR's synthesis, against the
 simulator's frames of the same clips (synthesize/shards' true_frames: a run with synthesis.ground_truth),
@@ -17,6 +18,9 @@ against the simulator's (the DMD-style generator makes none: its deviation entri
   error_correlation Pearson correlation of the error (frame - truth, grey) of frame j with that of
                     frame j + 1 of the same clip: near 1 = one error shared by the clip's frames (one
                     draw), near 0 = independent errors
+  objects           per coloured object of the scene (aggregation/objects.py: the bag and the target
+                    zone on push), IoU with the simulator's frame, the fraction of frames where the
+                    source lost it, centroid error (px), area ratio
 Prints one JSON object ({source: {per-frame lists, and their means}}).
 
   --save PATH.npz [--save-clips 48]   also writes, compressed, for a look at the frames where they came
@@ -26,7 +30,11 @@ Prints one JSON object ({source: {per-frame lists, and their means}}).
                                       all --clips clips, and the first --save-clips clips' recovery
                                       frames `frames_<source>` [S, k, H, W, 3] beside the simulator's
                                       (`frames_simulator`) and I_m (`real_pivot` [S, H, W, 3]); about
-                                      30 kB a clip a source at 64 px and k = 4, compressed
+                                      30 kB a clip a source at 64 px and k = 4, compressed; and
+                                      the run's sim task
+  --from-npz PATH                     the same figures for the frames of a file --save wrote (the
+                                      saved clips only: every source there, copies of I_m, the
+                                      simulator); the task from the file (older files: --task)
 """
 
 from __future__ import annotations
@@ -63,18 +71,22 @@ def error_correlation(frames: np.ndarray, truth: np.ndarray) -> np.ndarray:
   return np.where(den > 0, (a * b).sum(-1) / np.maximum(den, 1e-300), 0.0)
 
 
-def frame_stats(frames: np.ndarray, truth: np.ndarray) -> dict:
-  """The module docstring's figures of `frames` against `truth` (uint8 [N, F, H, W, 3], F recovery frames)."""
-  from wmdagger_jax.aggregation import rollout
+def frame_stats(frames: np.ndarray, truth: np.ndarray, classes=None) -> dict:
+  """The module docstring's figures of `frames` against `truth` (uint8 [N, F, H, W, 3], F recovery
+  frames); "objects" only with the scene's objects.ColourClasses."""
+  from wmdagger_jax.aggregation import objects, rollout
   if frames.shape != truth.shape:
     raise ValueError(f"frames {frames.shape} and truth {truth.shape} differ in shape")
   psnr = rollout.psnr(frames, truth).mean(0)
   sharp = (laplacian_energy(frames) / np.maximum(laplacian_energy(truth), 1e-12)).mean(0)
   corr = error_correlation(frames, truth).mean(0)
   r = lambda v: [round(float(x), 4) for x in v]  # noqa: E731
-  return {"psnr_per_frame": r(psnr), "sharpness_per_frame": r(sharp), "error_correlation_per_pair": r(corr),
-          "psnr_mean": round(float(psnr.mean()), 3), "sharpness_mean": round(float(sharp.mean()), 4),
-          "error_correlation_mean": round(float(corr.mean()), 4) if corr.size else None}
+  out = {"psnr_per_frame": r(psnr), "sharpness_per_frame": r(sharp), "error_correlation_per_pair": r(corr),
+         "psnr_mean": round(float(psnr.mean()), 3), "sharpness_mean": round(float(sharp.mean()), 4),
+         "error_correlation_mean": round(float(corr.mean()), 4) if corr.size else None}
+  if classes is not None:
+    out["objects"] = objects.object_fidelity(frames, truth, classes)
+  return out
 
 
 def mirrored(frames: np.ndarray, real: np.ndarray) -> np.ndarray:
@@ -95,7 +107,7 @@ def dmd_frames(run, config, demos, plan) -> np.ndarray | None:
   return dmd.plan_frames(config, gdir, run.stage_dir("tokenizer"), demos, plan)
 
 
-def save_frames(path, plan, real: np.ndarray, truth: np.ndarray, sources: dict, keep: int) -> dict:
+def save_frames(path, plan, real: np.ndarray, truth: np.ndarray, sources: dict, keep: int, task: str = "") -> dict:
   """Writes the module docstring's --save arrays (np.savez_compressed) for `plan`'s N clips: real [N, H,
   W, 3] their I_m, truth [N, k, H, W, 3] the simulator's recovery frames, sources {name: frames [N, k,
   H, W, 3]}; the frames of the first `keep` clips only. Returns {"path", "clips", "frames_saved"}."""
@@ -103,7 +115,7 @@ def save_frames(path, plan, real: np.ndarray, truth: np.ndarray, sources: dict, 
   keep = int(min(keep, len(truth)))
   arrays = {"episode": np.asarray(plan.episode), "pivot": np.asarray(plan.pivot),
             "direction": np.asarray(plan.direction, np.float32),
-            "frames_simulator": truth[:keep], "real_pivot": real[:keep]}
+            "frames_simulator": truth[:keep], "real_pivot": real[:keep], "task": np.asarray(task)}
   for name, frames in sources.items():
     if frames.shape != truth.shape:
       raise ValueError(f"{name}'s frames {frames.shape} and the simulator's {truth.shape} differ in shape")
@@ -123,20 +135,47 @@ def head(plan, n: int):
   return dataclasses.replace(plan, **rows)
 
 
+def from_npz(path, task: str = "") -> dict:
+  """The module docstring's figures of the clips a --save file holds: every `frames_<source>` and copies
+  of I_m against `frames_simulator`, the objects of the file's task (or `task`, for files without one)."""
+  from wmdagger_jax.aggregation import objects
+  z = np.load(path)
+  name = str(z["task"]) if "task" in z.files and str(z["task"]) else task
+  if not name:
+    raise SystemExit(f"{path}: the file names no sim task (written before it did): give --task")
+  classes = objects.task_colour_classes(name)
+  truth = z["frames_simulator"]
+  sources = {k[len("frames_"):]: z[k] for k in z.files if k.startswith("frames_") and k != "frames_simulator"}
+  sources["copy_pivot"] = np.ascontiguousarray(np.broadcast_to(z["real_pivot"][:, None], truth.shape))
+  return {"from_npz": str(path), "task": name, "clips": int(len(truth)), "recovery_frames": int(truth.shape[1]),
+          "sources": {k: frame_stats(v, truth, classes) for k, v in sources.items()}}
+
+
 def main(argv=None) -> dict:
   ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  ap.add_argument("workdir", help="a run directory with a complete synthesize stage run with ground truth")
+  ap.add_argument("workdir", nargs="?", default="",
+                  help="a run directory with a complete synthesize stage run with ground truth")
   ap.add_argument("--clips", type=int, default=512, help="the first this many clips of the plan")
   ap.add_argument("--no-dmd", action="store_true", help="do not generate the DMD-style generator's frames")
   ap.add_argument("--save", default="", help="also write per-clip PSNRs and some clips' frames to this .npz")
   ap.add_argument("--save-clips", type=int, default=48, help="with --save: the first this many clips' frames")
+  ap.add_argument("--from-npz", default="", help="the figures of a file --save wrote, instead of a run")
+  ap.add_argument("--task", default="", help="with --from-npz: the sim task, for files that name none")
   a = ap.parse_args(argv)
+  if bool(a.workdir) == bool(a.from_npz):
+    raise SystemExit("give a run directory or --from-npz FILE (one of them)")
+  if a.from_npz:
+    if not pathlib.Path(a.from_npz).is_file():
+      raise SystemExit(f"--from-npz {a.from_npz!r}: no such file")
+    out = from_npz(a.from_npz, a.task)
+    print(json.dumps(out, indent=1))
+    return out
   if a.save and not a.save.endswith(".npz"):
     raise SystemExit(f"--save {a.save!r}: expected a path ending in .npz")
   if a.save_clips < 0:
     raise SystemExit(f"--save-clips {a.save_clips}: expected a count >= 0")
   import ml_collections
-  from wmdagger_jax.aggregation import rollout
+  from wmdagger_jax.aggregation import objects, rollout
   from wmdagger_jax.rundir import RunDir
   root = pathlib.Path(a.workdir)
   if not (root / "config.json").exists():
@@ -152,21 +191,22 @@ def main(argv=None) -> dict:
   truth = sim[:, k:]
   demos = run.demos()
   real = rollout.real_frames(demos, plan.episode, plan.pivot)
+  classes = objects.task_colour_classes(config.sim.task)
   out = {"workdir": str(root), "clips": int(n), "recovery_frames": int(k), "sources": {
-      "world_model": frame_stats(wm[:, k:], truth),
-      "world_model_mirror": frame_stats(mirrored(wm, real), truth),
-      "copy_pivot": frame_stats(np.ascontiguousarray(np.broadcast_to(real[:, None], truth.shape)), truth),
+      "world_model": frame_stats(wm[:, k:], truth, classes),
+      "world_model_mirror": frame_stats(mirrored(wm, real), truth, classes),
+      "copy_pivot": frame_stats(np.ascontiguousarray(np.broadcast_to(real[:, None], truth.shape)), truth, classes),
       "simulator": frame_stats(truth, truth),
-      "simulator_mirror": frame_stats(mirrored(sim, real), truth)},
-      "deviation": {"world_model": frame_stats(wm[:, :k], sim[:, :k])}}
+      "simulator_mirror": frame_stats(mirrored(sim, real), truth, classes)},
+      "deviation": {"world_model": frame_stats(wm[:, :k], sim[:, :k], classes)}}
   saved = {"world_model": wm[:, k:]}
   if not a.no_dmd:
     frames = dmd_frames(run, config, demos, plan)
     if frames is not None:
-      out["sources"]["dmd"] = frame_stats(frames[:, k:], truth)
+      out["sources"]["dmd"] = frame_stats(frames[:, k:], truth, classes)
       saved["dmd"] = frames[:, k:]
   if a.save:
-    out["saved"] = save_frames(a.save, plan, real, truth, saved, a.save_clips)
+    out["saved"] = save_frames(a.save, plan, real, truth, saved, a.save_clips, config.sim.task)
   print(json.dumps(out, indent=1))
   return out
 

@@ -1,6 +1,7 @@
 """bench/frame_stats.py: the Laplacian energy against OpenCV's Laplacian, the errors' correlation against
-numpy's corrcoef, the PSNR against OpenCV's, its --save arrays against their inputs, and its command's
-refusal of a folder that is no run or a --save path that is no .npz."""
+numpy's corrcoef, the PSNR against OpenCV's, its --save arrays against their inputs, --from-npz against
+frame_stats on the saved clips, and its command's refusal of a folder that is no run or a --save path
+that is no .npz."""
 
 import pathlib
 import sys
@@ -98,3 +99,27 @@ def test_the_command_refuses_a_save_path_that_is_no_npz_or_a_negative_count(tmp_
     frame_stats.main([str(tmp_path), "--save", str(tmp_path / "frames.json")])
   with pytest.raises(SystemExit, match="--save-clips -1: expected a count >= 0"):
     frame_stats.main([str(tmp_path), "--save", str(tmp_path / "frames.npz"), "--save-clips", "-1"])
+
+
+def test_from_npz_scores_the_saved_clips_as_the_run_would(tmp_path):
+  """--from-npz: each saved source's figures equal frame_stats on the same clips with the task's object
+  classes; copies of I_m among the sources; a file that names no task needs --task."""
+  import types
+
+  from wmdagger_jax.aggregation import objects
+  frames, truth = _clips(n=3, f=4)
+  real = truth[:, 0]
+  plan = types.SimpleNamespace(episode=np.arange(3), pivot=np.arange(3), direction=np.eye(3, dtype=np.float32))
+  frame_stats.save_frames(tmp_path / "f.npz", plan, real, truth, {"world_model": frames}, 2, task="push")
+  got = frame_stats.main(["--from-npz", str(tmp_path / "f.npz")])
+  classes = objects.task_colour_classes("push")
+  assert got["task"] == "push" and got["clips"] == 2 and set(got["sources"]) == {"world_model", "copy_pivot"}
+  assert got["sources"]["world_model"] == frame_stats.frame_stats(frames[:2], truth[:2], classes)
+  copies = np.ascontiguousarray(np.broadcast_to(real[:2, None], truth[:2].shape))
+  assert got["sources"]["copy_pivot"] == frame_stats.frame_stats(copies, truth[:2], classes)
+  frame_stats.save_frames(tmp_path / "g.npz", plan, real, truth, {"world_model": frames}, 2)
+  with pytest.raises(SystemExit, match="give --task"):
+    frame_stats.main(["--from-npz", str(tmp_path / "g.npz")])
+  assert frame_stats.main(["--from-npz", str(tmp_path / "g.npz"), "--task", "push"])["task"] == "push"
+  with pytest.raises(SystemExit, match="one of them"):
+    frame_stats.main([str(tmp_path), "--from-npz", str(tmp_path / "g.npz")])

@@ -141,7 +141,26 @@ def fidelity_section(fidelity: dict, out_dir) -> list[str]:
     ps = f["psnr_per_frame"]
     out.append(f"| {FIDELITY_LABELS.get(name, name)} | {fmt(ps[0])} | {fmt(ps[-1])} | "
                f"{fmt(f.get('recovery_psnr_mean'))} | {f.get('recovery_ssim_mean', float('nan')):.3f} |")
-  return out + ["", f"![fidelity]({rel.as_posix()})", ""]
+  return out + ["", f"![fidelity]({rel.as_posix()})", ""] + objects_table(sources)
+
+
+def objects_table(sources: dict) -> list[str]:
+  """report.md lines: per source, each coloured object's IoU and missing fraction over the recovery
+  frames (aggregation/objects.py; the sources' "objects" entries, absent in runs before it)."""
+  with_objects = {k: v["objects"] for k, v in sources.items() if v.get("objects")}
+  if not with_objects:
+    return []
+  names = list(next(iter(with_objects.values())))
+  fmt = lambda v: "" if v is None else f"{v:.3f}"  # noqa: E731
+  out = ["The scene's coloured objects in the recovery frames (pixels of the object's albedo "
+         "chromaticity, aggregation/objects.py): IoU with the simulator's frame, and the fraction of frames "
+         "showing the object where the source lost it.", "",
+         "| Source | " + " | ".join(f"{n} IoU | {n} missing" for n in names) + " |",
+         "|---|" + "---:|" * (2 * len(names))]
+  for src, objs in with_objects.items():
+    cells = [f"{fmt(objs.get(n, {}).get('iou'))} | {fmt(objs.get(n, {}).get('missing_fraction'))}" for n in names]
+    out.append(f"| {FIDELITY_LABELS.get(src, src)} | " + " | ".join(cells) + " |")
+  return out + [""]
 
 
 def _scalars(d: Any, prefix: str = "") -> dict:

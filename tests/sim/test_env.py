@@ -180,3 +180,20 @@ def test_goal_coverage_recomputes_push_resets(env):
   centre = np.asarray(jax.vmap(lambda d: env.task.object_xy(env, d))(s.data))
   np.testing.assert_allclose(draws["centre"], centre, atol=1e-4)
   assert np.ptp(draws["angle"]) > 0.1  # distinct episodes
+
+
+def test_object_classes_of_a_rendered_frame_are_its_segmentation(env):
+  """aggregation/objects.label_map of the renderer's rgb against the class of each pixel's geom in the
+  renderer's own segmentation (its albedo's palette entry; the sky none): the bag and the target zone
+  where the renderer drew them, whatever their shading."""
+  from wmdagger_jax.aggregation import objects
+  classes = objects.colour_classes(env.mj_model)
+  data, _ = reset_inputs(env, jax.random.PRNGKey(11))  # the bag and the zone in view
+  out = jax.jit(lambda d: env.render(mjx.kinematics(env.model, d), rgb=True, segmentation=True))(data)
+  rgb, seg = np.asarray(out["rgb"]), np.asarray(out["segmentation"])
+  entry = [int(np.argmin(np.abs(classes.palette - np.round(rgba[:3], 6)).sum(-1))) for rgba in env.mj_model.geom_rgba]
+  want = np.where(seg >= 0, classes.label[np.asarray(entry)][np.maximum(seg, 0)], 0)
+  got = objects.label_map(rgb, classes)
+  for c in (1, 2):
+    assert (want == c).sum() >= 5, (classes.names, c)  # both objects in this view
+  assert (got == want).mean() > 0.99, (got == want).mean()

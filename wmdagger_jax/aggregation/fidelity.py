@@ -30,7 +30,7 @@ from flax import nnx
 from scipy import stats
 
 from wmdagger_jax import plots
-from wmdagger_jax.aggregation import filtering, rollout
+from wmdagger_jax.aggregation import filtering, objects, rollout
 from wmdagger_jax.models import dinov2
 from wmdagger_jax.models.world_model import ssim
 
@@ -124,10 +124,11 @@ def fidelity(frames, true_frames) -> dict:
           "recovery_ssim_mean": float(ss[k:].mean()), "deviation_psnr_mean": float(ps[:, :k].mean())}
 
 
-def recovery_fidelity(frames, true_frames, pivot_frames=None) -> dict:
+def recovery_fidelity(frames, true_frames, pivot_frames=None, classes=None) -> dict:
   """`fidelity` of the recovery frames frames[:, k:] alone against true_frames [N, 2k, H, W, 3] (the
   deviation entries None: for a source that makes no deviation frames, the DMD-style generator); with
-  the pivot frames I_m [N, H, W, 3], `change_fidelity`'s entries of those frames too."""
+  the pivot frames I_m [N, H, W, 3], `change_fidelity`'s entries of those frames too; with the scene's
+  objects.ColourClasses, "objects": `objects.object_fidelity` of the recovery frames."""
   k = frames.shape[1] // 2
   ps = rollout.psnr(frames[:, k:], true_frames[:, k:])  # [N, k]
   ss = [float(ssim(jnp.asarray(frames[:, j], np.float32) / 255.0,
@@ -137,25 +138,33 @@ def recovery_fidelity(frames, true_frames, pivot_frames=None) -> dict:
          "recovery_psnr_mean": float(ps.mean()), "recovery_ssim_mean": float(np.mean(ss))}
   if pivot_frames is not None:
     out.update(change_fidelity({"frames": frames}, true_frames, pivot_frames, range(k, 2 * k))["frames"])
+  if classes is not None:
+    out["objects"] = objects.object_fidelity(frames[:, k:], true_frames[:, k:], classes)
   return out
 
 
-def fidelity_sources(frames, true_frames, pivot_frames, wm_bundle=None, batch: int = 256) -> dict:
+def fidelity_sources(frames, true_frames, pivot_frames, wm_bundle=None, batch: int = 256, classes=None) -> dict:
   """`fidelity` of every source of frames for the same plans, against the simulator's true_frames
   [N, 2k, H, W, 3]:
     world_model  the synthesised frames Î_1..Î_2k;
     copy_pivot   the real pivot frame I_m (pivot_frames [N, H, W, 3]) at every j: no generation at all;
     tokenizer    the tokenizer's round trip decode(encode(true frame)): the ceiling of any world model
                  in this latent space (needs wm_bundle).
-  Each with `change_fidelity`'s entries (the truth and the pivots blurred once for all of them). The
-  DMD-style generator's frames are scored by `recovery_fidelity` (baselines/dmd.py)."""
+  Each with `change_fidelity`'s entries (the truth and the pivots blurred once for all of them) and, with
+  the scene's objects.ColourClasses, "objects": `objects.object_fidelity` of its recovery frames
+  Î_{k+1..2k}. The DMD-style generator's frames are scored by `recovery_fidelity` (baselines/dmd.py)."""
   sources = {"world_model": frames, "copy_pivot": np.broadcast_to(pivot_frames[:, None], true_frames.shape)}
   if wm_bundle is not None:
     wm, params = wm_bundle()
     flat = true_frames.reshape((-1,) + true_frames.shape[2:])
     sources["tokenizer"] = wm.reconstruct(params, flat, batch).reshape(true_frames.shape)
   change = change_fidelity({**sources, "copy_pivot": pivot_frames}, true_frames, pivot_frames)
-  return {name: {**fidelity(f, true_frames), **change[name]} for name, f in sources.items()}
+  out = {name: {**fidelity(f, true_frames), **change[name]} for name, f in sources.items()}
+  if classes is not None:
+    k = true_frames.shape[1] // 2
+    for name, f in sources.items():
+      out[name]["objects"] = objects.object_fidelity(f[:, k:], true_frames[:, k:], classes)
+  return out
 
 
 def divergence_threshold(f, true_terminal, wm_bundle, batch: int = 256) -> tuple[float, float | None]:
@@ -239,7 +248,8 @@ def ground_truth(config, frames, true_frames, real, keep, wm_bundle, fig_dir, kn
   "seconds" holds the wall seconds of the frame sources' fidelity, the candidates' and the figures."""
   f = config.filter
   t0 = time.time()
-  sources = fidelity_sources(frames, true_frames, real, wm_bundle, f.batch_size)
+  sources = fidelity_sources(frames, true_frames, real, wm_bundle, f.batch_size,
+                            objects.task_colour_classes(config.sim.task))
   fid = {**sources["world_model"], "sources": sources}
   t1 = time.time()
   names = [x.strip() for x in f.candidates.split(",") if x.strip()]
@@ -262,6 +272,9 @@ def summary_of(gt: dict) -> dict:
               **{f"recovery_psnr_{name}": round(v["recovery_psnr_mean"], 3) for name, v in fid["sources"].items()},
               **{f"recovery_change_gain_{name}": round(v["recovery_change_gain"], 4)
                  for name, v in fid["sources"].items() if v.get("recovery_change_gain") is not None},
+              **{f"recovery_objects_{name}": {c: {"iou": o["iou"], "missing": o["missing_fraction"]}
+                                              for c, o in v["objects"].items()}
+                 for name, v in fid["sources"].items() if "objects" in v},
               "truly_divergent": gt["num_truly_divergent"], "divergence_psnr": round(gt["divergence_psnr"], 3),
               **{name: {k: c[k] for k in ("precision", "recall", "auroc_good", "spearman_sim_psnr") if k in c}
                  for name, c in gt["candidates"].items() if "skipped" not in c}}}

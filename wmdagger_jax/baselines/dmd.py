@@ -32,7 +32,7 @@ import jax
 import numpy as np
 
 from wmdagger_jax import rundir, workdir
-from wmdagger_jax.aggregation import fidelity, rollout, virtual
+from wmdagger_jax.aggregation import fidelity, objects, rollout, virtual
 from wmdagger_jax.training import world_model as world_model_lib
 
 GENERATOR_DIR = rundir.DMD_GENERATOR_DIR
@@ -160,7 +160,8 @@ def training_set(inputs) -> tuple[list[dict], dict]:
   shards = run.shards(config.synthesis.shard_size)
   if "true_frames" in shards:
     pivots = frames[:, 0]  # the deviation entries are I_m itself (generate_recovery_frames)
-    workdir.write_json(gdir / FIDELITY_FILE, fidelity.recovery_fidelity(frames, shards["true_frames"], pivots))
+    workdir.write_json(gdir / FIDELITY_FILE, fidelity.recovery_fidelity(
+        frames, shards["true_frames"], pivots, objects.task_colour_classes(config.sim.task)))
   eps = virtual.virtual_episodes(demos, plan, frames, continuation=config.synthesis.continuation_steps,
                                  similarity=0.0, encoder="none (dmd: unfiltered)")
   for ep in eps:
