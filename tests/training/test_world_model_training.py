@@ -107,3 +107,47 @@ def test_learns_the_condition(tmp_path):
     for other in ("shuffled", "zero"):
       assert r[f"flow_loss_true_lam{lam}"] < 0.9 * r[f"flow_loss_{other}_lam{lam}"], r
   assert r["psnr_true"] > r["psnr_shuffled"] and r["ssim_true"] > r["ssim_shuffled"], r
+
+
+def test_evaluate_condition_scores_the_objects_of_every_variant():
+  """evaluate_condition with the scene's colour classes: per variant the objects' IoU of its frames
+  against the truth, as objects.object_fidelity computes them on the same frames: a stub world model
+  predicts the truth for a window's own actions and copies of its last context frame otherwise, so
+  "true" is perfect (IoU 1), "zero" and "shuffled" are copy_last's, "recon" the stub's round trip."""
+  from wmdagger_jax.aggregation import objects
+  from wmdagger_jax.training.world_model import evaluate_condition
+  rng = np.random.default_rng(0)
+  n, p, q, size = 4, 2, 3, 16
+  images = np.full((n * (p + q), size, size, 3), 180, np.uint8)
+  for i in range(len(images)):  # an orange square that moves frame to frame
+    x, y = rng.integers(0, size - 5, 2)
+    images[i, y:y + 5, x:x + 5] = (230, 115, 38)
+  grid = np.arange(n * (p + q)).reshape(n, p + q)
+  acts = rng.normal(size=(n, p + q, 8)).astype(np.float32)
+  win = LatentWindows(np.zeros((len(images), 2, 2, 1), np.float32), grid, acts, images, np.zeros(n, int))
+
+  class Stub:
+    spec = type("S", (), {"context_frames": p})
+
+    def predict(self, params, ctx, a, camera, hand_eye, key, **kw):
+      out = []
+      for c, x in zip(ctx, np.asarray(a)):
+        r = next(r for r in range(n) if np.array_equal(images[grid[r, :p]], c))  # the window of this context
+        out.append(images[grid[r, p:]] if np.array_equal(acts[r], x) else np.repeat(c[-1:], q, 0))
+      return np.stack(out)
+
+    def reconstruct(self, params, frames, batch):
+      return np.asarray(frames) // 2 * 2  # a near-exact round trip
+
+  classes = objects.classes_from_albedos({"table": (0.7, 0.7, 0.7), "bag": (0.9, 0.45, 0.15)})
+  out = evaluate_condition(Stub(), None, win, np.arange(n), None, None, jax.random.key(0), num_steps=1,
+                           sampler="euler", classes=classes)
+  truth = images[grid[:, p:]]
+  copy = np.repeat(images[grid[:, p - 1:p]], q, 1)
+  iou = lambda f: objects.object_fidelity(f, truth, classes)["bag"]["iou"]  # noqa: E731
+  assert out["objects"]["true"] == {"bag": 1.0}
+  assert out["objects"]["zero"] == out["objects"]["shuffled"] == out["objects"]["copy_last"] == {"bag": iou(copy)}
+  assert out["objects"]["copy_last"]["bag"] < 0.9
+  assert out["objects"]["recon"] == {"bag": iou(truth // 2 * 2)}
+  assert "objects" not in evaluate_condition(Stub(), None, win, np.arange(n), None, None, jax.random.key(0),
+                                             num_steps=1, sampler="euler")

@@ -6,5 +6,6 @@
   filtering   the consistency-guided filter (embedding cosine similarity of terminal vs real frame)
   virtual     D_virtual (the kept clips' recovery phases) and the filter applied to a synthesis
   fidelity    the filter's evaluation against the simulator's ground truth
+  objects     where the scene's coloured objects are in generated frames against the simulator's
   benchmark   timing of synthesis + filtering for a config (`python -m wmdagger_jax.aggregation.benchmark`)
 """

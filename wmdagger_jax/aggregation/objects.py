@@ -119,6 +119,14 @@ def task_colour_classes(task: str) -> ColourClasses:
   return colour_classes(mujoco.MjModel.from_xml_string(tasks.get_task(task).xml()))
 
 
+def sim_task_classes(task) -> ColourClasses | None:
+  """task_colour_classes of an episode's "task" when it names a sim task; None otherwise (a real robot's
+  data: no palette is known)."""
+  from wmdagger_jax.sim import tasks
+  name = str(task)
+  return task_colour_classes(name) if name in tasks.TASKS else None
+
+
 def label_map(frames, classes: ColourClasses) -> np.ndarray:
   """int8 [..., H, W] of uint8 frames [..., H, W, 3]: each pixel's class by the nearest palette
   chromaticity (0: nearest a palette entry that is no coloured object, or max channel < MIN_BRIGHTNESS).

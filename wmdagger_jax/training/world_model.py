@@ -25,6 +25,7 @@ import numpy as np
 from flax import nnx
 
 from wmdagger_jax import flow, geometry, parallel, video, workdir
+from wmdagger_jax.aggregation import objects
 from wmdagger_jax.data import windows as wlib
 from wmdagger_jax.models.dit import VideoDiT
 from wmdagger_jax.models.tokenizer import LatentStats
@@ -96,31 +97,38 @@ def device_windows(win: LatentWindows, mesh) -> dict:
 
 
 def evaluate_condition(wm: WorldModel, params, win: LatentWindows, rows: np.ndarray, camera, hand_eye, rng, *,
-                       num_steps: int, sampler: str, batch: int = 32, guidance: float = 1.0) -> dict:
+                       num_steps: int, sampler: str, batch: int = 32, guidance: float = 1.0, classes=None) -> dict:
   """PSNR/SSIM against the ground truth of predictions for windows `rows` with
     true      their own actions,
     shuffled  the actions of the window half the list away (another motion, relative to its own anchor),
     zero      every frame's vector = the anchor's, the last context frame's (no motion),
   plus two references without the DiT: copy_last (every target frame = the last context frame) and
   recon (the tokenizer's reconstruction of the true target frames: the ceiling). guidance: the
-  classifier-free guidance the predictions are sampled with."""
+  classifier-free guidance the predictions are sampled with. With the scene's objects.ColourClasses
+  (sim data), "objects": {variant: {object: IoU}} of those five against the truth (objects.object_fidelity),
+  whether the scene's objects move as the condition says."""
   p = wm.spec.context_frames
   acts = win.actions[rows]
   shuffled = acts[np.roll(np.arange(len(rows)), max(1, len(rows) // 2))]
   zero = np.repeat(acts[:, p - 1:p], acts.shape[1], axis=1)
   truth = win.images[win.grid[rows, p:]]
   ctx = win.images[win.grid[rows, :p]]
-  out = {}
+  out, frames = {}, {}
   for name, a in (("true", acts), ("shuffled", shuffled), ("zero", zero)):
     preds = []
     for i in range(0, len(rows), batch):
       preds.append(np.asarray(wm.predict(params, ctx[i:i + batch], a[i:i + batch], camera, hand_eye,
                                          jax.random.fold_in(rng, i), num_steps=num_steps, sampler=sampler,
                                          guidance=guidance)))
-    out[f"psnr_{name}"], out[f"ssim_{name}"] = window_psnr_ssim(np.concatenate(preds), truth)
-  copy = np.repeat(ctx[:, -1:], truth.shape[1], axis=1)
-  out["psnr_copy_last"], out["ssim_copy_last"] = window_psnr_ssim(copy, truth)
-  out["psnr_recon"], out["ssim_recon"] = window_psnr_ssim(wm.reconstruct(params, truth, batch), truth)
+    frames[name] = np.concatenate(preds)
+    out[f"psnr_{name}"], out[f"ssim_{name}"] = window_psnr_ssim(frames[name], truth)
+  frames["copy_last"] = np.repeat(ctx[:, -1:], truth.shape[1], axis=1)
+  out["psnr_copy_last"], out["ssim_copy_last"] = window_psnr_ssim(frames["copy_last"], truth)
+  frames["recon"] = np.asarray(wm.reconstruct(params, truth, batch))
+  out["psnr_recon"], out["ssim_recon"] = window_psnr_ssim(frames["recon"], truth)
+  if classes is not None:
+    out["objects"] = {name: {obj: v["iou"] for obj, v in objects.object_fidelity(f, truth, classes).items()}
+                      for name, f in frames.items()}
   return out
 
 
@@ -223,7 +231,9 @@ def train_world_model(config, episodes, tokenizer_dir, out_dir, *, log: Callable
   sample_hook(cfg.steps, result.state)
   eval_rows = held_rows[np.linspace(0, len(held_rows) - 1, min(64, len(held_rows))).astype(int)]
   gap = evaluate_condition(wm, params_all, win, eval_rows, camera, hand_eye, jax.random.key(7),
-                           num_steps=cfg.sample_steps, sampler=cfg.sampler, guidance=cfg.guidance)
+                           num_steps=cfg.sample_steps, sampler=cfg.sampler, guidance=cfg.guidance,
+                           classes=objects.sim_task_classes(episodes[-1].get("task", "")))
+  objects_iou = gap.pop("objects", None)
   if cfg.guidance != 1.0:  # the same model without guidance, for comparison
     g1 = evaluate_condition(wm, params_all, win, eval_rows, camera, hand_eye, jax.random.key(7),
                             num_steps=cfg.sample_steps, sampler=cfg.sampler)
@@ -231,6 +241,8 @@ def train_world_model(config, episodes, tokenizer_dir, out_dir, *, log: Callable
   gap.update(flow_loss_gap(wm, params_all, win, eval_rows[:32], camera, hand_eye))
   summary = {"num_windows": int(len(train_rows)), "held_out_windows": int(len(held_rows)),
              **{k: round(v, 4) for k, v in gap.items()}}
+  if objects_iou is not None:
+    summary["objects_iou"] = objects_iou
   workdir.write_json(out_dir / META_FILE, {
       **meta, "camera": geometry.camera_to_dict(camera), "hand_eye": np.asarray(hand_eye).tolist(),
       "tokenizer_dir": str(tokenizer_dir.name), "summary": summary})
