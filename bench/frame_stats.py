@@ -139,14 +139,15 @@ def from_npz(path, task: str = "") -> dict:
   """The module docstring's figures of the clips a --save file holds: every `frames_<source>` and copies
   of I_m against `frames_simulator`, the objects of the file's task (or `task`, for files without one)."""
   from wmdagger_jax.aggregation import objects
-  z = np.load(path)
-  name = str(z["task"]) if "task" in z.files and str(z["task"]) else task
+  with np.load(path) as z:
+    arrays = {k: z[k] for k in z.files}
+  name = str(arrays["task"]) if "task" in arrays and str(arrays["task"]) else task
   if not name:
     raise SystemExit(f"{path}: the file names no sim task (written before it did): give --task")
   classes = objects.task_colour_classes(name)
-  truth = z["frames_simulator"]
-  sources = {k[len("frames_"):]: z[k] for k in z.files if k.startswith("frames_") and k != "frames_simulator"}
-  sources["copy_pivot"] = np.ascontiguousarray(np.broadcast_to(z["real_pivot"][:, None], truth.shape))
+  truth = arrays["frames_simulator"]
+  sources = {k[len("frames_"):]: v for k, v in arrays.items() if k.startswith("frames_") and k != "frames_simulator"}
+  sources["copy_pivot"] = np.ascontiguousarray(np.broadcast_to(arrays["real_pivot"][:, None], truth.shape))
   return {"from_npz": str(path), "task": name, "clips": int(len(truth)), "recovery_frames": int(truth.shape[1]),
           "sources": {k: frame_stats(v, truth, classes) for k, v in sources.items()}}
 
