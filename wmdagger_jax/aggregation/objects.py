@@ -31,6 +31,8 @@ import os
 
 import numpy as np
 
+from wmdagger_jax.sim import tasks  # the registry: imports neither JAX nor MuJoCo
+
 MIN_SATURATION = 0.5   # (max - min) / max of an albedo for it to count as a coloured object
 MIN_BRIGHTNESS = 0.08  # a pixel's max channel (0-1) below which its chromaticity is left unclassified
 
@@ -97,9 +99,9 @@ def classes_from_albedos(albedos: dict[str, np.ndarray], background=(0.55, 0.62,
 def colour_classes(mj_model, min_saturation: float = MIN_SATURATION) -> ColourClasses:
   """ColourClasses of a MuJoCo model's geoms (geom_rgba; a geom without a name is named by its body) and
   the renderer's sky (render.BACKGROUND)."""
-  import mujoco
+  import mujoco  # lazy: MuJoCo only for a sim scene's palette (real-robot runs have none)
 
-  from wmdagger_jax.sim import render
+  from wmdagger_jax.sim import render  # lazy: render imports MJX, which only a scene's palette needs here
   albedos = {}
   for g in range(mj_model.ngeom):
     name = mujoco.mj_id2name(mj_model, mujoco.mjtObj.mjOBJ_GEOM, g)
@@ -113,16 +115,13 @@ def colour_classes(mj_model, min_saturation: float = MIN_SATURATION) -> ColourCl
 
 def task_colour_classes(task: str) -> ColourClasses:
   """ColourClasses of the sim task's scene (sim/scenes/<task>.xml)."""
-  import mujoco
-
-  from wmdagger_jax.sim import tasks
+  import mujoco  # lazy: MuJoCo only for a sim task's palette (real-robot runs have none)
   return colour_classes(mujoco.MjModel.from_xml_string(tasks.get_task(task).xml()))
 
 
 def sim_task_classes(task) -> ColourClasses | None:
   """task_colour_classes of an episode's "task" when it names a sim task; None otherwise (a real robot's
   data: no palette is known)."""
-  from wmdagger_jax.sim import tasks
   name = str(task)
   return task_colour_classes(name) if name in tasks.TASKS else None
 
