@@ -142,3 +142,30 @@ def test_fidelity_sources_and_the_report_carry_each_sources_objects_of_its_recov
   assert f"{wm['zone']['iou']:.3f} | {wm['zone']['missing_fraction']:.3f}" in row
   assert wm["zone"]["missing_fraction"] == 0.5  # the first clip's zone is gone from every frame
   assert report.objects_table({"world_model": {"psnr_per_frame": [1.0]}}) == []
+
+
+def test_per_clip_iou_is_each_clips_mean_over_the_frames_that_show_the_object():
+  """per_clip_iou [N, C] against pixel counts: clip 0's zone is shown in both frames, clip 1's bag in one
+  (its mean is that frame's IoU), a clip that never shows the zone gets nan; fidelity.per_clip puts it
+  in filter.npz's arrays beside the object names."""
+  from wmdagger_jax.aggregation import fidelity
+  c = _push_like()
+  truth = np.stack([np.stack([_scene((20, 20), (5, 30)), _scene((24, 22), (8, 30))]),
+                    np.stack([_scene((30, 12), (None, None)), _scene(None, (None, None))])])
+  frames = np.stack([np.stack([_scene((23, 21), (5, 31)), _scene((24, 22), (9, 30))]),
+                     np.stack([_scene((33, 12), (None, None)), _scene((30, 30), (None, None))])])
+  got = objects.per_clip_iou(frames, truth, c)
+  assert got.shape == (2, 2) and got.dtype == np.float32
+
+  def iou(i, j, albedo):
+    a, b = _mask(truth[i, j], albedo), _mask(frames[i, j], albedo)
+    return (a & b).sum() / (a | b).sum()
+
+  np.testing.assert_allclose(got[0], [np.mean([iou(0, j, ZONE) for j in range(2)]),
+                                      np.mean([iou(0, j, BAG) for j in range(2)])], atol=1e-6)
+  assert np.isnan(got[1, 0]) and got[1, 1] == pytest.approx(iou(1, 0, BAG))
+  two_k = np.concatenate([truth, truth], 1), np.concatenate([truth, frames], 1)
+  arrays = fidelity.per_clip(two_k[1], two_k[0], c)
+  np.testing.assert_array_equal(arrays["true_recovery_object_iou"], got)
+  assert list(arrays["object_names"]) == ["zone", "p*"]
+  assert "object_names" not in fidelity.per_clip(two_k[1], two_k[0])

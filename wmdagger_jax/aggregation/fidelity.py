@@ -233,12 +233,18 @@ def figures(fig_dir, fid, cand) -> None:
     fig.savefig(fig_dir / "similarity_vs_psnr.png", dpi=100)
 
 
-def per_clip(frames, true_frames) -> dict[str, np.ndarray]:
+def per_clip(frames, true_frames, classes=None) -> dict[str, np.ndarray]:
   """Each clip's PSNR (dB) against the simulator: "true_terminal_psnr" [N] (Î_2k) and
-  "true_recovery_psnr" [N] (the mean over Î_{k+1..2k}, the frames D_virtual keeps), for filter.npz."""
+  "true_recovery_psnr" [N] (the mean over Î_{k+1..2k}, the frames D_virtual keeps), for filter.npz; with
+  the scene's objects.ColourClasses also "true_recovery_object_iou" [N, C] (objects.per_clip_iou of those
+  frames) and "object_names" [C]."""
   k = frames.shape[1] // 2
   ps = rollout.psnr(frames[:, k:], true_frames[:, k:])  # [N, k]: one pass, the terminal frame is its last
-  return {"true_terminal_psnr": ps[:, -1].astype(np.float32), "true_recovery_psnr": ps.mean(axis=1).astype(np.float32)}
+  out = {"true_terminal_psnr": ps[:, -1].astype(np.float32), "true_recovery_psnr": ps.mean(axis=1).astype(np.float32)}
+  if classes is not None and classes.names:
+    out["true_recovery_object_iou"] = objects.per_clip_iou(frames[:, k:], true_frames[:, k:], classes)
+    out["object_names"] = np.asarray(classes.names)
+  return out
 
 
 def ground_truth(config, frames, true_frames, real, keep, wm_bundle, fig_dir, known=None) -> dict:

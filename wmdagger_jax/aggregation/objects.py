@@ -176,11 +176,9 @@ def _mask_stats(a: np.ndarray, b: np.ndarray) -> dict:
   return out
 
 
-def object_fidelity(frames, truth, classes: ColourClasses, min_pixels: int = 10, chunk: int = 64) -> dict:
-  """{class name: the module docstring's figures} of frames against truth (uint8 [N, F, H, W, 3], F
-  frames of a clip; either may be a broadcast view), each as "<figure>_per_frame" [F] (None where no
-  frame of that index shows the class) and over all frames; plus "frames_with_object" (how many (clip,
-  frame) pairs show it). Computed `chunk` clips at a time."""
+def _class_stats(frames, truth, classes: ColourClasses, chunk: int) -> dict:
+  """{class name: `_mask_stats` of the truth's (a) and the frames' (b) masks of that class, [N, F, ...]}
+  of frames and truth (uint8 [N, F, H, W, 3]), labelled `chunk` clips at a time."""
   if np.shape(frames) != np.shape(truth) or np.ndim(frames) != 5:
     raise ValueError(f"frames {np.shape(frames)} and truth {np.shape(truth)}: expected one shape [N, F, H, W, 3]")
   parts = {c: [] for c in range(1, len(classes.names) + 1)}
@@ -188,9 +186,29 @@ def object_fidelity(frames, truth, classes: ColourClasses, min_pixels: int = 10,
     lf, lt = label_map(frames[i:i + chunk], classes), label_map(truth[i:i + chunk], classes)
     for c in parts:
       parts[c].append(_mask_stats(lt == c, lf == c))
+  return {name: {k: np.concatenate([p[k] for p in parts[c]]) for k in parts[c][0]}
+          for c, name in enumerate(classes.names, start=1)}
+
+
+def per_clip_iou(frames, truth, classes: ColourClasses, min_pixels: int = 10, chunk: int = 64) -> np.ndarray:
+  """float32 [N, C]: each clip's mean IoU of each coloured object (classes.names' order) over the clip's
+  frames whose truth shows it (at least `min_pixels`), nan where none does."""
+  cols = []
+  for st in _class_stats(frames, truth, classes, chunk).values():
+    shown = st["area_a"] >= min_pixels
+    iou = st["inter"] / np.maximum(st["union"], 1)
+    n = shown.sum(1)
+    cols.append(np.where(n > 0, (iou * shown).sum(1) / np.maximum(n, 1), np.nan))
+  return np.stack(cols, -1).astype(np.float32) if cols else np.zeros((len(truth), 0), np.float32)
+
+
+def object_fidelity(frames, truth, classes: ColourClasses, min_pixels: int = 10, chunk: int = 64) -> dict:
+  """{class name: the module docstring's figures} of frames against truth (uint8 [N, F, H, W, 3], F
+  frames of a clip; either may be a broadcast view), each as "<figure>_per_frame" [F] (None where no
+  frame of that index shows the class) and over all frames; plus "frames_with_object" (how many (clip,
+  frame) pairs show it). Computed `chunk` clips at a time."""
   out = {}
-  for c, name in enumerate(classes.names, start=1):
-    st = {k: np.concatenate([p[k] for p in parts[c]]) for k in parts[c][0]}  # [N, F, ...]
+  for name, st in _class_stats(frames, truth, classes, chunk).items():
     shown = st["area_a"] >= min_pixels
     iou = st["inter"] / np.maximum(st["union"], 1)
     gone = shown & (st["area_b"] < min_pixels)

@@ -14,7 +14,9 @@ reads synth_dir (aggregation/synthesis.py: plan.npz, shards/) and writes into ou
   d_virtual/      RLDS dataset of the kept clips' recovery phases, source="virtual", meta: similarity,
                   pivot, direction, encoder, ... (omitted when no clip is kept)
   filter.npz      similarity [N], keep [N] (for the encoder that filtered); with sim demos also each
-                  clip's PSNR against the simulator (true_terminal_psnr, true_recovery_psnr [N])
+                  clip's PSNR against the simulator (true_terminal_psnr, true_recovery_psnr [N]) and its
+                  recovery frames' IoU of each coloured object (true_recovery_object_iou [N, C],
+                  object_names [C]: aggregation/objects.py)
   filter.json     encoder, threshold statistics and, for sim demos, the ground-truth evaluation
                   (aggregation/fidelity.py)
   figures/        fidelity.png, similarity_vs_psnr.png (with ground truth)
@@ -31,7 +33,7 @@ from typing import Sequence
 import numpy as np
 
 from wmdagger_jax import workdir
-from wmdagger_jax.aggregation import fidelity, filtering, rollout, synthesis
+from wmdagger_jax.aggregation import fidelity, filtering, objects, rollout, synthesis
 from wmdagger_jax.aggregation.corrective import Plan
 from wmdagger_jax.data import rlds
 
@@ -160,7 +162,8 @@ def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
                                       groups=clip_groups(f, demos, plan))
   check_kept(keep, f)
   lap("similarity")
-  truth = fidelity.per_clip(frames, shards["true_frames"]) if "true_frames" in shards else {}
+  truth = (fidelity.per_clip(frames, shards["true_frames"], objects.task_colour_classes(config.sim.task))
+           if "true_frames" in shards else {})
   workdir.write_npz(out_dir / SCORES_FILE, similarity=sim, keep=keep, **truth)
 
   virtual = virtual_episodes(demos, plan, frames, np.flatnonzero(keep), continuation=s.continuation_steps,
