@@ -446,6 +446,27 @@ def test_candidates_reuse_the_filters_own_similarities():
   assert made_up["candidates"]["pixels"]["spearman_sim_psnr"] == pytest.approx(-1.0)
 
 
+def test_candidates_rank_the_clips_object_iou_against_scipy_on_the_finite_clips():
+  """clip_objects: per candidate Spearman's rho of its similarity with each object's per-clip IoU, over
+  the clips where the IoU is defined (scipy on those); an object no clip shows gets None."""
+  from scipy import stats
+  r = np.random.default_rng(2)
+  true_term = r.integers(0, 256, (12, 16, 16, 3), dtype=np.uint8)
+  terminal = np.clip(true_term.astype(np.int32) + r.integers(-40, 41, true_term.shape), 0, 255).astype(np.uint8)
+  cfg = wm_config.base_config("push", "tiny")
+  cfg.filter.divergence, cfg.filter.divergence_psnr = "absolute", 20.0
+  sim = r.normal(size=12)
+  iou = np.stack([r.uniform(size=12), np.full(12, np.nan)], -1)
+  iou[[1, 5], 0] = np.nan
+  got = fidelity.evaluate_candidates(cfg, ["pixels"], terminal, true_term, true_term, None, known={"pixels": sim},
+                                     clip_objects=(np.array(["bag", "zone"]), iou))["candidates"]["pixels"]
+  ok = np.isfinite(iou[:, 0])
+  assert got["spearman_sim_object_iou"]["bag"] == pytest.approx(stats.spearmanr(sim[ok], iou[ok, 0]).statistic)
+  assert got["spearman_sim_object_iou"]["zone"] is None
+  assert "spearman_sim_object_iou" not in fidelity.evaluate_candidates(
+      cfg, ["pixels"], terminal, true_term, true_term, None, known={"pixels": sim})["candidates"]["pixels"]
+
+
 def test_filter_and_clips_take_the_mirrored_frames_when_configured(plane_demos, tmp_path):
   """synthesis.recovery_frames='mirror' reaches D_virtual (the filter stage) and RunDir.clips (w/o
   Filter, the oracle): a clip whose rollout ends in noise gets the real I_m at a'_2k instead, and the

@@ -179,12 +179,26 @@ def divergence_threshold(f, true_terminal, wm_bundle, batch: int = 256) -> tuple
   return ceiling - float(f.divergence_margin_db), ceiling
 
 
-def evaluate_candidates(config, names, terminal, real, true_terminal, wm_bundle, known=None) -> dict:
+def spearman(a, b) -> float | None:
+  """Spearman's rank correlation of a and b [N] over the entries where both are finite (None with
+  fewer than 3 such, or where it is undefined: a constant input)."""
+  a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+  ok = np.isfinite(a) & np.isfinite(b)
+  if ok.sum() < 3:
+    return None
+  rho = stats.spearmanr(a[ok], b[ok]).statistic
+  return float(rho) if np.isfinite(rho) else None
+
+
+def evaluate_candidates(config, names, terminal, real, true_terminal, wm_bundle, known=None,
+                        clip_objects=None) -> dict:
   """Precision/recall, AUROC and Spearman of each candidate encoder in `names` on the clips with
   terminal frames [N, H, W, 3], the real pivot frames `real` and the true terminal frames; the
   keys starting with "_" hold arrays for the figures (similarities per encoder, terminal PSNR).
   known: {encoder name: similarities [N]} already computed on these clips (the filter's own encoder),
-  used instead of building and running that encoder again."""
+  used instead of building and running that encoder again. clip_objects: (object names [C], each clip's
+  recovery-frame IoU [N, C], `per_clip`'s) adds "spearman_sim_object_iou" {object: rho} per candidate:
+  whether the similarity ranks the clips by where their objects went."""
   f = config.filter
   mode = f.threshold if f.threshold != "none" else "mean"  # "none" rejects nothing: judge at the mean
   term_psnr = rollout.psnr(terminal, true_terminal)
@@ -203,9 +217,12 @@ def evaluate_candidates(config, names, terminal, real, true_terminal, wm_bundle,
       sim = filtering.similarities(make_encoder(name, config, wm_bundle), terminal, real, f.batch_size)
     keep, st = filtering.filter_clips(sim, mode, quantile=f.quantile, value=f.value)
     pr = filtering.precision_recall(~keep, bad)
-    rho = stats.spearmanr(sim, term_psnr).statistic if len(sim) > 2 else None
-    out["candidates"][name] = {**pr, "auroc_good": auroc(sim, ~bad), "spearman_sim_psnr": None if rho is None
-                               or not np.isfinite(rho) else float(rho), "threshold": st["threshold"]}
+    out["candidates"][name] = {**pr, "auroc_good": auroc(sim, ~bad), "spearman_sim_psnr": spearman(sim, term_psnr),
+                               "threshold": st["threshold"]}
+    if clip_objects is not None:
+      obj_names, iou = clip_objects
+      out["candidates"][name]["spearman_sim_object_iou"] = {
+          str(o): spearman(sim, iou[:, c]) for c, o in enumerate(obj_names)}
     out["_sims"][name] = sim
   out["_term_psnr"] = term_psnr
   return out
@@ -247,10 +264,10 @@ def per_clip(frames, true_frames, classes=None) -> dict[str, np.ndarray]:
   return out
 
 
-def ground_truth(config, frames, true_frames, real, keep, wm_bundle, fig_dir, known=None) -> dict:
+def ground_truth(config, frames, true_frames, real, keep, wm_bundle, fig_dir, known=None, clip_objects=None) -> dict:
   """filter.json's "ground_truth" for the clips' frames [N, 2k, H, W, 3], the simulator's
-  true_frames, the real pivot frames [N, H, W, 3] and the filter's keep [N] (known: the similarities
-  already computed, as `evaluate_candidates` takes them); writes the figures. Its
+  true_frames, the real pivot frames [N, H, W, 3] and the filter's keep [N] (known, clip_objects: as
+  `evaluate_candidates` takes them); writes the figures. Its
   "seconds" holds the wall seconds of the frame sources' fidelity, the candidates' and the figures."""
   f = config.filter
   t0 = time.time()
@@ -259,7 +276,7 @@ def ground_truth(config, frames, true_frames, real, keep, wm_bundle, fig_dir, kn
   fid = {**sources["world_model"], "sources": sources}
   t1 = time.time()
   names = [x.strip() for x in f.candidates.split(",") if x.strip()]
-  cand = evaluate_candidates(config, names, frames[:, -1], real, true_frames[:, -1], wm_bundle, known)
+  cand = evaluate_candidates(config, names, frames[:, -1], real, true_frames[:, -1], wm_bundle, known, clip_objects)
   t2 = time.time()
   figures(fig_dir, fid, cand)
   pr_used = filtering.precision_recall(~keep, cand["_term_psnr"] < cand["divergence_psnr"])
@@ -282,5 +299,6 @@ def summary_of(gt: dict) -> dict:
                                               for c, o in v["objects"].items()}
                  for name, v in fid["sources"].items() if "objects" in v},
               "truly_divergent": gt["num_truly_divergent"], "divergence_psnr": round(gt["divergence_psnr"], 3),
-              **{name: {k: c[k] for k in ("precision", "recall", "auroc_good", "spearman_sim_psnr") if k in c}
+              **{name: {k: c[k] for k in ("precision", "recall", "auroc_good", "spearman_sim_psnr",
+                                          "spearman_sim_object_iou") if k in c}
                  for name, c in gt["candidates"].items() if "skipped" not in c}}}

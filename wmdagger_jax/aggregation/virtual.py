@@ -178,8 +178,10 @@ def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
              "virtual_frames": int(sum(len(v["image"]) for v in virtual))}
   report = {"summary": summary}
   if "true_frames" in shards:
+    clip_objects = ((truth["object_names"], truth["true_recovery_object_iou"])
+                    if "true_recovery_object_iou" in truth else None)
     report["ground_truth"] = fidelity.ground_truth(config, frames, shards["true_frames"], real, keep, wm_bundle,
-                                                   out_dir / FIGURES_DIR, known={name: sim})
+                                                   out_dir / FIGURES_DIR, known={name: sim}, clip_objects=clip_objects)
     summary.update(fidelity.summary_of(report["ground_truth"]))
     lap("ground_truth")
   summary.update(seconds)
