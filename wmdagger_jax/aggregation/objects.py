@@ -61,11 +61,11 @@ def saturation(rgb) -> np.ndarray:
   return np.where(hi > 0, (hi - lo) / np.maximum(hi, 1e-12), 0.0)
 
 
-def chromaticity(rgb) -> np.ndarray:
-  """rgb / (r + g + b) of rgb [..., 3] (1/3 each for black)."""
-  rgb = np.asarray(rgb, np.float64)
+def chromaticity(rgb, dtype=np.float64) -> np.ndarray:
+  """rgb / (r + g + b) of rgb [..., 3] (1/3 each for black), computed in `dtype`."""
+  rgb = np.asarray(rgb, dtype)
   s = rgb.sum(-1, keepdims=True)
-  return np.where(s > 0, rgb / np.maximum(s, 1e-12), 1.0 / 3.0)
+  return np.where(s > 0, rgb / np.maximum(s, 1e-12), dtype(1.0 / 3.0))
 
 
 def classes_from_albedos(albedos: dict[str, np.ndarray], background=(0.55, 0.62, 0.72),
@@ -153,9 +153,7 @@ def lookup_table(classes: ColourClasses) -> np.ndarray:
     half_norm = 0.5 * (pal ** 2).sum(-1)
     for r in range(256):  # one red value at a time: [65536, 3] colours
       x = np.concatenate([np.full((len(gb), 1), r, np.float32), gb], -1)
-      s = x.sum(-1, keepdims=True)
-      c = np.where(s > 0, x / np.maximum(s, 1e-6), np.float32(1.0 / 3.0))
-      d = half_norm - c @ pal.T  # |c - p|^2 / 2 less |c|^2 / 2, the same for every p
+      d = half_norm - chromaticity(x, np.float32) @ pal.T  # |c - p|^2 / 2 less |c|^2 / 2, the same for every p
       lut[r << 16:(r + 1) << 16] = np.where(x.max(-1) >= bright, classes.label[np.argmin(d, -1)], 0)
     _LUTS.clear()  # one palette at a time (16 MB)
     _LUTS[key] = lut
@@ -166,13 +164,13 @@ def _mask_stats(a: np.ndarray, b: np.ndarray) -> dict:
   """Per image of boolean masks a, b [..., H, W]: their areas, intersection, union and centroids (x, y)
   (nan where a mask is empty)."""
   h, w = a.shape[-2:]
-  xs, ys = np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)[:, None]
+  xs, ys = np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)
   out = {"area_a": a.sum((-2, -1)), "area_b": b.sum((-2, -1)),
          "inter": (a & b).sum((-2, -1)), "union": (a | b).sum((-2, -1))}
   for name, m in (("a", a), ("b", b)):
     area = out[f"area_{name}"].astype(np.float64)
-    den = np.where(area > 0, area, np.nan)
-    out[f"centroid_{name}"] = np.stack([(m * xs).sum((-2, -1)) / den, (m * ys).sum((-2, -1)) / den], -1)
+    den = np.where(area > 0, area, np.nan)  # column / row counts first, then their weighted sums
+    out[f"centroid_{name}"] = np.stack([m.sum(-2) @ xs / den, m.sum(-1) @ ys / den], -1)
   return out
 
 
