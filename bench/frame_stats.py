@@ -34,7 +34,10 @@ Prints one JSON object ({source: {per-frame lists, and their means}}).
                                       the run's sim task
   --from-npz PATH                     the same figures for the frames of a file --save wrote (the
                                       saved clips only: every source there, copies of I_m, the
-                                      simulator); the task from the file (older files: --task)
+                                      simulator); the task from the file (older files: --task); and
+                                      per generated source "terminal_consistency": whether scores of
+                                      the terminal frame against I_m rank the clips by their objects'
+                                      IoU over the recovery frames (`terminal_consistency`)
 """
 
 from __future__ import annotations
@@ -135,6 +138,23 @@ def head(plan, n: int):
   return dataclasses.replace(plan, **rows)
 
 
+def terminal_consistency(frames: np.ndarray, real: np.ndarray, truth: np.ndarray, classes) -> dict:
+  """Whether a consistency score of the clip's terminal frame against I_m (what the paper's filter looks
+  at) ranks the clips by where their objects went over the recovery frames: per object of `classes`,
+  Spearman's rho of the clip's mean IoU against the simulator (`objects.per_clip_iou`) with
+    object_iou  the terminal frame's IoU of that object against I_m's
+    neg_mse     minus the terminal frame's pixel MSE against I_m
+  frames, truth [N, F, H, W, 3] uint8, real [N, H, W, 3]; None where undefined (fewer than 3 clips,
+  or a constant score)."""
+  from wmdagger_jax.aggregation import fidelity, objects
+  clip = objects.per_clip_iou(frames, truth, classes)
+  term = objects.per_clip_iou(frames[:, -1:], real[:, None], classes)
+  neg_mse = -((frames[:, -1].astype(np.float64) - real.astype(np.float64)) ** 2).mean(axis=(1, 2, 3))
+  return {name: {"object_iou": fidelity.spearman(term[:, j], clip[:, j]),
+                 "neg_mse": fidelity.spearman(neg_mse, clip[:, j])}
+          for j, name in enumerate(classes.names)}
+
+
 def from_npz(path, task: str = "") -> dict:
   """The module docstring's figures of the clips a --save file holds: every `frames_<source>` and copies
   of I_m against `frames_simulator`, the objects of the file's task (or `task`, for files without one)."""
@@ -149,7 +169,9 @@ def from_npz(path, task: str = "") -> dict:
   sources = {k[len("frames_"):]: v for k, v in arrays.items() if k.startswith("frames_") and k != "frames_simulator"}
   sources["copy_pivot"] = np.ascontiguousarray(np.broadcast_to(arrays["real_pivot"][:, None], truth.shape))
   return {"from_npz": str(path), "task": name, "clips": int(len(truth)), "recovery_frames": int(truth.shape[1]),
-          "sources": {k: frame_stats(v, truth, classes) for k, v in sources.items()}}
+          "sources": {k: frame_stats(v, truth, classes) for k, v in sources.items()},
+          "terminal_consistency": {k: terminal_consistency(v, arrays["real_pivot"], truth, classes)
+                                   for k, v in sources.items() if k != "copy_pivot"}}
 
 
 def main(argv=None) -> dict:

@@ -123,3 +123,50 @@ def test_from_npz_scores_the_saved_clips_as_the_run_would(tmp_path):
   assert frame_stats.main(["--from-npz", str(tmp_path / "g.npz"), "--task", "push"])["task"] == "push"
   with pytest.raises(SystemExit, match="one of them"):
     frame_stats.main([str(tmp_path), "--from-npz", str(tmp_path / "g.npz")])
+
+
+def _squares_iou(a, b, side):
+  """IoU of two side x side squares at top-left corners a and b (row, col), from their overlap."""
+  ov = max(0, side - abs(a[0] - b[0])) * max(0, side - abs(a[1] - b[1]))
+  return ov / (2 * side * side - ov)
+
+
+def test_terminal_consistency_ranks_terminal_scores_against_the_clips_object_iou_like_scipy():
+  """Clips of one bag-coloured square on a table-coloured frame: the clip's mean IoU against the
+  truth and the terminal frame's IoU against I_m from the squares' overlaps, the MSE by hand, the
+  rank correlations by scipy; an object no frame shows gives None."""
+  from scipy import stats
+
+  from tests.aggregation.test_objects import BAG, TABLE, _push_like
+  classes = _push_like()
+  rng = np.random.default_rng(3)
+  n, f, size, side = 9, 3, 32, 8
+  table = np.round(np.asarray(TABLE) * 255).astype(np.uint8)
+  bag = np.round(np.asarray(BAG) * 255).astype(np.uint8)
+
+  def draw(corner):
+    im = np.broadcast_to(table, (size, size, 3)).copy()
+    im[corner[0]:corner[0] + side, corner[1]:corner[1] + side] = bag
+    return im
+
+  corners = rng.integers(0, size - side, (n, f, 2, 2))  # [clip, frame, (source, truth), (row, col)]
+  pivots = rng.integers(0, size - side, (n, 2))
+  frames = np.stack([[draw(corners[i, j, 0]) for j in range(f)] for i in range(n)])
+  truth = np.stack([[draw(corners[i, j, 1]) for j in range(f)] for i in range(n)])
+  real = np.stack([draw(p) for p in pivots])
+  got = frame_stats.terminal_consistency(frames, real, truth, classes)
+  clip = [np.mean([_squares_iou(corners[i, j, 0], corners[i, j, 1], side) for j in range(f)]) for i in range(n)]
+  term = [_squares_iou(corners[i, -1, 0], pivots[i], side) for i in range(n)]
+  mse = [((frames[i, -1].astype(float) - real[i].astype(float)) ** 2).mean() for i in range(n)]
+  assert got["p*"]["object_iou"] == pytest.approx(stats.spearmanr(term, clip).statistic, abs=1e-6)
+  assert got["p*"]["neg_mse"] == pytest.approx(stats.spearmanr(-np.asarray(mse), clip).statistic, abs=1e-6)
+  assert got["zone"] == {"object_iou": None, "neg_mse": None}
+
+
+def test_from_npz_reports_terminal_consistency_for_the_generated_sources_only(tmp_path):
+  import types
+  frames, truth = _clips(n=4, f=3)
+  plan = types.SimpleNamespace(episode=np.arange(4), pivot=np.arange(4), direction=np.eye(4, 3, dtype=np.float32))
+  frame_stats.save_frames(tmp_path / "f.npz", plan, truth[:, 0], truth, {"world_model": frames}, 4, task="push")
+  got = frame_stats.main(["--from-npz", str(tmp_path / "f.npz")])
+  assert set(got["terminal_consistency"]) == {"world_model"}
