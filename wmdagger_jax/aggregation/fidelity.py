@@ -272,7 +272,7 @@ def ground_truth(config, frames, true_frames, real, keep, wm_bundle, fig_dir, kn
   f = config.filter
   t0 = time.time()
   sources = fidelity_sources(frames, true_frames, real, wm_bundle, f.batch_size,
-                            objects.task_colour_classes(config.sim.task))
+                             objects.task_colour_classes(config.sim.task))
   fid = {**sources["world_model"], "sources": sources}
   t1 = time.time()
   names = [x.strip() for x in f.candidates.split(",") if x.strip()]
