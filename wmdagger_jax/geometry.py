@@ -313,6 +313,35 @@ def pixel_rays(camera: Camera) -> jax.Array:
   return jnp.concatenate([xd * scale[..., None], jnp.cos(theta)[..., None]], axis=-1)
 
 
+def project(camera: Camera, points: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """Pixel coordinates of camera-frame points, the inverse of `pixel_rays`  # ([..., 2], [...] bool).
+
+  points [..., 3] (OpenCV camera frame) -> (uv [..., 2], valid [...]): uv in the convention of the module
+  docstring (the centre of pixel (u, v) is (u + 0.5, v + 0.5), as cv2.projectPoints with K), valid where
+  the point is in front of the camera (pinhole: z > 0; fisheye: any direction but straight behind). The
+  fisheye model is cv2.fisheye's: theta = atan2(r, z), theta_d = theta (1 + k1 theta^2 + .. + k4 theta^8).
+  Points outside the image get coordinates outside [0, W) x [0, H), not clipped."""
+  x, y, z = points[..., 0], points[..., 1], points[..., 2]
+  if camera.model == "pinhole":
+    valid = z > 1e-9
+    zs = jnp.where(valid, z, 1.0)
+    xn = jnp.stack([x / zs, y / zs], axis=-1)
+  elif camera.model == "fisheye":
+    r = jnp.sqrt(x * x + y * y)
+    theta = jnp.arctan2(r, z)
+    valid = theta < jnp.pi - 1e-6
+    t2, k = theta * theta, camera.dist
+    theta_d = theta * (1 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3]))))
+    scale = jnp.where(r > 1e-12, theta_d / jnp.where(r > 1e-12, r, 1.0), 1.0 / jnp.where(z > 0, z, 1.0))
+    xn = jnp.stack([x, y], axis=-1) * scale[..., None]
+  else:
+    raise ValueError(f"unknown camera model {camera.model!r}")
+  K = camera.K
+  u = K[0, 0] * xn[..., 0] + K[0, 1] * xn[..., 1] + K[0, 2]
+  v = K[1, 1] * xn[..., 1] + K[1, 2]
+  return jnp.stack([u, v], axis=-1), valid
+
+
 # ----------------------------------------------------------------------------------------------------
 # Action2Image
 

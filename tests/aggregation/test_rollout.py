@@ -299,7 +299,10 @@ def test_synthesize_and_filter_on_plane(plane_demos, tmp_path):
   fid = rep["ground_truth"]["fidelity"]
   assert len(fid["psnr_per_frame"]) == 6 and fid["psnr_per_frame"][0] == pytest.approx(100.0)
   src = fid["sources"]
-  assert set(src) == {"world_model", "copy_pivot"}  # no tokenizer without a world-model bundle
+  assert set(src) == {"world_model", "copy_pivot", "reproject"}  # no tokenizer without a world-model bundle
+  # I_m reprojected through the plane scene's table: all but the image's edges and the tiles' borders right
+  assert src["reproject"]["recovery_psnr_mean"] > src["copy_pivot"]["recovery_psnr_mean"] + 3
+  assert src["reproject"]["psnr_per_frame"][-1] == pytest.approx(100.0)  # a'_2k is the pivot's own pose
   assert src["world_model"]["psnr_per_frame"] == fid["psnr_per_frame"]
   # copy I_m, scored by a plain numpy PSNR per clip and frame: the plane's truth at a'_2k is I_m itself
   true = shards["true_frames"].astype(np.float64)

@@ -65,6 +65,12 @@ def test_training_sets_of_each_method(stage_workdir):
   cp, f_cp = training_set("copy_pivot")  # the diagnostic: every recovery frame is the real I_m
   for r in range(6):
     np.testing.assert_array_equal(cp[3 + r]["image"][:2], np.stack([demos[plan.episode[r]]["image"][plan.pivot[r]]] * 2))
+  rp, f_rp = training_set("reproject_pivot")  # the diagnostic: I_m reprojected through the table to each pose
+  assert f_rp["virtual"] == 6
+  for r in range(6):  # the plane scene is all table: its renders but at the tiles' edges (bilinear, 32 px) and holes
+    np.testing.assert_array_equal(rp[3 + r]["action"], nf[3 + r]["action"])
+    got, want, copy = (x.astype(np.float64) for x in (rp[3 + r]["image"][:2], true[r, 2:], cp[3 + r]["image"][:2]))
+    assert ((got - want) ** 2).mean() < 0.7 * ((copy - want) ** 2).mean()
   with pytest.raises(ValueError, match="unknown method"):
     training_set("nope")
 

@@ -33,7 +33,7 @@ from typing import Sequence
 import numpy as np
 
 from wmdagger_jax import workdir
-from wmdagger_jax.aggregation import fidelity, filtering, objects, rollout, synthesis
+from wmdagger_jax.aggregation import fidelity, filtering, objects, reproject, rollout, synthesis
 from wmdagger_jax.aggregation.corrective import Plan
 from wmdagger_jax.data import rlds
 
@@ -180,8 +180,11 @@ def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
   if "true_frames" in shards:
     clip_objects = ((truth["object_names"], truth["true_recovery_object_iou"])
                     if "true_recovery_object_iou" in truth else None)
+    reprojected = reproject.reprojected_pivots(demos, plan, float(config.data.table_plane_z))
+    lap("reproject")
     report["ground_truth"] = fidelity.ground_truth(config, frames, shards["true_frames"], real, keep, wm_bundle,
-                                                   out_dir / FIGURES_DIR, known={name: sim}, clip_objects=clip_objects)
+                                                   out_dir / FIGURES_DIR, known={name: sim}, clip_objects=clip_objects,
+                                                   reprojected=reprojected)
     summary.update(fidelity.summary_of(report["ground_truth"]))
     lap("ground_truth")
   summary.update(seconds)

@@ -9,6 +9,9 @@ perfect model needs none. The diagnostics (not rows of the paper's tables):
                        the blur of the latent space alone, with the true dynamics;
   copy_pivot           every recovery frame replaced by the real pivot frame I_m: what the labels are
                        worth without any displacement in the frames (a world model must beat this);
+  reproject_pivot      every recovery frame the reprojection of I_m to its pose through the table's
+                       plane (aggregation/reproject.py, `data.table_plane_z`): what geometry alone gives,
+                       with no learning (the world model should beat this too);
   oracle_wm_kept       the simulator's frames of only the clips WM-DAgger's filter kept: what the
                        filter's selection (how many clips, which ones) costs with perfect frames, apart
                        from the world model's frames.
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from wmdagger_jax.aggregation import reproject
 from wmdagger_jax.methods.base import Inputs, Method
 
 
@@ -53,6 +57,11 @@ def pivot_copies(inputs: Inputs) -> tuple[list, dict]:
                       "copies of I_m")
 
 
+def pivot_reprojections(inputs: Inputs) -> tuple[list, dict]:
+  frames = reproject.reprojected_pivots(inputs.demos, inputs.run.plan(), float(inputs.config.data.table_plane_z))
+  return _with_frames(inputs, frames, "I_m reprojected through the table's plane")
+
+
 METHODS = (
     Method("oracle_wm", label="Oracle WM (simulator renders)", table="main", build=simulator,
            help="the same recovery clips rendered by the simulator (a perfect world model)"),
@@ -60,6 +69,9 @@ METHODS = (
            build=simulator_roundtrip, help="diagnostic: oracle_wm's frames through the tokenizer's round trip"),
     Method("copy_pivot", label="Recovery frames = I_m (diagnostic)", table="diagnostic", build=pivot_copies,
            help="diagnostic: every recovery frame replaced by the real pivot frame I_m"),
+    Method("reproject_pivot", label="Recovery frames = I_m reprojected (diagnostic)", table="diagnostic",
+           build=pivot_reprojections,
+           help="diagnostic: every recovery frame the pivot frame I_m reprojected to its pose through the table"),
     Method("oracle_wm_kept", label="Oracle WM, the filter's clips only (diagnostic)", table="diagnostic",
            build=simulator_kept, help="diagnostic: oracle_wm's frames of only the clips WM-DAgger's filter kept"),
 )

@@ -1,0 +1,146 @@
+"""Reprojection through the table's plane (aggregation/reproject.py) and geometry.project, against
+OpenCV's projections and homography warp and the ray-cast plane scene's own renders."""
+
+import cv2
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import synthetic_plane as sp
+
+from wmdagger_jax import geometry
+from wmdagger_jax.aggregation import reproject
+
+SIZE = 48
+
+
+def _psnr(a, b, mask=None):
+  d = (a.astype(np.float64) - b.astype(np.float64)) ** 2
+  mse = d[mask].mean() if mask is not None else d.mean()
+  return 10 * np.log10(255.0 ** 2 / max(mse, 1e-12))
+
+
+def _fisheye(size=SIZE):
+  K = np.array([[0.5 * size, 0, size / 2], [0, 0.5 * size, size / 2], [0, 0, 1]], np.float32)
+  return geometry.fisheye(K, np.array([0.02, -0.005, 0.001, 0.0], np.float32), size, size)
+
+
+def _pose(t, yaw=0.0):
+  q = np.asarray(geometry.quat_multiply(np.array([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)], np.float32), sp.DOWN))
+  return np.concatenate([np.asarray(t, np.float32), q]).astype(np.float32)
+
+
+def _cam_T(pose, hand_eye=np.eye(4, dtype=np.float32)):
+  return np.asarray(geometry.camera_pose(geometry.pose_to_matrix(jnp.asarray(pose[:3]), jnp.asarray(pose[3:7])),
+                                         jnp.asarray(hand_eye)), np.float64)
+
+
+def test_project_inverts_pixel_rays_and_matches_opencv():
+  rng = np.random.default_rng(0)
+  pts = np.concatenate([rng.uniform(-0.5, 0.5, (200, 2)), rng.uniform(0.2, 2.0, (200, 1))], axis=1)
+  for cam in (sp.make_camera(SIZE), _fisheye()):
+    rays = np.asarray(geometry.pixel_rays(cam)) * rng.uniform(0.3, 3.0, (SIZE, SIZE, 1))
+    uv, valid = geometry.project(cam, jnp.asarray(rays, jnp.float32))
+    v, u = np.meshgrid(np.arange(SIZE) + 0.5, np.arange(SIZE) + 0.5, indexing="ij")
+    assert np.asarray(valid).all()
+    np.testing.assert_allclose(np.asarray(uv), np.stack([u, v], -1), atol=2e-3)
+    K = np.asarray(cam.K, np.float64)
+    if cam.model == "pinhole":
+      ref, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), K, None)
+    else:
+      ref, _ = cv2.fisheye.projectPoints(pts[None], np.zeros(3), np.zeros(3), K, np.asarray(cam.dist, np.float64))
+    got, ok = geometry.project(cam, jnp.asarray(pts, jnp.float32))
+    assert np.asarray(ok).all()
+    np.testing.assert_allclose(np.asarray(got), ref.reshape(-1, 2), atol=2e-3)
+  _, behind = geometry.project(sp.make_camera(SIZE), jnp.array([[0.1, 0.0, -1.0], [0.0, 0.0, 1.0]]))
+  assert np.asarray(behind).tolist() == [False, True]
+
+
+def test_plane_maps_match_a_brute_force_ray_cast_and_opencv_projection():
+  """Each destination pixel's ray hits z = plane_z at a point (numpy, one pixel at a time) that
+  cv2.projectPoints puts where plane_maps says, for a pinhole and a fisheye camera; a ray that rises
+  (the camera tilted to see above the horizon) is invalid."""
+  plane_z = 0.02
+  src = _cam_T(_pose([0.4, 0.5, 0.3], 0.3))
+  tilt = np.asarray(geometry.quat_to_matrix(jnp.asarray(geometry.axis_angle_to_quat(jnp.array([1.1, 0.0, 0.0])))))
+  for cam in (sp.make_camera(SIZE), _fisheye()):
+    for dst in (_cam_T(_pose([0.43, 0.47, 0.33], 0.1)), _cam_T(_pose([0.43, 0.47, 0.33])) @ np.block(
+        [[tilt, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]])):
+      uv, valid = map(np.asarray, reproject.plane_maps(cam, jnp.asarray(src, jnp.float32), jnp.asarray(dst, jnp.float32),
+                                                       plane_z))
+      rays = np.asarray(geometry.pixel_rays(cam), np.float64)
+      K, dist = np.asarray(cam.K, np.float64), np.asarray(cam.dist, np.float64)
+      rvec, _ = cv2.Rodrigues(src[:3, :3].T)
+      tvec = -src[:3, :3].T @ src[:3, 3]
+      hits, want_valid = [], []
+      for i in range(SIZE):
+        for j in range(SIZE):
+          d = dst[:3, :3] @ rays[i, j]
+          s = (plane_z - dst[2, 3]) / d[2] if abs(d[2]) > 1e-12 else -1.0
+          want_valid.append(s > 0)
+          hits.append(dst[:3, 3] + max(s, 0.0) * d)
+      want_valid = np.array(want_valid).reshape(SIZE, SIZE)
+      in_front = (np.array(hits) - src[:3, 3]) @ src[:3, :3]
+      want_valid &= (in_front[:, 2] > 0).reshape(SIZE, SIZE) if cam.model == "pinhole" else True
+      np.testing.assert_array_equal(valid, want_valid)
+      pts = np.array(hits)[want_valid.reshape(-1)]
+      if cam.model == "pinhole":
+        ref, _ = cv2.projectPoints(pts, rvec, tvec, K, None)
+      else:
+        ref, _ = cv2.fisheye.projectPoints(pts[None], rvec, tvec, K, dist)
+      np.testing.assert_allclose(uv[want_valid], ref.reshape(-1, 2), atol=5e-3, rtol=1e-4)
+  assert not want_valid.all() and want_valid.any()  # the tilted camera sees the horizon
+
+
+def test_warp_equals_opencv_homography_and_the_scene_render():
+  """A pinhole frame of the plane scene reprojected to another pose: inside the image it is
+  cv2.warpPerspective with the plane's homography H = K (R - t n^T / d) K^-1 (numpy), and close to
+  that pose's own render, far closer than the source frame itself."""
+  cam, he, tex = sp.make_camera(SIZE), np.eye(4, dtype=np.float32), sp.make_texture(3, tiles=6)
+  a, b = _pose([0.40, 0.50, 0.30], 0.2), _pose([0.43, 0.48, 0.28], 0.25)
+  img_a, img_b = sp.render(np.stack([a, b]), cam, he, tex)
+  Ta, Tb = _cam_T(a), _cam_T(b)
+  uv, valid = map(np.asarray, reproject.plane_maps(cam, jnp.asarray(Ta, jnp.float32), jnp.asarray(Tb, jnp.float32)))
+  got = reproject.warp(img_a, uv, valid, keep=None, inpaint_radius=0)
+  # homography from b's pixels to a's: X_a = R X_b + t with R = Ra^T Rb, t = Ra^T (ob - oa); the plane in
+  # b's frame: n_b . X_b = d_b with n_b = Rb^T e_z, d_b = -ob_z (z = 0)
+  R, t = Ta[:3, :3].T @ Tb[:3, :3], Ta[:3, :3].T @ (Tb[:3, 3] - Ta[:3, 3])
+  n_b, d_b = Tb[:3, :3].T @ np.array([0.0, 0.0, 1.0]), -Tb[2, 3]
+  K = np.asarray(cam.K, np.float64)
+  # pixel-centre convention: cv2's integer pixel i is our i + 0.5
+  S = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]])
+  H = np.linalg.inv(S) @ K @ (R + np.outer(t, n_b) / d_b) @ np.linalg.inv(K) @ S
+  ref = cv2.warpPerspective(img_a, H, (SIZE, SIZE), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                            borderMode=cv2.BORDER_REPLICATE)
+  inside = valid & (uv[..., 0] > 1) & (uv[..., 1] > 1) & (uv[..., 0] < SIZE - 1) & (uv[..., 1] < SIZE - 1)
+  assert inside.mean() > 0.7
+  assert np.abs(got[inside].astype(int) - ref[inside].astype(int)).max() <= 2
+  assert _psnr(got, img_b, inside) > _psnr(img_a, img_b, inside) + 8
+
+
+def test_gripper_mask_and_warp_keep_the_gripper_and_fill_the_holes():
+  rng = np.random.default_rng(1)
+  frames = rng.integers(0, 256, (20, 16, 16, 3), dtype=np.uint8)
+  frames[:, :4, 5:11] = [40, 40, 50]  # the "gripper": the same pixels in every frame
+  frames[:, 15, 0] = [40, 40, 50] + rng.integers(0, 3, (20, 3))  # nearly constant: under the threshold too
+  keep = reproject.gripper_mask(frames)
+  want = np.zeros((16, 16), bool)
+  want[:4, 5:11] = True
+  want[15, 0] = True
+  np.testing.assert_array_equal(keep, want)
+  with pytest.raises(ValueError, match="frames"):
+    reproject.gripper_mask(frames[0])
+  img = frames[0]
+  v, u = np.meshgrid(np.arange(16) + 0.5, np.arange(16) + 0.5, indexing="ij")
+  same = reproject.warp(img, np.stack([u, v], -1), np.ones((16, 16), bool), keep)
+  np.testing.assert_array_equal(same, img)  # the identity map: nothing moves, no hole
+  shifted = reproject.warp(img, np.stack([u - 3, v], -1), np.ones((16, 16), bool), keep)
+  np.testing.assert_array_equal(shifted[keep], img[keep])  # the gripper stays where it is
+  np.testing.assert_array_equal(shifted[8:15, 3:], img[8:15, :-3])  # the scene moves by 3 pixels
+  # a pixel that samples outside the image or the source's gripper is a hole, inpainted from around it
+  col, row = np.arange(16)[None, :], np.arange(16)[:, None]
+  hole = ~keep & ((col < 3) | ((row < 4) & (col >= 8) & (col <= 13)))
+  hole[15, 3] = True  # samples the nearly constant pixel (15, 0)
+  raw = cv2.remap(img, (u - 3.5).astype(np.float32), (v - 0.5).astype(np.float32), cv2.INTER_LINEAR,
+                  borderMode=cv2.BORDER_REPLICATE)
+  np.testing.assert_array_equal(shifted[~hole], np.where(keep[..., None], img, raw)[~hole])
+  assert (shifted[hole] != raw[hole]).any(axis=-1).mean() > 0.8

@@ -1,0 +1,131 @@
+"""Reprojection of a real frame to other camera poses through the table's plane: the novel views that
+geometry alone gives, with no learning.
+
+An eye-in-hand camera over a table sees mostly the table and what lies flat on it. For each pixel of the
+target camera its ray is intersected with the plane z = plane_z (world frame, metres; the sim's table top
+is 0: `data.table_plane_z`), the point is projected into the source camera (`geometry.project`, pinhole
+or fisheye) and the source image is sampled there (bilinear, cv2.remap). Pixels the source cannot
+supply are holes: rays that miss the plane (above the horizon), points outside the source image or
+behind it, and points the gripper hides in the source. Holes are filled by OpenCV's inpainting (Telea).
+The gripper is fixed in the camera's frame, so its pixels (`gripper_mask`: those whose colour does not
+change over the demos' frames) are copied from the source as they are.
+
+What it is for (RESULTS.md, 2026-12-24, twenty-second session): the corrective clips are pure
+translations of the camera over a nearly static scene, so their true frames are, up to parallax above the
+table and disocclusions, reprojections of I_m. On 48 clips of the 5-shot push plan this reprojection is
+closer to the simulator than either trained generator, in PSNR and far more in where the objects are.
+It is used as a frame source of the filter stage's fidelity table and as the diagnostic method
+`reproject_pivot` (methods/oracle_wm.py): every recovery frame replaced by the reprojection of I_m to
+its pose, labels unchanged. It is not the paper's method and no default uses it.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import os
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from wmdagger_jax import geometry
+
+GRIPPER_MAX_STD = 12.0  # the gripper: pixels whose colour's std over the demos' frames is below this (0-255)
+INPAINT_RADIUS = 3.0   # pixels, cv2.inpaint's neighbourhood
+
+
+def plane_maps(camera: geometry.Camera, src_T: jax.Array, dst_T: jax.Array, plane_z: float = 0.0):
+  """Where each pixel of the destination camera looks in the source camera, through the plane z = plane_z
+  # ([H, W, 2] float32, [H, W] bool).
+
+  camera: both cameras' model; src_T, dst_T [4, 4]: world-from-camera (OpenCV axes) of the source and the
+  destination. Returns the source pixel coordinates (`geometry.project`'s convention: the centre of pixel
+  (u, v) is (u + 0.5, v + 0.5)) and valid, False where the ray misses the plane ahead of the camera or the
+  plane point is not in front of the source. Pure: jit and vmap over the transforms."""
+  rays = geometry.pixel_rays(camera)  # [H, W, 3], destination camera frame
+  d = rays @ dst_T[:3, :3].T  # world directions
+  o = dst_T[:3, 3]
+  dz = d[..., 2]
+  hit = jnp.abs(dz) > 1e-9
+  s = (plane_z - o[2]) / jnp.where(hit, dz, 1.0)
+  hit = hit & (s > 0)
+  points = o + s[..., None] * d  # [H, W, 3] on the plane
+  in_src = (points - src_T[:3, 3]) @ src_T[:3, :3]  # R^T (X - t), row vectors
+  uv, valid = geometry.project(camera, in_src)
+  return uv.astype(jnp.float32), hit & valid
+
+
+def gripper_mask(frames: np.ndarray, max_std: float = GRIPPER_MAX_STD) -> np.ndarray:
+  """bool [H, W]: the pixels whose colour stays put over frames [T, H, W, 3] (uint8): per pixel the largest
+  of its three channels' standard deviations over T is below max_std. For an eye-in-hand camera these
+  are the gripper's pixels (it moves with the camera); pass frames from episodes that move."""
+  frames = np.asarray(frames)
+  if frames.ndim != 4 or frames.shape[-1] != 3 or len(frames) < 2:
+    raise ValueError(f"gripper_mask needs frames [T >= 2, H, W, 3], got shape {frames.shape}")
+  return frames.astype(np.float32).std(axis=0).max(axis=-1) < max_std
+
+
+def warp(image: np.ndarray, uv: np.ndarray, valid: np.ndarray, keep: np.ndarray | None = None,
+         inpaint_radius: float = INPAINT_RADIUS) -> np.ndarray:
+  """uint8 [H, W, 3]: image [H, W, 3] sampled at uv [H, W, 2] (`plane_maps`), the holes inpainted and the
+  `keep` pixels (bool [H, W], the gripper) copied from image. A hole is a pixel that is not valid, samples
+  outside the image, or samples (bilinearly, any weight) a `keep` pixel of the source."""
+  h, w = image.shape[:2]
+  mx = np.where(valid, uv[..., 0] - 0.5, -10.0).astype(np.float32)  # cv2.remap: pixel centres at integers
+  my = np.where(valid, uv[..., 1] - 0.5, -10.0).astype(np.float32)
+  out = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+  hole = ~valid | (mx < -0.5) | (my < -0.5) | (mx > w - 0.5) | (my > h - 0.5)
+  if keep is not None:
+    hidden = cv2.remap(keep.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                       borderValue=1.0)
+    hole |= hidden > 1e-3
+    hole &= ~keep
+  if hole.any() and inpaint_radius > 0:
+    out = cv2.inpaint(np.ascontiguousarray(out), hole.astype(np.uint8), inpaint_radius, cv2.INPAINT_TELEA)
+  if keep is not None:
+    out[keep] = image[keep]
+  return out
+
+
+def reproject_clips(images: np.ndarray, src_actions: np.ndarray, actions: np.ndarray, camera: geometry.Camera,
+                    hand_eye: np.ndarray, plane_z: float = 0.0, keep: np.ndarray | None = None,
+                    batch: int = 4096) -> np.ndarray:
+  """uint8 [N, T, H, W, 3]: each images[n] [H, W, 3], seen from the pose src_actions[n] [8] (an action
+  [t, q, g] of the end effector), reprojected to the poses actions[n] [T, 8] through the plane z = plane_z
+  (`plane_maps`, `warp`); keep: the gripper's pixels (`gripper_mask`) or None."""
+  images, src_actions, actions = np.asarray(images), np.asarray(src_actions), np.asarray(actions)
+  n, t = actions.shape[:2]
+  if images.shape[0] != n or src_actions.shape != (n, 8) or actions.shape[2:] != (8,):
+    raise ValueError(f"reproject_clips: images {images.shape}, src_actions {src_actions.shape} and actions "
+                     f"{actions.shape} must be [N, H, W, 3], [N, 8] and [N, T, 8]")
+  if images.shape[1:3] != (camera.height, camera.width):
+    raise ValueError(f"images of {images.shape[1:3]} for a camera of {(camera.height, camera.width)}")
+  he = jnp.asarray(hand_eye, jnp.float32)
+  src_T = np.asarray(geometry.camera_pose(geometry.action_to_matrix(jnp.asarray(src_actions)), he))
+  dst_T = np.asarray(geometry.camera_pose(geometry.action_to_matrix(jnp.asarray(actions.reshape(-1, 8))), he))
+  maps = jax.jit(jax.vmap(lambda s, d: plane_maps(camera, s, d, plane_z)))
+  src_rows = np.repeat(np.arange(n), t)
+  out = np.empty((n * t,) + images.shape[1:], np.uint8)
+  def one(i, r, uv, valid):
+    out[r] = warp(images[src_rows[r]], uv[i], valid[i], keep)
+
+  # OpenCV releases the GIL: the frames of a batch are warped and inpainted on every core
+  with concurrent.futures.ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+    for lo in range(0, n * t, batch):
+      rows = np.arange(lo, min(n * t, lo + batch))
+      uv, valid = jax.device_get(maps(src_T[src_rows[rows]], dst_T[rows]))
+      list(pool.map(one, range(len(rows)), rows, [uv] * len(rows), [valid] * len(rows)))
+  return out.reshape((n, t) + images.shape[1:])
+
+
+def reprojected_pivots(demos, plan, plane_z: float = 0.0) -> np.ndarray:
+  """uint8 [N, 2k, H, W, 3]: each clip's real pivot frame I_m reprojected to the poses a'_1 .. a'_2k of
+  plan (corrective.Plan) through the plane z = plane_z, the gripper's pixels (`gripper_mask` over every
+  demo frame) kept. The camera and hand-eye transform are the demos' (episode 0's: one camera per
+  dataset, as the world model assumes)."""
+  camera = geometry.camera_from_dict(demos[0]["camera"])
+  hand_eye = np.asarray(demos[0]["hand_eye"], np.float32)
+  keep = gripper_mask(np.concatenate([np.asarray(ep["image"]) for ep in demos]))
+  real = np.stack([np.asarray(demos[e]["image"][int(m)]) for e, m in zip(plan.episode, plan.pivot)])
+  return reproject_clips(real, plan.pivot_action, plan.actions, camera, hand_eye, plane_z, keep)
