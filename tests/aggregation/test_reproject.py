@@ -11,6 +11,7 @@ from wmdagger_jax import geometry
 from wmdagger_jax.aggregation import reproject
 
 SIZE = 48
+HAND_EYE = np.array([[1, 0, 0, 0], [0, 0.8, -0.6, 0.07], [0, 0.6, 0.8, -0.11], [0, 0, 0, 1]], np.float32)  # the sim's
 
 
 def _psnr(a, b, mask=None):
@@ -60,7 +61,7 @@ def test_plane_maps_match_a_brute_force_ray_cast_and_opencv_projection():
   cv2.projectPoints puts where plane_maps says, for a pinhole and a fisheye camera; a ray that rises
   (the camera tilted to see above the horizon) is invalid."""
   plane_z = 0.02
-  src = _cam_T(_pose([0.4, 0.5, 0.3], 0.3))
+  src = _cam_T(_pose([0.4, 0.5, 0.3], 0.3), HAND_EYE)  # a rotation that is not its own transpose
   tilt = np.asarray(geometry.quat_to_matrix(jnp.asarray(geometry.axis_angle_to_quat(jnp.array([1.1, 0.0, 0.0])))))
   for cam in (sp.make_camera(SIZE), _fisheye()):
     for dst in (_cam_T(_pose([0.43, 0.47, 0.33], 0.1)), _cam_T(_pose([0.43, 0.47, 0.33])) @ np.block(
@@ -82,12 +83,13 @@ def test_plane_maps_match_a_brute_force_ray_cast_and_opencv_projection():
       in_front = (np.array(hits) - src[:3, 3]) @ src[:3, :3]
       want_valid &= (in_front[:, 2] > 0).reshape(SIZE, SIZE) if cam.model == "pinhole" else True
       np.testing.assert_array_equal(valid, want_valid)
-      pts = np.array(hits)[want_valid.reshape(-1)]
+      ahead = want_valid & (in_front[:, 2] > 0).reshape(SIZE, SIZE)  # OpenCV's domain (the fisheye sees behind too)
+      pts = np.array(hits)[ahead.reshape(-1)]
       if cam.model == "pinhole":
         ref, _ = cv2.projectPoints(pts, rvec, tvec, K, None)
       else:
         ref, _ = cv2.fisheye.projectPoints(pts[None], rvec, tvec, K, dist)
-      np.testing.assert_allclose(uv[want_valid], ref.reshape(-1, 2), atol=5e-3, rtol=1e-4)
+      np.testing.assert_allclose(uv[ahead], ref.reshape(-1, 2), atol=5e-3, rtol=1e-4)
   assert not want_valid.all() and want_valid.any()  # the tilted camera sees the horizon
 
 
@@ -95,10 +97,10 @@ def test_warp_equals_opencv_homography_and_the_scene_render():
   """A pinhole frame of the plane scene reprojected to another pose: inside the image it is
   cv2.warpPerspective with the plane's homography H = K (R - t n^T / d) K^-1 (numpy), and close to
   that pose's own render, far closer than the source frame itself."""
-  cam, he, tex = sp.make_camera(SIZE), np.eye(4, dtype=np.float32), sp.make_texture(3, tiles=6)
+  cam, he, tex = sp.make_camera(SIZE), HAND_EYE, sp.make_texture(3, tiles=6)
   a, b = _pose([0.40, 0.50, 0.30], 0.2), _pose([0.43, 0.48, 0.28], 0.25)
   img_a, img_b = sp.render(np.stack([a, b]), cam, he, tex)
-  Ta, Tb = _cam_T(a), _cam_T(b)
+  Ta, Tb = _cam_T(a, he), _cam_T(b, he)
   uv, valid = map(np.asarray, reproject.plane_maps(cam, jnp.asarray(Ta, jnp.float32), jnp.asarray(Tb, jnp.float32)))
   got = reproject.warp(img_a, uv, valid, keep=None, inpaint_radius=0)
   # homography from b's pixels to a's: X_a = R X_b + t with R = Ra^T Rb, t = Ra^T (ob - oa); the plane in
