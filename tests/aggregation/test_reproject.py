@@ -146,3 +146,13 @@ def test_gripper_mask_and_warp_keep_the_gripper_and_fill_the_holes():
                   borderMode=cv2.BORDER_REPLICATE)
   np.testing.assert_array_equal(shifted[~hole], np.where(keep[..., None], img, raw)[~hole])
   assert (shifted[hole] != raw[hole]).any(axis=-1).mean() > 0.8
+
+
+def test_a_plane_above_the_camera_is_refused():
+  cam = sp.make_camera(SIZE)
+  img = np.zeros((1, SIZE, SIZE, 3), np.uint8)
+  src = np.concatenate([_pose([0.4, 0.5, 0.3]), [1.0]])[None].astype(np.float32)
+  with pytest.raises(ValueError, match="data.table_plane_z"):
+    reproject.reproject_clips(img, src, src[:, None], cam, np.eye(4, dtype=np.float32), plane_z=0.5)
+  out = reproject.reproject_clips(img, src, src[:, None], cam, np.eye(4, dtype=np.float32), plane_z=0.0)
+  assert out.shape == (1, 1, SIZE, SIZE, 3)

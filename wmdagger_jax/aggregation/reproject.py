@@ -103,6 +103,11 @@ def reproject_clips(images: np.ndarray, src_actions: np.ndarray, actions: np.nda
     raise ValueError(f"images of {images.shape[1:3]} for a camera of {(camera.height, camera.width)}")
   he = jnp.asarray(hand_eye, jnp.float32)
   src_T = np.asarray(geometry.camera_pose(geometry.action_to_matrix(jnp.asarray(src_actions)), he))
+  low = float(src_T[:, 2, 3].min())
+  if not plane_z < low:
+    raise ValueError(f"the table's plane z = {plane_z} (data.table_plane_z) is not below every source camera "
+                     f"(the lowest at z = {low:.4f} m): expected the table's height in the same world frame as "
+                     f"the actions")
   dst_T = np.asarray(geometry.camera_pose(geometry.action_to_matrix(jnp.asarray(actions.reshape(-1, 8))), he))
   maps = jax.jit(jax.vmap(lambda s, d: plane_maps(camera, s, d, plane_z)))
   src_rows = np.repeat(np.arange(n), t)
