@@ -66,8 +66,8 @@ def test_plane_maps_match_a_brute_force_ray_cast_and_opencv_projection():
   for cam in (sp.make_camera(SIZE), _fisheye()):
     for dst in (_cam_T(_pose([0.43, 0.47, 0.33], 0.1)), _cam_T(_pose([0.43, 0.47, 0.33])) @ np.block(
         [[tilt, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]])):
-      uv, valid = map(np.asarray, reproject.plane_maps(cam, jnp.asarray(src, jnp.float32), jnp.asarray(dst, jnp.float32),
-                                                       plane_z))
+      maps = reproject.plane_maps(cam, jnp.asarray(src, jnp.float32), jnp.asarray(dst, jnp.float32), plane_z)
+      uv, valid = map(np.asarray, maps)
       rays = np.asarray(geometry.pixel_rays(cam), np.float64)
       K, dist = np.asarray(cam.K, np.float64), np.asarray(cam.dist, np.float64)
       rvec, _ = cv2.Rodrigues(src[:3, :3].T)

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from wmdagger_jax.aggregation import reproject
 from wmdagger_jax.methods.base import Inputs, Method
 
 
@@ -58,6 +57,7 @@ def pivot_copies(inputs: Inputs) -> tuple[list, dict]:
 
 
 def pivot_reprojections(inputs: Inputs) -> tuple[list, dict]:
+  from wmdagger_jax.aggregation import reproject  # lazy: the config and the CLI read this registry, no JAX
   frames = reproject.reprojected_pivots(inputs.demos, inputs.run.plan(), float(inputs.config.data.table_plane_z))
   return _with_frames(inputs, frames, "I_m reprojected through the table's plane")
 
