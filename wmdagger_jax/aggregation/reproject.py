@@ -112,6 +112,7 @@ def reproject_clips(images: np.ndarray, src_actions: np.ndarray, actions: np.nda
   maps = jax.jit(jax.vmap(lambda s, d: plane_maps(camera, s, d, plane_z)))
   src_rows = np.repeat(np.arange(n), t)
   out = np.empty((n * t,) + images.shape[1:], np.uint8)
+
   def one(i, r, uv, valid):
     out[r] = warp(images[src_rows[r]], uv[i], valid[i], keep)
 
