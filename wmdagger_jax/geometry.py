@@ -342,6 +342,28 @@ def project(camera: Camera, points: jax.Array) -> tuple[jax.Array, jax.Array]:
   return jnp.stack([u, v], axis=-1), valid
 
 
+def plane_maps(camera: Camera, src_T: jax.Array, dst_T: jax.Array, plane_z: float = 0.0):
+  """Where each pixel of the destination camera looks in the source camera, through the plane z = plane_z
+  # ([H, W, 2] float32, [H, W] bool).
+
+  camera: both cameras' model; src_T, dst_T [4, 4]: world-from-camera (OpenCV axes) of the source and the
+  destination. Returns the source pixel coordinates (`project`'s convention: the centre of pixel
+  (u, v) is (u + 0.5, v + 0.5)) and valid, False where the ray misses the plane ahead of the camera or the
+  plane point is not in front of the source. Pure: jit and vmap over the transforms."""
+  rays = pixel_rays(camera)  # [H, W, 3], destination camera frame
+  d = rays @ dst_T[:3, :3].T  # world directions
+  o = dst_T[:3, 3]
+  dz = d[..., 2]
+  hit = jnp.abs(dz) > 1e-9
+  s = (plane_z - o[2]) / jnp.where(hit, dz, 1.0)
+  hit = hit & (s > 0)
+  points = o + s[..., None] * d  # [H, W, 3] on the plane
+  in_src = (points - src_T[:3, 3]) @ src_T[:3, :3]  # R^T (X - t), row vectors
+  uv, valid = project(camera, in_src)
+  return uv.astype(jnp.float32), hit & valid
+
+
+
 # ----------------------------------------------------------------------------------------------------
 # Action2Image
 

@@ -66,7 +66,7 @@ def test_plane_maps_match_a_brute_force_ray_cast_and_opencv_projection():
   for cam in (sp.make_camera(SIZE), _fisheye()):
     for dst in (_cam_T(_pose([0.43, 0.47, 0.33], 0.1)), _cam_T(_pose([0.43, 0.47, 0.33])) @ np.block(
         [[tilt, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]])):
-      maps = reproject.plane_maps(cam, jnp.asarray(src, jnp.float32), jnp.asarray(dst, jnp.float32), plane_z)
+      maps = geometry.plane_maps(cam, jnp.asarray(src, jnp.float32), jnp.asarray(dst, jnp.float32), plane_z)
       uv, valid = map(np.asarray, maps)
       rays = np.asarray(geometry.pixel_rays(cam), np.float64)
       K, dist = np.asarray(cam.K, np.float64), np.asarray(cam.dist, np.float64)
@@ -101,7 +101,7 @@ def test_warp_equals_opencv_homography_and_the_scene_render():
   a, b = _pose([0.40, 0.50, 0.30], 0.2), _pose([0.43, 0.48, 0.28], 0.25)
   img_a, img_b = sp.render(np.stack([a, b]), cam, he, tex)
   Ta, Tb = _cam_T(a, he), _cam_T(b, he)
-  uv, valid = map(np.asarray, reproject.plane_maps(cam, jnp.asarray(Ta, jnp.float32), jnp.asarray(Tb, jnp.float32)))
+  uv, valid = map(np.asarray, geometry.plane_maps(cam, jnp.asarray(Ta, jnp.float32), jnp.asarray(Tb, jnp.float32)))
   got = reproject.warp(img_a, uv, valid, keep=None, inpaint_radius=0)
   # homography from b's pixels to a's: X_a = R X_b + t with R = Ra^T Rb, t = Ra^T (ob - oa); the plane in
   # b's frame: n_b . X_b = d_b with n_b = Rb^T e_z, d_b = -ob_z (z = 0)

@@ -3,9 +3,9 @@ geometry alone gives, with no learning.
 
 An eye-in-hand camera over a table sees mostly the table and what lies flat on it. For each pixel of the
 target camera its ray is intersected with the plane z = plane_z (world frame, metres; the sim's table top
-is 0: `data.table_plane_z`), the point is projected into the source camera (`geometry.project`, pinhole
-or fisheye) and the source image is sampled there (bilinear, cv2.remap). Pixels the source cannot
-supply are holes: rays that miss the plane (above the horizon), points outside the source image or
+is 0: `data.table_plane_z`), the point is projected into the source camera (`geometry.plane_maps` and
+`geometry.project`, pinhole or fisheye) and the source image is sampled there (bilinear, cv2.remap).
+Pixels the source cannot supply are holes: rays that miss the plane (above the horizon), points outside the source image or
 behind it, and points the gripper hides in the source. Holes are filled by OpenCV's inpainting (Telea).
 The gripper is fixed in the camera's frame, so its pixels (`gripper_mask`: those whose colour does not
 change over the demos' frames) are copied from the source as they are.
@@ -35,27 +35,6 @@ GRIPPER_MAX_STD = 12.0  # the gripper: pixels whose colour's std over the demos'
 INPAINT_RADIUS = 3.0   # pixels, cv2.inpaint's neighbourhood
 
 
-def plane_maps(camera: geometry.Camera, src_T: jax.Array, dst_T: jax.Array, plane_z: float = 0.0):
-  """Where each pixel of the destination camera looks in the source camera, through the plane z = plane_z
-  # ([H, W, 2] float32, [H, W] bool).
-
-  camera: both cameras' model; src_T, dst_T [4, 4]: world-from-camera (OpenCV axes) of the source and the
-  destination. Returns the source pixel coordinates (`geometry.project`'s convention: the centre of pixel
-  (u, v) is (u + 0.5, v + 0.5)) and valid, False where the ray misses the plane ahead of the camera or the
-  plane point is not in front of the source. Pure: jit and vmap over the transforms."""
-  rays = geometry.pixel_rays(camera)  # [H, W, 3], destination camera frame
-  d = rays @ dst_T[:3, :3].T  # world directions
-  o = dst_T[:3, 3]
-  dz = d[..., 2]
-  hit = jnp.abs(dz) > 1e-9
-  s = (plane_z - o[2]) / jnp.where(hit, dz, 1.0)
-  hit = hit & (s > 0)
-  points = o + s[..., None] * d  # [H, W, 3] on the plane
-  in_src = (points - src_T[:3, 3]) @ src_T[:3, :3]  # R^T (X - t), row vectors
-  uv, valid = geometry.project(camera, in_src)
-  return uv.astype(jnp.float32), hit & valid
-
-
 def gripper_mask(frames: np.ndarray, max_std: float = GRIPPER_MAX_STD) -> np.ndarray:
   """bool [H, W]: the pixels whose colour stays put over frames [T, H, W, 3] (uint8): per pixel the largest
   of its three channels' standard deviations over T is below max_std. For an eye-in-hand camera these
@@ -68,8 +47,8 @@ def gripper_mask(frames: np.ndarray, max_std: float = GRIPPER_MAX_STD) -> np.nda
 
 def warp(image: np.ndarray, uv: np.ndarray, valid: np.ndarray, keep: np.ndarray | None = None,
          inpaint_radius: float = INPAINT_RADIUS) -> np.ndarray:
-  """uint8 [H, W, 3]: image [H, W, 3] sampled at uv [H, W, 2] (`plane_maps`), the holes inpainted and the
-  `keep` pixels (bool [H, W], the gripper) copied from image. A hole is a pixel that is not valid, samples
+  """uint8 [H, W, 3]: image [H, W, 3] sampled at uv [H, W, 2] (`geometry.plane_maps`), the holes inpainted and
+  the `keep` pixels (bool [H, W], the gripper) copied from image. A hole is a pixel that is not valid, samples
   outside the image, or samples (bilinearly, any weight) a `keep` pixel of the source."""
   h, w = image.shape[:2]
   mx = np.where(valid, uv[..., 0] - 0.5, -10.0).astype(np.float32)  # cv2.remap: pixel centres at integers
@@ -93,7 +72,7 @@ def reproject_clips(images: np.ndarray, src_actions: np.ndarray, actions: np.nda
                     batch: int = 4096) -> np.ndarray:
   """uint8 [N, T, H, W, 3]: each images[n] [H, W, 3], seen from the pose src_actions[n] [8] (an action
   [t, q, g] of the end effector), reprojected to the poses actions[n] [T, 8] through the plane z = plane_z
-  (`plane_maps`, `warp`); keep: the gripper's pixels (`gripper_mask`) or None."""
+  (`geometry.plane_maps`, `warp`); keep: the gripper's pixels (`gripper_mask`) or None."""
   images, src_actions, actions = np.asarray(images), np.asarray(src_actions), np.asarray(actions)
   n, t = actions.shape[:2]
   if images.shape[0] != n or src_actions.shape != (n, 8) or actions.shape[2:] != (8,):
@@ -109,7 +88,7 @@ def reproject_clips(images: np.ndarray, src_actions: np.ndarray, actions: np.nda
                      f"(the lowest at z = {low:.4f} m): expected the table's height in the same world frame as "
                      f"the actions")
   dst_T = np.asarray(geometry.camera_pose(geometry.action_to_matrix(jnp.asarray(actions.reshape(-1, 8))), he))
-  maps = jax.jit(jax.vmap(lambda s, d: plane_maps(camera, s, d, plane_z)))
+  maps = jax.jit(jax.vmap(lambda s, d: geometry.plane_maps(camera, s, d, plane_z)))
   src_rows = np.repeat(np.arange(n), t)
   out = np.empty((n * t,) + images.shape[1:], np.uint8)
 
