@@ -224,9 +224,9 @@ def test_world_model_window_sizes_do_not_invalidate_collect_or_the_tokenizer():
 def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it():
   """eval.objects, world_model.context_noise, world_model.target, policy.image_roundtrip,
   tokenizer.kind, filter.groups, filter.phase_bins, data.demo_selection, synthesis.guidance,
-  synthesis.recovery_frames, synthesis.draws, data.play_object_fraction and data.table_plane_z (added
-  after runs existed; inert 'same', 0, 'frame', False, 'vae', 'none', 4, 'first', 0, 'rollout', 1, 0.6
-  and 0): a config
+  synthesis.recovery_frames, synthesis.draws, data.play_object_fraction, data.table_plane_z and
+  world_model.reproject_condition (added after runs existed; inert 'same', 0, 'frame', False, 'vae',
+  'none', 4, 'first', 0, 'rollout', 1, 0.6, 0 and False): a config
   without them, as an earlier run's, and one with them at those values fingerprint every stage alike,
   the saved section omits it, and another value changes only the stages from the first that reads the
   key on (eval.objects: evaluate; policy.image_roundtrip: policy; synthesis.guidance: synthesize;
@@ -239,7 +239,8 @@ def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it(
                                            "tokenizer.kind": "vae", "filter.groups": "none", "filter.phase_bins": 4,
                                            "data.demo_selection": "first", "synthesis.guidance": 0.0,
                                            "synthesis.recovery_frames": "rollout", "synthesis.draws": 1,
-                                           "data.play_object_fraction": 0.6, "data.table_plane_z": 0.0}
+                                           "data.play_object_fraction": 0.6, "data.table_plane_z": 0.0,
+                                           "world_model.reproject_condition": False}
   assert cfg.eval.objects == "same" and cfg.world_model.context_noise == 0.0 and cfg.world_model.target == "frame"
   before = cfg.copy_and_resolve_references()
   before.unlock()
@@ -257,6 +258,7 @@ def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it(
   del before.data["demo_selection"]  # single keys of collect's sections (stages/collect.py COLLECT_KEYS)
   del before.data["play_object_fraction"]
   del before.data["table_plane_z"]
+  del before.world_model["reproject_condition"]
   assert "objects" not in before.eval and "context_noise" not in before.world_model
   assert pipeline.fingerprints(before, specs) == pipeline.fingerprints(cfg, specs)
   assert "objects" not in pipeline._section_values(cfg, specs["evaluate"])["eval"]

@@ -4,6 +4,7 @@ consistency, classifier-free guidance, attention choice, metrics."""
 import dataclasses
 import functools
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,7 +17,8 @@ from wm_cases import make_actions, make_spec, make_tiny_wm
 from wmdagger_jax import geometry
 from wmdagger_jax.models.dit import VideoDiT, flops_per_clip, patchify, unpatchify
 from wmdagger_jax.models.tokenizer import LatentStats
-from wmdagger_jax.models.world_model import WorldModel, conditions, ssim, window_psnr_ssim
+from wmdagger_jax.models.world_model import (WorldModel, conditions, flow_training_loss, reprojected_context, ssim,
+                                             window_psnr_ssim)
 
 
 def test_patchify_roundtrip_and_layout():
@@ -334,3 +336,70 @@ def test_spec_round_trip_keeps_the_target_and_reads_older_specs():
   assert WorldModelSpec.from_dict(old).target == "frame" and WorldModelSpec.from_dict(old).residual_scale == 1.0
   with pytest.raises(ValueError, match="world_model.target='delta'"):
     dataclasses.replace(spec, target="delta")
+
+
+def test_reprojected_context_is_opencvs_remap_of_the_anchor_latent():
+  """reprojected_context: per frame, the anchor (last context) latent sampled where each latent cell looks
+  through the table's plane (geometry.plane_maps on the latent grid), as cv2.remap samples it with a zero
+  border, and the weight of the inside cells (cv2.remap of ones); the anchor's own frame gets the anchor
+  back; a spec whose DiT takes another channel count is refused."""
+  base = make_spec(p=2, q=2, size=16)
+  spec = dataclasses.replace(base, reproject_plane_z=0.0,
+                             dit=dataclasses.replace(base.dit, cond_channels=7 + 4 + 1))
+  cam, he = sp.make_camera(16), np.eye(4, dtype=np.float32)
+  acts = make_actions(2, 4, seed=2)
+  anchor = np.random.default_rng(0).normal(size=(2, 4, 4, 4)).astype(np.float32)
+  got = np.asarray(jax.jit(lambda a, x: reprojected_context(spec, x, a, cam, he))(jnp.asarray(acts), anchor))
+  assert got.shape == (2, 4, 4, 4, 5)
+  small = cam.resize(4, 4)
+  for b in range(2):
+    T = np.asarray(geometry.camera_pose(geometry.action_to_matrix(jnp.asarray(acts[b])), jnp.asarray(he)))
+    for t in range(4):
+      uv, valid = map(np.asarray, geometry.plane_maps(small, jnp.asarray(T[1]), jnp.asarray(T[t])))
+      mx = np.where(valid, uv[..., 0] - 0.5, -10).astype(np.float32)
+      my = np.where(valid, uv[..., 1] - 0.5, -10).astype(np.float32)
+      ref = cv2.remap(anchor[b], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+      ones = cv2.remap(np.ones((4, 4), np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                       borderValue=0)
+      np.testing.assert_allclose(got[b, t, ..., :4], ref, atol=2e-3)
+      np.testing.assert_allclose(got[b, t, ..., 4], ones, atol=2e-3)
+  np.testing.assert_allclose(got[:, 1, ..., :4], anchor, atol=1e-4)  # the anchor seen from itself
+  with pytest.raises(ValueError, match="condition channels"):
+    dataclasses.replace(base, reproject_plane_z=0.0)
+
+
+def test_a_world_model_on_its_reprojected_context_trains_and_rolls_out():
+  """world_model.reproject_condition: the spec from the config takes 7 + C + 1 condition channels and
+  keeps the plane in its dict; scaled_conditions needs the context (a clear error without it) and ends with
+  reprojected_context of the last context latent; one train step runs and a rollout has its shape."""
+  from wmdagger_jax import config as wm_config
+  from wmdagger_jax.models.world_model import WorldModelSpec
+  cfg = wm_config.base_config("push", "tiny")
+  cfg.world_model.reproject_condition = True
+  cfg.data.table_plane_z = 0.01
+  spec_cfg = WorldModelSpec.from_config(cfg)
+  assert spec_cfg.reproject_plane_z == 0.01 and spec_cfg.dit.cond_channels == 7 + cfg.tokenizer.latent_channels + 1
+  assert WorldModelSpec.from_dict(spec_cfg.to_dict()) == spec_cfg
+  assert WorldModelSpec.from_dict({k: v for k, v in make_spec().to_dict().items() if k != "reproject_plane_z"}) \
+      == make_spec()  # a world model saved before the key: the ray map alone
+  base = make_spec(p=1, q=2, size=16)
+  spec = dataclasses.replace(base, reproject_plane_z=0.0, dit=dataclasses.replace(base.dit, cond_channels=12))
+  wm = WorldModel(spec, LatentStats.identity(4), np.full(7, 0.5, np.float32))
+  params = wm.init_params(jax.random.key(0))
+  cam, he = sp.make_camera(16), jnp.eye(4)
+  acts = jnp.asarray(make_actions(2, 3))
+  ctx = jnp.asarray(np.random.default_rng(1).normal(size=(2, 1, 4, 4, 4)), jnp.float32)
+  with pytest.raises(ValueError, match="reproject_condition"):
+    wm.scaled_conditions(acts, cam, he)
+  cond = np.asarray(jax.jit(lambda a, c: wm.scaled_conditions(a, cam, he, c))(acts, ctx))
+  assert cond.shape == (2, 3, 4, 4, 12)
+  np.testing.assert_allclose(cond[..., :7], np.asarray(conditions(spec, acts, cam, he)) / 0.5, atol=1e-4)
+  np.testing.assert_allclose(cond[..., 7:], np.asarray(reprojected_context(spec, ctx[:, 0], acts, cam, he)), atol=1e-4)
+  lat = jnp.asarray(np.random.default_rng(2).normal(size=(2, 3, 4, 4, 4)), jnp.float32)
+  loss_fn = jax.jit(lambda prm, a, x: flow_training_loss(wm.dit(prm), x, wm.scaled_conditions(a, cam, he, x[:, :1]),
+                                                         jax.random.key(0), context_frames=1)[0])
+  loss, grads = jax.jit(jax.value_and_grad(lambda prm: loss_fn(prm, acts, lat)))(params["dit"])
+  assert np.isfinite(float(loss)) and np.isfinite(float(sum(jnp.abs(g).sum() for g in jax.tree.leaves(grads))))
+  frames = (np.random.default_rng(3).random((2, 1, 16, 16, 3)) * 255).astype(np.uint8)
+  out = wm.rollout(params, frames, make_actions(2, 5), cam, he, jax.random.key(1), num_steps=2)
+  assert out.shape == (2, 4, 16, 16, 3) and out.dtype == np.uint8

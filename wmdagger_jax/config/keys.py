@@ -138,6 +138,10 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
           "the DiT's target tokens: 'frame' (the frames' latents, the paper) or 'residual' (their difference "
           "from the last context frame's latent, over its RMS on the training windows: zero = copy the anchor)",
           inert="frame"),
+        K("reproject_condition", False, r.boolean,
+          "a departure: the condition also holds the last context frame's latent reprojected to each frame's "
+          "camera through the table's plane (data.table_plane_z) and where that is valid "
+          "(models/world_model.py reprojected_context); False = the paper's ray map alone", inert=False),
         K("cond_injection", "concat", r.one_of("concat", "add", "both"),
           "'concat' (channels), 'add' (after patch embedding) or 'both'"),
         K("attention", "full", r.one_of("full", "factorized"), "spatio-temporal or factorized attention"),

@@ -67,12 +67,22 @@ class WorldModelSpec:
   # differences on the training windows, measured when training starts), so that zero is "copy the anchor"
   target: str = "frame"
   residual_scale: float = 1.0
+  # None (the paper): the ray map alone. A number z: the condition also holds, for every frame, the last
+  # context frame's latent reprojected to that frame's camera through the table's plane z = this (world,
+  # metres; aggregation/reproject.py's geometry on the latent grid) and where that reprojection is valid
+  # (`reprojected_context`): the DiT corrects a warp instead of inventing the scene's geometry
+  reproject_plane_z: float | None = None
 
   def __post_init__(self):
     if self.target not in TARGETS:
       raise ValueError(f"world_model.target={self.target!r}; expected one of {TARGETS}")
     if not self.residual_scale > 0:
       raise ValueError(f"residual_scale={self.residual_scale} must be > 0")
+    if self.dit.cond_channels != self.cond_channels:
+      raise ValueError(f"the DiT takes {self.dit.cond_channels} condition channels, the condition has "
+                       f"{self.cond_channels} (the ray map's {COND_CHANNELS}"
+                       + (f" + the reprojected context's {self.tokenizer.latent_channels + 1})"
+                          if self.reproject_plane_z is not None else ")"))
 
   def to_dict(self) -> dict:
     """JSON-able fields (world_model.json's "spec"); `from_dict` inverts it."""
@@ -84,7 +94,8 @@ class WorldModelSpec:
     """From `to_dict`'s output; world models saved before condition_source / ray_shift existed paired
     frame i with action[i] and normalised the ray shift (the paper's); those saved before `target`
     existed predicted the frames' latents."""
-    d = {"condition_source": "action", "ray_shift": "unit", "target": "frame", "residual_scale": 1.0, **d}
+    d = {"condition_source": "action", "ray_shift": "unit", "target": "frame", "residual_scale": 1.0,
+         "reproject_plane_z": None, **d}
     return cls(**{**d, "image_size": tuple(d["image_size"]), "tokenizer": TokenizerSpec.from_dict(d["tokenizer"]),
                   "dit": DiTSpec.from_dict(d["dit"])})
 
@@ -92,6 +103,12 @@ class WorldModelSpec:
   def latent_hw(self) -> tuple[int, int]:
     f = self.tokenizer.downsample
     return self.image_size[0] // f, self.image_size[1] // f
+
+  @property
+  def cond_channels(self) -> int:
+    """Channels of the DiT's condition: the ray map's 7, plus the reprojected context latent and its
+    validity when `reproject_plane_z` is set."""
+    return COND_CHANNELS + (self.tokenizer.latent_channels + 1 if self.reproject_plane_z is not None else 0)
 
   @classmethod
   def from_config(cls, config, image_size=None) -> "WorldModelSpec":
@@ -103,13 +120,15 @@ class WorldModelSpec:
     if image_size[0] % f or image_size[1] % f:
       raise ValueError(f"image size {image_size} is not divisible by tokenizer.downsample={f}")
     latent_hw = (image_size[0] // f, image_size[1] // f)
-    dit = DiTSpec(latent_channels=tok.latent_channels, cond_channels=COND_CHANNELS, latent_hw=latent_hw,
+    plane_z = float(data.table_plane_z) if wm.reproject_condition else None
+    cond_channels = COND_CHANNELS + (tok.latent_channels + 1 if plane_z is not None else 0)
+    dit = DiTSpec(latent_channels=tok.latent_channels, cond_channels=cond_channels, latent_hw=latent_hw,
                   num_frames=data.context_frames + data.future_frames, patch_size=wm.patch_size,
                   hidden_size=wm.hidden_size, depth=wm.depth, num_heads=wm.num_heads, mlp_ratio=wm.mlp_ratio,
                   cond_injection=wm.cond_injection, attention=wm.attention, dtype=wm.dtype,
                   attention_impl=wm.attention_impl, null_condition=wm.cond_dropout > 0)
     return cls(data.context_frames, data.future_frames, image_size, tok, dit, wm.condition, wm.condition_frame,
-               wm.condition_source, wm.ray_shift, wm.target)
+               wm.condition_source, wm.ray_shift, wm.target, reproject_plane_z=plane_z)
 
 
 CONDITION_SOURCES = ("pose", "action")
@@ -165,6 +184,37 @@ def conditions(spec: WorldModelSpec, actions, camera, hand_eye):
   fn = lambda a: geometry.action2image(a[p - 1], a, camera, hand_eye, kind=spec.condition,
                                        frame=spec.condition_frame, shift=spec.ray_shift, height=h, width=w)
   return jax.vmap(fn)(actions)
+
+
+def reprojected_context(spec: WorldModelSpec, anchor_latents, actions, camera, hand_eye):
+  """The last context frame's latent seen from every frame's camera: anchor_latents [B, h, w, C] (frame
+  p - 1's), actions [B, T, 8] -> [B, T, h, w, C + 1], per frame the anchor latent sampled bilinearly where
+  that frame's latent cells look through the plane z = spec.reproject_plane_z (geometry.plane_maps on
+  the latent grid: the camera resized to it), 0 where they do not see it, and a last channel, 1 where a cell's
+  sample lies inside the anchor's grid (bilinear weight of the inside cells). Frame p - 1 gets its own
+  latent back where its cells see the table."""
+  h, w = spec.latent_hw
+  cam = camera.resize(h, w)
+  p = spec.context_frames
+  T = geometry.camera_pose(geometry.action_to_matrix(actions), jnp.asarray(hand_eye, jnp.float32))  # [B, T, 4, 4]
+
+  def one(anchor, Ts):
+    uv, valid = jax.vmap(lambda d: geometry.plane_maps(cam, Ts[p - 1], d, spec.reproject_plane_z))(Ts)
+    x, y = uv[..., 0] - 0.5, uv[..., 1] - 0.5  # [T, h, w], cell centres at integers
+    x0, y0 = jnp.floor(x), jnp.floor(y)
+    out, weight = 0.0, 0.0
+    for dx in (0, 1):
+      for dy in (0, 1):
+        xi, yi = x0 + dx, y0 + dy
+        wgt = (1 - jnp.abs(x - xi)) * (1 - jnp.abs(y - yi))
+        inside = valid & (xi >= 0) & (xi <= w - 1) & (yi >= 0) & (yi <= h - 1)
+        wgt = jnp.where(inside, wgt, 0.0)
+        cell = anchor[jnp.clip(yi, 0, h - 1).astype(jnp.int32), jnp.clip(xi, 0, w - 1).astype(jnp.int32)]
+        out = out + wgt[..., None] * cell
+        weight = weight + wgt
+    return jnp.concatenate([out, weight[..., None]], axis=-1)
+
+  return jax.vmap(one)(anchor_latents, T)
 
 
 def condition_scale(spec: WorldModelSpec, actions, camera, hand_eye, batch: int = 64) -> np.ndarray:
@@ -268,9 +318,19 @@ class WorldModel:
     img = _chunked(fn, latents.reshape((-1,) + latents.shape[-3:]), chunk)
     return img.reshape(lead + img.shape[1:])
 
-  def scaled_conditions(self, actions, camera, hand_eye):
-    """actions [B, p+q, 8] -> C_geo / cond_scale [B, p+q, h, w, 7]."""
-    return conditions(self.spec, actions, camera, hand_eye) / jnp.asarray(self.cond_scale)
+  def scaled_conditions(self, actions, camera, hand_eye, context_latents=None):
+    """actions [B, p+q, 8] -> C_geo / cond_scale [B, p+q, h, w, 7]; with spec.reproject_plane_z set, the
+    normalised context latents [B, p, h, w, C] are also needed, and `reprojected_context` of the last one
+    follows the ray map: [B, p+q, h, w, 7 + C + 1]."""
+    cond = conditions(self.spec, actions, camera, hand_eye) / jnp.asarray(self.cond_scale)
+    if self.spec.reproject_plane_z is None:
+      return cond
+    if context_latents is None:
+      raise ValueError("this world model is conditioned on its reprojected context "
+                       "(world_model.reproject_condition): pass the context latents")
+    warped = reprojected_context(self.spec, context_latents[:, self.spec.context_frames - 1], actions, camera,
+                                 hand_eye)
+    return jnp.concatenate([cond, warped.astype(cond.dtype)], axis=-1)
 
   def sample_latents(self, dit_params, context_latents, cond, rng, num_steps: int, sampler: str,
                      guidance: float = 1.0):
@@ -324,7 +384,7 @@ class WorldModel:
 
   def _predict_impl(self, params, context_frames, actions, camera, hand_eye, rng, num_steps, sampler, guidance):
     ctx = self.encode(params["tokenizer"], context_frames)
-    cond = self.scaled_conditions(actions, camera, hand_eye)
+    cond = self.scaled_conditions(actions, camera, hand_eye, ctx)
     lat = self.sample_latents(params["dit"], ctx, cond, rng, num_steps, sampler, guidance)
     return self.decode(params["tokenizer"], lat)
 
@@ -354,7 +414,7 @@ class WorldModel:
 
     def chunk(ctx, k):
       acts = jax.lax.dynamic_slice_in_dim(actions, k * q, p + q, axis=1)
-      cond = self.scaled_conditions(acts, camera, hand_eye)
+      cond = self.scaled_conditions(acts, camera, hand_eye, ctx)
       lat = self.sample_latents(params["dit"], ctx, cond, jax.random.fold_in(rng, k), num_steps, sampler, guidance)
       new_ctx = jnp.concatenate([ctx, lat], axis=1)[:, -p:]
       return new_ctx, lat

@@ -76,7 +76,7 @@ def make_loss_fn(wm: WorldModel, graphdef, camera, hand_eye, cfg):
   def loss_fn(params, batch, rng):
     rows = batch["rows"]
     latents = batch["latents"][batch["grid"][rows]]  # [B, T, h, w, C]
-    cond = wm.scaled_conditions(batch["actions"][rows], camera, hand_eye)
+    cond = wm.scaled_conditions(batch["actions"][rows], camera, hand_eye, latents[:, :wm.spec.context_frames])
     return flow_training_loss(nnx.merge(graphdef, params), latents, cond, rng,
                               context_frames=wm.spec.context_frames, timestep_sampling=cfg.timestep_sampling,
                               logit_mean=cfg.logit_mean, logit_std=cfg.logit_std, loss_weighting=cfg.loss_weighting,
@@ -155,7 +155,7 @@ def flow_loss_gap(wm: WorldModel, params, win: LatentWindows, rows: np.ndarray, 
 
   @jax.jit
   def loss(a, lam, key):
-    cond = wm.scaled_conditions(a, camera, hand_eye)
+    cond = wm.scaled_conditions(a, camera, hand_eye, lat[:, :p])
     x = to_target(lat, p, wm.spec.target, wm.spec.residual_scale)
     eps = jax.random.normal(key, x.shape)
     z = jnp.concatenate([lat[:, :p], flow.interpolate(x, eps, jnp.full((len(rows),), lam))], axis=1)
