@@ -19,9 +19,10 @@ def test_dmd_pairs_use_each_frames_own_pose():
     np.testing.assert_array_equal(p["action"][:, :7], ep["pose"][::d])
     np.testing.assert_array_equal(p["action"][:, 7], ep["gripper"][::d])
   cfg = wm_config.base_config()
+  cfg.world_model.reproject_condition = True
   g = dmd.generator_config(cfg)
   assert (g.data.context_frames, g.data.future_frames, g.world_model.condition,
-          g.world_model.condition_frame) == (1, 1, "plucker", "anchor")
+          g.world_model.condition_frame, g.world_model.reproject_condition) == (1, 1, "plucker", "anchor", False)
   assert cfg.data.context_frames == 2  # the run's config is untouched
 
 

@@ -41,13 +41,15 @@ KEY_FILE = "generator_key.json"  # generator_key of the config it was trained wi
 
 
 def generator_config(config):
-  """The run config with the generator's overrides (one context frame, one target, Plücker, anchor frame)."""
+  """The run config with the generator's overrides (one context frame, one target, Plücker, anchor frame,
+  no reprojected context)."""
   cfg = config.copy_and_resolve_references()
   cfg.unlock()
   cfg.data.context_frames = 1
   cfg.data.future_frames = 1
   cfg.world_model.condition = "plucker"
   cfg.world_model.condition_frame = "anchor"
+  cfg.world_model.reproject_condition = False  # DMD's generator as it is, whatever the world model's lever
   cfg.lock()
   return cfg
 
