@@ -69,7 +69,7 @@ class WorldModelSpec:
   residual_scale: float = 1.0
   # None (the paper): the ray map alone. A number z: the condition also holds, for every frame, the last
   # context frame's latent reprojected to that frame's camera through the table's plane z = this (world,
-  # metres; aggregation/reproject.py's geometry on the latent grid) and where that reprojection is valid
+  # metres; geometry.plane_maps on the latent grid, as aggregation/reproject.py on pixels) and where it is valid
   # (`reprojected_context`): the DiT corrects a warp instead of inventing the scene's geometry
   reproject_plane_z: float | None = None
 
