@@ -85,8 +85,9 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
           "gives no rate", inert=0.6),
         K("table_plane_z", 0.0, r.finite,
           "world z (metres) of the table's plane that aggregation/reproject.py reprojects the pivot frame "
-          "through (the fidelity table's 'reproject' source, the reproject_pivot diagnostic); the sim's "
-          "table top is 0, a robot's is its table's height in the base frame", inert=0.0),
+          "through (the fidelity table's 'reproject' source, the reproject_pivot diagnostic, "
+          "world_model.reproject_condition); the sim's table top is 0, a robot's is its table's height in the "
+          "base frame", inert=0.0),
         K("context_frames", 2, r.positive_int, "p: clean context frames for the world model"),
         K("future_frames", 16, r.positive_int, "q: frames the world model predicts per call (2k: a clip in one call)",
           tiny=4),
