@@ -73,3 +73,11 @@ def test_bench_world_model_compares_attention_implementations(capsys, monkeypatc
   with pytest.raises(SystemExit):
     bench.main(["world_model", "--attention-impl", "jax,flash"])
   assert "expected one or more of jax, xla, cudnn, auto" in capsys.readouterr().err
+
+
+def test_bench_world_model_with_the_reprojected_context(capsys):
+  """--reproject-condition: the train step and the rollout of a world model whose condition holds the
+  reprojected context (7 + C + 1 channels; the plain one's 7 are test_world_model's)."""
+  warped = bench.main(["world_model", "--size", "tiny", "--steps", "1", "--image-size", "16", "--reproject-condition"])
+  assert warped["train"]["cond_channels"] == 7 + bench.SIZES["tiny"]["latent_channels"] + 1
+  assert warped["train"]["steps_per_s"] > 0 and warped["sample"]["frames_per_s"] > 0

@@ -90,7 +90,7 @@ def _actions(rng, b, t):
 
 
 def build(size: str, image_size=None, attention_impl=None, attention="full", cond_injection="concat", dtype=None,
-          overrides=None):
+          overrides=None, reproject_condition=False):
   s = dict(SIZES[size])
   unknown = set(overrides or {}) - set(s)
   if unknown:
@@ -100,11 +100,13 @@ def build(size: str, image_size=None, attention_impl=None, attention="full", con
   dt = dtype or s["dtype"]
   f = s["downsample"]
   tok = TokenizerSpec(f, s["latent_channels"], s["base_channels"], dt)
+  plane_z = 0.0 if reproject_condition else None  # world_model.reproject_condition: 7 + C + 1 condition channels
   dit = DiTSpec(latent_channels=s["latent_channels"], latent_hw=(img // f, img // f),
+                cond_channels=7 + (s["latent_channels"] + 1 if reproject_condition else 0),
                 num_frames=s["context_frames"] + s["future_frames"], patch_size=s["patch_size"],
                 hidden_size=s["hidden_size"], depth=s["depth"], num_heads=s["num_heads"], mlp_ratio=s["mlp_ratio"],
                 cond_injection=cond_injection, attention=attention, dtype=dt, attention_impl=attention_impl)
-  spec = WorldModelSpec(s["context_frames"], s["future_frames"], (img, img), tok, dit)
+  spec = WorldModelSpec(s["context_frames"], s["future_frames"], (img, img), tok, dit, reproject_plane_z=plane_z)
   return s, spec, WorldModel(spec, LatentStats.identity(s["latent_channels"]), np.ones(7, np.float32))
 
 
@@ -126,7 +128,7 @@ def bench_train(size, steps=20, profile_dir=None, profile_steps=5, **kw) -> dict
   graphdef, params = nnx.split(VideoDiT(spec.dit, rngs=nnx.Rngs(0)), nnx.Param)
 
   def loss_fn(p, batch, rng):
-    cond = wm.scaled_conditions(batch["actions"], cam, he)
+    cond = wm.scaled_conditions(batch["actions"], cam, he, batch["latents"][:, :spec.context_frames])
     return flow_training_loss(nnx.merge(graphdef, p), batch["latents"], cond, rng, context_frames=spec.context_frames)
 
   opt, _ = make_optimizer(1e-4, 10**6, 10)
@@ -154,7 +156,8 @@ def bench_train(size, steps=20, profile_dir=None, profile_steps=5, **kw) -> dict
   analytic = 3.0 * flops_per_clip(spec.dit) * b
   peak = peak_flops(jax.devices()[0])
   prof = {"profile": profiling.profile(compiled, one, profile_steps, profile_dir)} if profile_dir else {}
-  return {**prof, "batch": b, "tokens_per_clip": spec.dit.tokens_per_frame * t, "params_M": count_params(params) / 1e6,
+  return {**prof, "batch": b, "tokens_per_clip": spec.dit.tokens_per_frame * t, "cond_channels": spec.dit.cond_channels,
+          "params_M": count_params(params) / 1e6,
           "step_ms": sec * 1e3, "steps_per_s": 1 / sec, "clips_per_s": b / sec, "compile_s": compile_s,
           "analytic_tflop_per_step": analytic / 1e12, "xla_tflop_per_step": xla_flops / 1e12,
           "achieved_tflops": analytic / sec / 1e12, "mfu": (analytic / sec / peak) if peak else None}
@@ -363,7 +366,7 @@ def _compare_attention(a, overrides, device: str) -> dict:
   for r in range(a.rounds):
     for name in a.attention_impl:
       out = bench_train(a.size, steps=a.steps, image_size=a.image_size, attention_impl=_impl_arg(name),
-                        attention=a.attention, overrides=overrides or None)
+                        attention=a.attention, overrides=overrides or None, reproject_condition=a.reproject_condition)
       times[name].append(out["step_ms"])
       print(f"round {r} {name}: step_ms {out['step_ms']:.1f}", flush=True)
   med = {name: float(np.median(v)) for name, v in times.items()}
@@ -393,6 +396,8 @@ def _main_world_model(argv):
   ap.add_argument("--profile-steps", type=int, default=5)
   ap.add_argument("--set", action="append", default=[], metavar="KEY=INT",
                   help="override a size key, e.g. --set batch_size=128 --set hidden_size=768 (repeatable)")
+  ap.add_argument("--reproject-condition", action="store_true",
+                  help="the world model conditioned on its reprojected context (world_model.reproject_condition)")
   a = ap.parse_args(argv)
   overrides = {}
   for kv in a.set:
@@ -410,7 +415,7 @@ def _main_world_model(argv):
   if len(a.attention_impl) > 1:
     return _compare_attention(a, overrides, device)
   kw = dict(image_size=a.image_size, attention_impl=_impl_arg(a.attention_impl[0]), attention=a.attention,
-            overrides=overrides or None)
+            overrides=overrides or None, reproject_condition=a.reproject_condition)
   res = {"size": a.size, "device": device, **{k: v for k, v in kw.items() if v}}
   res["train"] = bench_train(a.size, steps=a.steps, profile_dir=a.profile, profile_steps=a.profile_steps, **kw)
   prof = res["train"].pop("profile", None)
