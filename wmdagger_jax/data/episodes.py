@@ -179,6 +179,16 @@ def _check_camera(name, cam, height, width) -> None:
           "(use camera.resize)")
 
 
+def shared_camera(episodes):
+  """The (Camera, hand_eye [4,4]) all episodes share; ValueError naming the first that differs."""
+  cam0, he0 = episodes[0]["camera"], np.asarray(episodes[0]["hand_eye"], np.float32)
+  for i, ep in enumerate(episodes[1:], 1):
+    if ep["camera"] != cam0 or not np.allclose(np.asarray(ep["hand_eye"]), he0, atol=1e-6):
+      raise ValueError(f"episode {i} has another camera/hand_eye than episode 0; the world model assumes one "
+                       f"camera per dataset")
+  return geometry.camera_from_dict(cam0), he0
+
+
 def normalize_quaternions(ep: Episode) -> Episode:
   """A copy of `ep` with the pose and action quaternions divided by their norm (explicit, never
   done by validation). Zero quaternions raise ValueError."""

@@ -27,6 +27,7 @@ from flax import nnx
 from wmdagger_jax import flow, geometry, parallel, video, workdir
 from wmdagger_jax.aggregation import objects
 from wmdagger_jax.data import windows as wlib
+from wmdagger_jax.data.episodes import shared_camera
 from wmdagger_jax.models.dit import VideoDiT
 from wmdagger_jax.models.tokenizer import LatentStats
 from wmdagger_jax.models.world_model import (WorldModel, WorldModelSpec, condition_scale, flow_training_loss,
@@ -36,16 +37,6 @@ from wmdagger_jax.training import trainer
 from wmdagger_jax.training.tokenizer import encode_frames, load_tokenizer
 
 META_FILE = "world_model.json"
-
-
-def shared_camera(episodes):
-  """The (Camera, hand_eye [4,4]) all episodes share; ValueError naming the first that differs."""
-  cam0, he0 = episodes[0]["camera"], np.asarray(episodes[0]["hand_eye"], np.float32)
-  for i, ep in enumerate(episodes[1:], 1):
-    if ep["camera"] != cam0 or not np.allclose(np.asarray(ep["hand_eye"]), he0, atol=1e-6):
-      raise ValueError(f"episode {i} has another camera/hand_eye than episode 0; the world model assumes one "
-                       f"camera per dataset")
-  return geometry.camera_from_dict(cam0), he0
 
 
 @dataclasses.dataclass
