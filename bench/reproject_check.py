@@ -17,8 +17,8 @@ import json
 
 import numpy as np
 
-from wmdagger_jax import geometry
 from wmdagger_jax.aggregation import objects, reproject, rollout
+from wmdagger_jax.data.episodes import shared_camera
 from wmdagger_jax.rundir import RunDir
 
 
@@ -39,9 +39,9 @@ def main(argv=None) -> int:
     raise SystemExit(f"{a.frames} was saved from another plan than {a.plan} (its clips' episodes differ)")
   demos = RunDir(a.demos_workdir).expert_demos()
   keep = reproject.gripper_mask(np.concatenate([np.asarray(ep["image"]) for ep in demos]))
-  camera = geometry.camera_from_dict(demos[0]["camera"])
+  camera, hand_eye = shared_camera(demos)
   sources = {"reproject": reproject.reproject_clips(real, plan["pivot_action"][:n], plan["actions"][:n, k:], camera,
-                                                    np.asarray(demos[0]["hand_eye"], np.float32), a.plane_z, keep)}
+                                                    hand_eye, a.plane_z, keep)}
   sources.update({key[len("frames_"):]: fr[key] for key in fr.files
                   if key.startswith("frames_") and key != "frames_simulator"})
   sources["copy_pivot"] = np.broadcast_to(real[:, None], sim.shape)

@@ -363,7 +363,6 @@ def plane_maps(camera: Camera, src_T: jax.Array, dst_T: jax.Array, plane_z: floa
   return uv.astype(jnp.float32), hit & valid
 
 
-
 # ----------------------------------------------------------------------------------------------------
 # Action2Image
 

@@ -5,8 +5,8 @@ An eye-in-hand camera over a table sees mostly the table and what lies flat on i
 target camera its ray is intersected with the plane z = plane_z (world frame, metres; the sim's table top
 is 0: `data.table_plane_z`), the point is projected into the source camera (`geometry.plane_maps` and
 `geometry.project`, pinhole or fisheye) and the source image is sampled there (bilinear, cv2.remap).
-Pixels the source cannot supply are holes: rays that miss the plane (above the horizon), points outside the source image or
-behind it, and points the gripper hides in the source. Holes are filled by OpenCV's inpainting (Telea).
+Pixels the source cannot supply are holes: rays that miss the plane (above the horizon), points outside
+the source image or behind it, and points the gripper hides in the source. Holes are filled by OpenCV's inpainting (Telea).
 The gripper is fixed in the camera's frame, so its pixels (`gripper_mask`: those whose colour does not
 change over the demos' frames) are copied from the source as they are.
 
@@ -30,6 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from wmdagger_jax import geometry
+from wmdagger_jax.aggregation import rollout
+from wmdagger_jax.data.episodes import shared_camera
 
 GRIPPER_MAX_STD = 12.0  # the gripper: pixels whose colour's std over the demos' frames is below this (0-255)
 INPAINT_RADIUS = 3.0   # pixels, cv2.inpaint's neighbourhood
@@ -107,10 +109,9 @@ def reproject_clips(images: np.ndarray, src_actions: np.ndarray, actions: np.nda
 def reprojected_pivots(demos, plan, plane_z: float = 0.0) -> np.ndarray:
   """uint8 [N, 2k, H, W, 3]: each clip's real pivot frame I_m reprojected to the poses a'_1 .. a'_2k of
   plan (corrective.Plan) through the plane z = plane_z, the gripper's pixels (`gripper_mask` over every
-  demo frame) kept. The camera and hand-eye transform are the demos' (episode 0's: one camera per
+  demo frame) kept. The camera and hand-eye transform are the demos' (`shared_camera`: one camera per
   dataset, as the world model assumes)."""
-  camera = geometry.camera_from_dict(demos[0]["camera"])
-  hand_eye = np.asarray(demos[0]["hand_eye"], np.float32)
+  camera, hand_eye = shared_camera(demos)
   keep = gripper_mask(np.concatenate([np.asarray(ep["image"]) for ep in demos]))
-  real = np.stack([np.asarray(demos[e]["image"][int(m)]) for e, m in zip(plan.episode, plan.pivot)])
+  real = rollout.real_frames(demos, plan.episode, plan.pivot)
   return reproject_clips(real, plan.pivot_action, plan.actions, camera, hand_eye, plane_z, keep)
