@@ -44,7 +44,7 @@ from wmdagger_jax.data import windows
 from wmdagger_jax.models import dinov2, layers
 from wmdagger_jax.models.dit import DiTSpec, VideoDiT, count_params, flops_per_clip
 from wmdagger_jax.models.tokenizer import LatentStats, TokenizerSpec
-from wmdagger_jax.models.world_model import WorldModel, WorldModelSpec, flow_training_loss
+from wmdagger_jax.models.world_model import WorldModel, WorldModelSpec, condition_channels, flow_training_loss
 from wmdagger_jax.training import policy as policy_training
 from wmdagger_jax.training.state import create_train_state, make_optimizer
 from wmdagger_jax.training.steps import make_train_step
@@ -100,9 +100,9 @@ def build(size: str, image_size=None, attention_impl=None, attention="full", con
   dt = dtype or s["dtype"]
   f = s["downsample"]
   tok = TokenizerSpec(f, s["latent_channels"], s["base_channels"], dt)
-  plane_z = 0.0 if reproject_condition else None  # world_model.reproject_condition: 7 + C + 1 condition channels
+  plane_z = 0.0 if reproject_condition else None  # world_model.reproject_condition
   dit = DiTSpec(latent_channels=s["latent_channels"], latent_hw=(img // f, img // f),
-                cond_channels=7 + (s["latent_channels"] + 1 if reproject_condition else 0),
+                cond_channels=condition_channels(s["latent_channels"], reproject_condition),
                 num_frames=s["context_frames"] + s["future_frames"], patch_size=s["patch_size"],
                 hidden_size=s["hidden_size"], depth=s["depth"], num_heads=s["num_heads"], mlp_ratio=s["mlp_ratio"],
                 cond_injection=cond_injection, attention=attention, dtype=dt, attention_impl=attention_impl)

@@ -48,6 +48,12 @@ COND_CHANNELS = 7
 TARGETS = ("frame", "residual")
 
 
+def condition_channels(latent_channels: int, reprojected: bool) -> int:
+  """Channels of the DiT's condition: the ray map's COND_CHANNELS, plus the reprojected context latent
+  (latent_channels) and its validity when the world model is conditioned on it (`reprojected_context`)."""
+  return COND_CHANNELS + (latent_channels + 1 if reprojected else 0)
+
+
 @dataclasses.dataclass(frozen=True)
 class WorldModelSpec:
   """The world model's hyper-parameters: p context and q predicted frames a call, image size (H, W)
@@ -106,9 +112,8 @@ class WorldModelSpec:
 
   @property
   def cond_channels(self) -> int:
-    """Channels of the DiT's condition: the ray map's 7, plus the reprojected context latent and its
-    validity when `reproject_plane_z` is set."""
-    return COND_CHANNELS + (self.tokenizer.latent_channels + 1 if self.reproject_plane_z is not None else 0)
+    """`condition_channels` of this spec (reprojected when `reproject_plane_z` is set)."""
+    return condition_channels(self.tokenizer.latent_channels, self.reproject_plane_z is not None)
 
   @classmethod
   def from_config(cls, config, image_size=None) -> "WorldModelSpec":
@@ -121,8 +126,8 @@ class WorldModelSpec:
       raise ValueError(f"image size {image_size} is not divisible by tokenizer.downsample={f}")
     latent_hw = (image_size[0] // f, image_size[1] // f)
     plane_z = float(data.table_plane_z) if wm.reproject_condition else None
-    cond_channels = COND_CHANNELS + (tok.latent_channels + 1 if plane_z is not None else 0)
-    dit = DiTSpec(latent_channels=tok.latent_channels, cond_channels=cond_channels, latent_hw=latent_hw,
+    dit = DiTSpec(latent_channels=tok.latent_channels, latent_hw=latent_hw,
+                  cond_channels=condition_channels(tok.latent_channels, plane_z is not None),
                   num_frames=data.context_frames + data.future_frames, patch_size=wm.patch_size,
                   hidden_size=wm.hidden_size, depth=wm.depth, num_heads=wm.num_heads, mlp_ratio=wm.mlp_ratio,
                   cond_injection=wm.cond_injection, attention=wm.attention, dtype=wm.dtype,
