@@ -50,8 +50,9 @@ def simulator_roundtrip(inputs: Inputs) -> tuple[list, dict]:
 
 
 def pivot_copies(inputs: Inputs) -> tuple[list, dict]:
+  from wmdagger_jax.aggregation import rollout  # lazy: the config and the CLI read this registry, no JAX
   plan = inputs.run.plan()
-  real = np.stack([np.asarray(inputs.demos[e]["image"][m]) for e, m in zip(plan.episode, plan.pivot)])
+  real = rollout.real_frames(inputs.demos, plan.episode, plan.pivot)
   return _with_frames(inputs, np.broadcast_to(real[:, None], (len(real), plan.actions.shape[1]) + real.shape[1:]),
                       "copies of I_m")
 
