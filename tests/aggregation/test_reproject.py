@@ -146,6 +146,11 @@ def test_gripper_mask_and_warp_keep_the_gripper_and_fill_the_holes():
                   borderMode=cv2.BORDER_REPLICATE)
   np.testing.assert_array_equal(shifted[~hole], np.where(keep[..., None], img, raw)[~hole])
   assert (shifted[hole] != raw[hole]).any(axis=-1).mean() > 0.8
+  # with fill (a generator's frame at the target pose) the holes are fill's pixels, the rest unchanged
+  fill = rng.integers(0, 256, (16, 16, 3), dtype=np.uint8)
+  filled = reproject.warp(img, np.stack([u - 3, v], -1), np.ones((16, 16), bool), keep, fill=fill)
+  np.testing.assert_array_equal(filled[hole], fill[hole])
+  np.testing.assert_array_equal(filled[~hole], shifted[~hole])
 
 
 def test_a_plane_above_the_camera_is_refused():
@@ -156,3 +161,25 @@ def test_a_plane_above_the_camera_is_refused():
     reproject.reproject_clips(img, src, src[:, None], cam, np.eye(4, dtype=np.float32), plane_z=0.5)
   out = reproject.reproject_clips(img, src, src[:, None], cam, np.eye(4, dtype=np.float32), plane_z=0.0)
   assert out.shape == (1, 1, SIZE, SIZE, 3)
+  with pytest.raises(ValueError, match="fill"):
+    reproject.reproject_clips(img, src, src[:, None], cam, np.eye(4, dtype=np.float32), fill=img)
+
+
+def test_reproject_clips_fill_takes_the_holes_from_the_given_frames():
+  """A pose far enough from the source that part of the target view is unseen: with fill those pixels
+  are the fill frame's, the seen ones those of the inpainted reprojection (the same warp)."""
+  cam, he, tex = sp.make_camera(SIZE), HAND_EYE, sp.make_texture(3, tiles=6)
+  a, b = _pose([0.40, 0.50, 0.30], 0.2), _pose([0.50, 0.44, 0.30], 0.5)
+  img_a, img_b = sp.render(np.stack([a, b]), cam, he, tex)
+  src = np.concatenate([a, [1.0]])[None].astype(np.float32)
+  dst = np.concatenate([b, [1.0]])[None, None].astype(np.float32)
+  inpainted = reproject.reproject_clips(img_a[None], src, dst, cam, he)[0, 0]
+  fill = np.full((1, 1, SIZE, SIZE, 3), 7, np.uint8)
+  filled = reproject.reproject_clips(img_a[None], src, dst, cam, he, fill=fill)[0, 0]
+  Ta, Tb = _cam_T(a, he), _cam_T(b, he)
+  uv, valid = map(np.asarray, geometry.plane_maps(cam, jnp.asarray(Ta, jnp.float32), jnp.asarray(Tb, jnp.float32)))
+  hole = ~valid | (uv[..., 0] < 0) | (uv[..., 1] < 0) | (uv[..., 0] > SIZE) | (uv[..., 1] > SIZE)
+  assert 0.05 < hole.mean() < 0.6
+  np.testing.assert_array_equal(filled[hole], 7)
+  np.testing.assert_array_equal(filled[~hole], inpainted[~hole])
+  assert _psnr(filled, img_b, ~hole) > _psnr(img_a, img_b, ~hole) + 5

@@ -23,7 +23,8 @@ def test_state_labeller_tasks_are_those_with_a_state_phase():
 def test_the_registry_orders_the_tables_and_the_defaults():
   assert methods.in_table("main") == ("bc", "dmd", "wm_dagger", "dagger_oracle", "oracle_wm")
   assert methods.in_table("ablation") == ("wm_dagger", "wm_dagger_no_play", "wm_dagger_no_filter", "wm_dagger_no_dir")
-  assert methods.in_table("diagnostic") == ("wm_dagger_phase_filter", "oracle_wm_roundtrip", "copy_pivot",
+  assert methods.in_table("diagnostic") == ("wm_dagger_phase_filter", "wm_dagger_reproject",
+                                            "wm_dagger_reproject_no_filter", "oracle_wm_roundtrip", "copy_pivot",
                                             "reproject_pivot", "oracle_wm_kept")
   for task in sim_tasks.TASKS:  # every method of the tables the task supports; no diagnostics
     want = [m.name for m in methods.REGISTRY.values() if m.table != "diagnostic" and task in m.tasks]

@@ -71,6 +71,21 @@ def test_training_sets_of_each_method(stage_workdir):
     np.testing.assert_array_equal(rp[3 + r]["action"], nf[3 + r]["action"])
     got, want, copy = (x.astype(np.float64) for x in (rp[3 + r]["image"][:2], true[r, 2:], cp[3 + r]["image"][:2]))
     assert ((got - want) ** 2).mean() < 0.7 * ((copy - want) ** 2).mean()
+  # the departure: I_m reprojected where the pivot camera saw the table, the world model's frame elsewhere
+  rw, f_rw = training_set("wm_dagger_reproject_no_filter")
+  assert f_rw["virtual"] == 6
+  from_reprojection = []
+  for r in range(6):
+    np.testing.assert_array_equal(rw[3 + r]["action"], nf[3 + r]["action"])
+    got, rep, gen = rw[3 + r]["image"][:2], rp[3 + r]["image"][:2], nf[3 + r]["image"][:2]
+    assert ((got == rep).all(-1) | (got == gen).all(-1)).all()  # each pixel the reprojection's or the model's
+    differ = (rep != gen).any(-1)
+    from_reprojection.append((got == rep).all(-1)[differ].mean())
+  assert 0.5 < np.mean(from_reprojection) < 1.0  # mostly seen table, some holes
+  rk, f_rk = training_set("wm_dagger_reproject")  # the filter's clips only
+  assert [e["meta"]["clip"] for e in rk[3:]] == list(np.flatnonzero(keep))
+  for e in rk[3:]:
+    np.testing.assert_array_equal(e["image"], rw[3 + e["meta"]["clip"]]["image"])
   with pytest.raises(ValueError, match="unknown method"):
     training_set("nope")
 

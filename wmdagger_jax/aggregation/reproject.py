@@ -48,10 +48,11 @@ def gripper_mask(frames: np.ndarray, max_std: float = GRIPPER_MAX_STD) -> np.nda
 
 
 def warp(image: np.ndarray, uv: np.ndarray, valid: np.ndarray, keep: np.ndarray | None = None,
-         inpaint_radius: float = INPAINT_RADIUS) -> np.ndarray:
-  """uint8 [H, W, 3]: image [H, W, 3] sampled at uv [H, W, 2] (`geometry.plane_maps`), the holes inpainted and
-  the `keep` pixels (bool [H, W], the gripper) copied from image. A hole is a pixel that is not valid, samples
-  outside the image, or samples (bilinearly, any weight) a `keep` pixel of the source."""
+         inpaint_radius: float = INPAINT_RADIUS, fill: np.ndarray | None = None) -> np.ndarray:
+  """uint8 [H, W, 3]: image [H, W, 3] sampled at uv [H, W, 2] (`geometry.plane_maps`), the holes inpainted (or,
+  with fill [H, W, 3], taken from fill) and the `keep` pixels (bool [H, W], the gripper) copied from image. A
+  hole is a pixel that is not valid, samples outside the image, or samples (bilinearly, any weight) a `keep`
+  pixel of the source."""
   h, w = image.shape[:2]
   mx = np.where(valid, uv[..., 0] - 0.5, -10.0).astype(np.float32)  # cv2.remap: pixel centres at integers
   my = np.where(valid, uv[..., 1] - 0.5, -10.0).astype(np.float32)
@@ -62,7 +63,9 @@ def warp(image: np.ndarray, uv: np.ndarray, valid: np.ndarray, keep: np.ndarray 
                        borderValue=1.0)
     hole |= hidden > 1e-3
     hole &= ~keep
-  if hole.any() and inpaint_radius > 0:
+  if fill is not None:
+    out[hole] = np.asarray(fill)[hole]
+  elif hole.any() and inpaint_radius > 0:
     out = cv2.inpaint(np.ascontiguousarray(out), hole.astype(np.uint8), inpaint_radius, cv2.INPAINT_TELEA)
   if keep is not None:
     out[keep] = image[keep]
@@ -71,15 +74,20 @@ def warp(image: np.ndarray, uv: np.ndarray, valid: np.ndarray, keep: np.ndarray 
 
 def reproject_clips(images: np.ndarray, src_actions: np.ndarray, actions: np.ndarray, camera: geometry.Camera,
                     hand_eye: np.ndarray, plane_z: float = 0.0, keep: np.ndarray | None = None,
-                    batch: int = 4096) -> np.ndarray:
+                    batch: int = 4096, fill: np.ndarray | None = None) -> np.ndarray:
   """uint8 [N, T, H, W, 3]: each images[n] [H, W, 3], seen from the pose src_actions[n] [8] (an action
   [t, q, g] of the end effector), reprojected to the poses actions[n] [T, 8] through the plane z = plane_z
-  (`geometry.plane_maps`, `warp`); keep: the gripper's pixels (`gripper_mask`) or None."""
+  (`geometry.plane_maps`, `warp`); keep: the gripper's pixels (`gripper_mask`) or None; fill: None (holes
+  inpainted) or uint8 [N, T, H, W, 3], the frame each hole's pixels are taken from."""
   images, src_actions, actions = np.asarray(images), np.asarray(src_actions), np.asarray(actions)
   n, t = actions.shape[:2]
   if images.shape[0] != n or src_actions.shape != (n, 8) or actions.shape[2:] != (8,):
     raise ValueError(f"reproject_clips: images {images.shape}, src_actions {src_actions.shape} and actions "
                      f"{actions.shape} must be [N, H, W, 3], [N, 8] and [N, T, 8]")
+  if fill is not None and np.shape(fill) != (n, t) + images.shape[1:]:
+    raise ValueError(f"reproject_clips: fill {np.shape(fill)} must be the frames [N, T, H, W, 3] = "
+                     f"{(n, t) + images.shape[1:]} at the target poses")
+  fill_rows = None if fill is None else np.asarray(fill).reshape((n * t,) + images.shape[1:])
   if images.shape[1:3] != (camera.height, camera.width):
     raise ValueError(f"images of {images.shape[1:3]} for a camera of {(camera.height, camera.width)}")
   he = jnp.asarray(hand_eye, jnp.float32)
@@ -95,7 +103,7 @@ def reproject_clips(images: np.ndarray, src_actions: np.ndarray, actions: np.nda
   out = np.empty((n * t,) + images.shape[1:], np.uint8)
 
   def one(i, r, uv, valid):
-    out[r] = warp(images[src_rows[r]], uv[i], valid[i], keep)
+    out[r] = warp(images[src_rows[r]], uv[i], valid[i], keep, fill=None if fill_rows is None else fill_rows[r])
 
   # OpenCV releases the GIL: the frames of a batch are warped and inpainted on every core
   with concurrent.futures.ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
@@ -106,12 +114,13 @@ def reproject_clips(images: np.ndarray, src_actions: np.ndarray, actions: np.nda
   return out.reshape((n, t) + images.shape[1:])
 
 
-def reprojected_pivots(demos, plan, plane_z: float = 0.0) -> np.ndarray:
+def reprojected_pivots(demos, plan, plane_z: float = 0.0, fill: np.ndarray | None = None) -> np.ndarray:
   """uint8 [N, 2k, H, W, 3]: each clip's real pivot frame I_m reprojected to the poses a'_1 .. a'_2k of
   plan (corrective.Plan) through the plane z = plane_z, the gripper's pixels (`gripper_mask` over every
-  demo frame) kept. The camera and hand-eye transform are the demos' (`shared_camera`: one camera per
-  dataset, as the world model assumes)."""
+  demo frame) kept, the holes inpainted or, with fill [N, 2k, H, W, 3] (a generator's frames of the same
+  plan), taken from fill. The camera and hand-eye transform are the demos' (`shared_camera`: one camera
+  per dataset, as the world model assumes)."""
   camera, hand_eye = shared_camera(demos)
   keep = gripper_mask(np.concatenate([np.asarray(ep["image"]) for ep in demos]))
   real = rollout.real_frames(demos, plan.episode, plan.pivot)
-  return reproject_clips(real, plan.pivot_action, plan.actions, camera, hand_eye, plane_z, keep)
+  return reproject_clips(real, plan.pivot_action, plan.actions, camera, hand_eye, plane_z, keep, fill=fill)
