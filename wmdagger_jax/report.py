@@ -116,7 +116,8 @@ def sweep_table(axis: str, sweep: dict, paper: tuple[dict, str] = ({}, "")) -> l
 
 FIDELITY_LABELS = {"world_model": "EAC-WM (ours)", "copy_pivot": "copy of I_m (no generation)",
                    "tokenizer": "tokenizer round trip of the truth (ceiling)", "dmd": "DMD-style generator",
-                   "reproject": "I_m reprojected through the table (geometry, no learning)"}
+                   "reproject": "I_m reprojected through the table (geometry, no learning)",
+                   "reproject_wm": "I_m reprojected, the world model in the holes"}
 
 
 def fidelity_section(fidelity: dict, out_dir) -> list[str]:

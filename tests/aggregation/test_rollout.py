@@ -299,7 +299,11 @@ def test_synthesize_and_filter_on_plane(plane_demos, tmp_path):
   fid = rep["ground_truth"]["fidelity"]
   assert len(fid["psnr_per_frame"]) == 6 and fid["psnr_per_frame"][0] == pytest.approx(100.0)
   src = fid["sources"]
-  assert set(src) == {"world_model", "copy_pivot", "reproject"}  # no tokenizer without a world-model bundle
+  assert set(src) == {"world_model", "copy_pivot", "reproject", "reproject_wm"}  # no tokenizer: no world-model bundle
+  # the reprojection's holes filled from the clips' frames, the truth itself in 16 of 24 clips: above the
+  # inpainted reprojection at every pose but the pivot's own (no hole there)
+  assert all(a > b for a, b in zip(src["reproject_wm"]["psnr_per_frame"][:-1], src["reproject"]["psnr_per_frame"]))
+  assert src["reproject_wm"]["psnr_per_frame"][-1] == pytest.approx(100.0)
   # I_m reprojected through the plane scene's table: all but the image's edges and the tiles' borders right
   assert src["reproject"]["recovery_psnr_mean"] > src["copy_pivot"]["recovery_psnr_mean"] + 3
   assert src["reproject"]["psnr_per_frame"][-1] == pytest.approx(100.0)  # a'_2k is the pivot's own pose

@@ -144,7 +144,7 @@ def recovery_fidelity(frames, true_frames, pivot_frames=None, classes=None) -> d
 
 
 def fidelity_sources(frames, true_frames, pivot_frames, wm_bundle=None, batch: int = 256, classes=None,
-                     reprojected=None) -> dict:
+                     reprojected=None, composited=None) -> dict:
   """`fidelity` of every source of frames for the same plans, against the simulator's true_frames
   [N, 2k, H, W, 3]:
     world_model  the synthesised frames Î_1..Î_2k;
@@ -152,13 +152,17 @@ def fidelity_sources(frames, true_frames, pivot_frames, wm_bundle=None, batch: i
     tokenizer    the tokenizer's round trip decode(encode(true frame)): the ceiling of any world model
                  in this latent space (needs wm_bundle);
     reproject    I_m reprojected to each pose through the table's plane (reprojected [N, 2k, H, W, 3],
-                 aggregation/reproject.py, when given): geometry alone, no learning.
+                 aggregation/reproject.py, when given): geometry alone, no learning;
+    reproject_wm the same with the world model's frames in the reprojection's holes (composited, when
+                 given; the frames of wm_dagger_reproject).
   Each with `change_fidelity`'s entries (the truth and the pivots blurred once for all of them) and, with
   the scene's objects.ColourClasses, "objects": `objects.object_fidelity` of its recovery frames
   Î_{k+1..2k}. The DMD-style generator's frames are scored by `recovery_fidelity` (baselines/dmd.py)."""
   sources = {"world_model": frames, "copy_pivot": np.broadcast_to(pivot_frames[:, None], true_frames.shape)}
   if reprojected is not None:
     sources["reproject"] = reprojected
+  if composited is not None:
+    sources["reproject_wm"] = composited
   if wm_bundle is not None:
     wm, params = wm_bundle()
     flat = true_frames.reshape((-1,) + true_frames.shape[2:])
@@ -270,15 +274,16 @@ def per_clip(frames, true_frames, classes=None) -> dict[str, np.ndarray]:
 
 
 def ground_truth(config, frames, true_frames, real, keep, wm_bundle, fig_dir, known=None, clip_objects=None,
-                 reprojected=None) -> dict:
+                 reprojected=None, composited=None) -> dict:
   """filter.json's "ground_truth" for the clips' frames [N, 2k, H, W, 3], the simulator's
   true_frames, the real pivot frames [N, H, W, 3] and the filter's keep [N] (known, clip_objects: as
-  `evaluate_candidates` takes them; reprojected: `fidelity_sources`'); writes the figures. Its
+  `evaluate_candidates` takes them; reprojected, composited: `fidelity_sources`'); writes the figures. Its
   "seconds" holds the wall seconds of the frame sources' fidelity, the candidates' and the figures."""
   f = config.filter
   t0 = time.time()
   sources = fidelity_sources(frames, true_frames, real, wm_bundle, f.batch_size,
-                             objects.task_colour_classes(config.sim.task), reprojected=reprojected)
+                             objects.task_colour_classes(config.sim.task), reprojected=reprojected,
+                             composited=composited)
   fid = {**sources["world_model"], "sources": sources}
   t1 = time.time()
   names = [x.strip() for x in f.candidates.split(",") if x.strip()]
