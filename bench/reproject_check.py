@@ -8,6 +8,9 @@ FRAMES.npz: frame_stats.py's --save file (real_pivot [n, H, W, 3], frames_simula
 DEMOS_WORKDIR: a run directory whose collect/demos give the camera, the hand-eye transform and the gripper
 mask (the same scene and camera; the demos need not be the plan's). Prints one JSON object: per source the
 mean PSNR against the simulator, its per-frame curve and `objects.object_fidelity` of the scene's objects.
+Sources: reproject (the holes inpainted), each saved generator's frames (frames_<source>), reproject_<source>
+(the reprojection with that generator's frames in its holes: wm_dagger_reproject's frames for the world
+model) and copy_pivot.
 """
 
 from __future__ import annotations
@@ -40,10 +43,13 @@ def main(argv=None) -> int:
   demos = RunDir(a.demos_workdir).expert_demos()
   keep = reproject.gripper_mask(np.concatenate([np.asarray(ep["image"]) for ep in demos]))
   camera, hand_eye = shared_camera(demos)
-  sources = {"reproject": reproject.reproject_clips(real, plan["pivot_action"][:n], plan["actions"][:n, k:], camera,
-                                                    hand_eye, a.plane_z, keep)}
-  sources.update({key[len("frames_"):]: fr[key] for key in fr.files
-                  if key.startswith("frames_") and key != "frames_simulator"})
+  def reprojected(fill=None):
+    return reproject.reproject_clips(real, plan["pivot_action"][:n], plan["actions"][:n, k:], camera, hand_eye,
+                                     a.plane_z, keep, fill=fill)
+
+  generated = {key[len("frames_"):]: fr[key] for key in fr.files if key.startswith("frames_") and key != "frames_simulator"}
+  sources = {"reproject": reprojected(), **generated}
+  sources.update({f"reproject_{name}": reprojected(fill=frames) for name, frames in generated.items()})
   sources["copy_pivot"] = np.broadcast_to(real[:, None], sim.shape)
   classes = objects.task_colour_classes(a.task)
   out = {"clips": int(n), "recovery_frames": int(k), "gripper_pixels": float(keep.mean())}

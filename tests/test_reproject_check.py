@@ -29,6 +29,9 @@ def test_reproject_check_scores_the_reprojection_of_a_saved_run(tmp_path, capsys
   assert out["world_model"]["psnr_mean"] == pytest.approx(ref.mean(), abs=1e-2)
   assert out["world_model"]["psnr_per_frame"] == pytest.approx(ref.mean(axis=0), abs=1e-2)
   assert out["reproject"]["psnr_mean"] > out["copy_pivot"]["psnr_mean"] + 1
+  # the "world model" here is the truth +-20 grey levels: in the reprojection's holes it beats the inpainting,
+  # and the seen table keeps the reprojection's exact pixels
+  assert out["world_model"]["psnr_mean"] + 20 < out["reproject"]["psnr_mean"] < out["reproject_world_model"]["psnr_mean"]
   other = np.load(tmp_path / "run/synthesize/plan.npz")
   np.savez(tmp_path / "other.npz", **{**dict(other), "episode": other["episode"][::-1].copy()})
   with pytest.raises(SystemExit, match="another plan"):
