@@ -47,12 +47,10 @@ def gripper_mask(frames: np.ndarray, max_std: float = GRIPPER_MAX_STD) -> np.nda
   return frames.astype(np.float32).std(axis=0).max(axis=-1) < max_std
 
 
-def warp(image: np.ndarray, uv: np.ndarray, valid: np.ndarray, keep: np.ndarray | None = None,
-         inpaint_radius: float = INPAINT_RADIUS, fill: np.ndarray | None = None) -> np.ndarray:
-  """uint8 [H, W, 3]: image [H, W, 3] sampled at uv [H, W, 2] (`geometry.plane_maps`), the holes inpainted (or,
-  with fill [H, W, 3], taken from fill) and the `keep` pixels (bool [H, W], the gripper) copied from image. A
-  hole is a pixel that is not valid, samples outside the image, or samples (bilinearly, any weight) a `keep`
-  pixel of the source."""
+def sample(image: np.ndarray, uv: np.ndarray, valid: np.ndarray, keep: np.ndarray | None = None):
+  """(uint8 [H, W, 3], bool hole [H, W]): image [H, W, 3] sampled at uv [H, W, 2] (`geometry.plane_maps`,
+  bilinear) and its holes: the pixels that are not valid, sample outside the image, or sample (bilinearly,
+  any weight) a `keep` pixel (bool [H, W], the gripper) of the source; `keep` pixels are never holes."""
   h, w = image.shape[:2]
   mx = np.where(valid, uv[..., 0] - 0.5, -10.0).astype(np.float32)  # cv2.remap: pixel centres at integers
   my = np.where(valid, uv[..., 1] - 0.5, -10.0).astype(np.float32)
@@ -63,13 +61,38 @@ def warp(image: np.ndarray, uv: np.ndarray, valid: np.ndarray, keep: np.ndarray 
                        borderValue=1.0)
     hole |= hidden > 1e-3
     hole &= ~keep
+  return out, hole
+
+
+def warp_views(images: np.ndarray, uvs: np.ndarray, valids: np.ndarray, keep: np.ndarray | None = None,
+               inpaint_radius: float = INPAINT_RADIUS, fill: np.ndarray | None = None) -> np.ndarray:
+  """uint8 [H, W, 3]: one target view from V source views, images [V, H, W, 3] with their maps uvs [V, H, W, 2]
+  and valids [V, H, W] (`sample`): each pixel from the first view in which it is not a hole, the pixels no
+  view sees inpainted (or, with fill [H, W, 3], taken from fill), and the `keep` pixels copied from the
+  first view."""
+  out, hole = sample(images[0], uvs[0], valids[0], keep)
+  for v in range(1, len(images)):
+    if not hole.any():
+      break
+    other, other_hole = sample(images[v], uvs[v], valids[v], keep)
+    take = hole & ~other_hole
+    out[take] = other[take]
+    hole &= other_hole
   if fill is not None:
     out[hole] = np.asarray(fill)[hole]
   elif hole.any() and inpaint_radius > 0:
     out = cv2.inpaint(np.ascontiguousarray(out), hole.astype(np.uint8), inpaint_radius, cv2.INPAINT_TELEA)
   if keep is not None:
-    out[keep] = image[keep]
+    out[keep] = images[0][keep]
   return out
+
+
+def warp(image: np.ndarray, uv: np.ndarray, valid: np.ndarray, keep: np.ndarray | None = None,
+         inpaint_radius: float = INPAINT_RADIUS, fill: np.ndarray | None = None) -> np.ndarray:
+  """uint8 [H, W, 3]: image [H, W, 3] sampled at uv [H, W, 2] (`geometry.plane_maps`), the holes (`sample`)
+  inpainted (or, with fill [H, W, 3], taken from fill) and the `keep` pixels (bool [H, W], the gripper)
+  copied from image: `warp_views` of one view."""
+  return warp_views(image[None], uv[None], valid[None], keep, inpaint_radius, fill)
 
 
 def reproject_clips(images: np.ndarray, src_actions: np.ndarray, actions: np.ndarray, camera: geometry.Camera,
