@@ -183,3 +183,37 @@ def test_reproject_clips_fill_takes_the_holes_from_the_given_frames():
   np.testing.assert_array_equal(filled[hole], 7)
   np.testing.assert_array_equal(filled[~hole], inpainted[~hole])
   assert _psnr(filled, img_b, ~hole) > _psnr(img_a, img_b, ~hole) + 5
+
+
+def test_neighbour_frames_order():
+  assert reproject.neighbour_frames(10, 4, 1) == [4]
+  assert reproject.neighbour_frames(10, 4, 5) == [4, 3, 5, 2, 6]
+  assert reproject.neighbour_frames(10, 0, 4) == [0, 1, 2, 3]  # the episode's start: only later frames
+  assert reproject.neighbour_frames(3, 1, 9) == [1, 0, 2]  # no more frames than the episode holds
+  # brute force: every index of the episode, sorted by |j - m| with the earlier first at a tie
+  for length, m, views in [(7, 3, 7), (12, 10, 6), (5, 4, 2)]:
+    want = sorted(range(length), key=lambda j: (abs(j - m), j))[:views]
+    assert reproject.neighbour_frames(length, m, views) == want
+  with pytest.raises(ValueError, match="views"):
+    reproject.neighbour_frames(10, 4, 0)
+
+
+def test_a_second_view_fills_the_pixels_the_first_did_not_see():
+  """Reprojected to a far pose b, frame a leaves holes; a second frame c taken near b fills them with the
+  scene's own pixels (the render at b), and where a sees, a's reprojection is kept exactly."""
+  cam, he, tex = sp.make_camera(SIZE), HAND_EYE, sp.make_texture(3, tiles=6)
+  a, b, c = _pose([0.40, 0.50, 0.30], 0.2), _pose([0.50, 0.44, 0.30], 0.5), _pose([0.49, 0.45, 0.31], 0.45)
+  img_a, img_b, img_c = sp.render(np.stack([a, b, c]), cam, he, tex)
+  act = lambda p: np.concatenate([p, [1.0]]).astype(np.float32)  # noqa: E731
+  dst = act(b)[None, None]
+  only_a = reproject.reproject_clips(img_a[None], act(a)[None], dst, cam, he)[0, 0]
+  both = reproject.reproject_clips(np.stack([img_a, img_c])[None], np.stack([act(a), act(c)])[None], dst, cam, he)[0, 0]
+  Ta, Tb = _cam_T(a, he), _cam_T(b, he)
+  uv, valid = map(np.asarray, geometry.plane_maps(cam, jnp.asarray(Ta, jnp.float32), jnp.asarray(Tb, jnp.float32)))
+  hole = ~valid | (uv[..., 0] < 0) | (uv[..., 1] < 0) | (uv[..., 0] > SIZE) | (uv[..., 1] > SIZE)
+  assert hole.mean() > 0.05
+  np.testing.assert_array_equal(both[~hole], only_a[~hole])
+  assert _psnr(both, img_b, hole) > _psnr(only_a, img_b, hole) + 6  # the holes now hold the scene
+  assert _psnr(both, img_b) > _psnr(only_a, img_b) + 3
+  with pytest.raises(ValueError, match=r"\[N, V, 8\]"):
+    reproject.reproject_clips(np.stack([img_a, img_c])[None], act(a)[None], dst, cam, he)

@@ -71,6 +71,13 @@ def test_training_sets_of_each_method(stage_workdir):
     np.testing.assert_array_equal(rp[3 + r]["action"], nf[3 + r]["action"])
     got, want, copy = (x.astype(np.float64) for x in (rp[3 + r]["image"][:2], true[r, 2:], cp[3 + r]["image"][:2]))
     assert ((got - want) ** 2).mean() < 0.7 * ((copy - want) ** 2).mean()
+  # filter.reproject_views: the pixels I_m did not see taken from the demo's neighbouring frames first
+  inputs.config.filter.reproject_views = 5
+  rp5, _ = training_set("reproject_pivot")
+  inputs.config.filter.reproject_views = 1
+  err = {name: sum(((eps[3 + r]["image"][:2].astype(np.float64) - true[r, 2:]) ** 2).mean() for r in range(6))
+         for name, eps in (("one", rp), ("five", rp5))}
+  assert err["five"] < 0.9 * err["one"]
   # the departure: I_m reprojected where the pivot camera saw the table, the world model's frame elsewhere
   rw, f_rw = training_set("wm_dagger_reproject_no_filter")
   assert f_rw["virtual"] == 6

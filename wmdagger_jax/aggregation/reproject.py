@@ -100,50 +100,100 @@ def reproject_clips(images: np.ndarray, src_actions: np.ndarray, actions: np.nda
                     batch: int = 4096, fill: np.ndarray | None = None) -> np.ndarray:
   """uint8 [N, T, H, W, 3]: each images[n] [H, W, 3], seen from the pose src_actions[n] [8] (an action
   [t, q, g] of the end effector), reprojected to the poses actions[n] [T, 8] through the plane z = plane_z
-  (`geometry.plane_maps`, `warp`); keep: the gripper's pixels (`gripper_mask`) or None; fill: None (holes
-  inpainted) or uint8 [N, T, H, W, 3], the frame each hole's pixels are taken from."""
+  (`geometry.plane_maps`, `warp_views`); keep: the gripper's pixels (`gripper_mask`) or None; fill: None
+  (holes inpainted) or uint8 [N, T, H, W, 3], the frame each hole's pixels are taken from.
+  Several views: images [N, V, H, W, 3] and src_actions [N, V, 8]; each target pixel comes from the first
+  view (images[n, 0]) where it sees it, else from the other views in the order of their camera's distance
+  to the target camera, nearest first."""
   images, src_actions, actions = np.asarray(images), np.asarray(src_actions), np.asarray(actions)
+  if images.ndim == 4:
+    images, src_actions = images[:, None], src_actions[:, None]
   n, t = actions.shape[:2]
-  if images.shape[0] != n or src_actions.shape != (n, 8) or actions.shape[2:] != (8,):
+  v = images.shape[1] if images.ndim == 5 else 0
+  if images.ndim != 5 or images.shape[0] != n or src_actions.shape != (n, v, 8) or actions.shape[2:] != (8,):
     raise ValueError(f"reproject_clips: images {images.shape}, src_actions {src_actions.shape} and actions "
-                     f"{actions.shape} must be [N, H, W, 3], [N, 8] and [N, T, 8]")
-  if fill is not None and np.shape(fill) != (n, t) + images.shape[1:]:
+                     f"{actions.shape} must be [N, H, W, 3] (or [N, V, H, W, 3]), [N, 8] (or [N, V, 8]) and [N, T, 8]")
+  frame = images.shape[2:]
+  if fill is not None and np.shape(fill) != (n, t) + frame:
     raise ValueError(f"reproject_clips: fill {np.shape(fill)} must be the frames [N, T, H, W, 3] = "
-                     f"{(n, t) + images.shape[1:]} at the target poses")
-  fill_rows = None if fill is None else np.asarray(fill).reshape((n * t,) + images.shape[1:])
-  if images.shape[1:3] != (camera.height, camera.width):
-    raise ValueError(f"images of {images.shape[1:3]} for a camera of {(camera.height, camera.width)}")
+                     f"{(n, t) + frame} at the target poses")
+  fill_rows = None if fill is None else np.asarray(fill).reshape((n * t,) + frame)
+  if frame[:2] != (camera.height, camera.width):
+    raise ValueError(f"images of {frame[:2]} for a camera of {(camera.height, camera.width)}")
   he = jnp.asarray(hand_eye, jnp.float32)
-  src_T = np.asarray(geometry.camera_pose(geometry.action_to_matrix(jnp.asarray(src_actions)), he))
+  src_T = np.asarray(geometry.camera_pose(geometry.action_to_matrix(jnp.asarray(src_actions.reshape(-1, 8))), he))
   low = float(src_T[:, 2, 3].min())
   if not plane_z < low:
     raise ValueError(f"the table's plane z = {plane_z} (data.table_plane_z) is not below every source camera "
                      f"(the lowest at z = {low:.4f} m): expected the table's height in the same world frame as "
                      f"the actions")
+  src_T = src_T.reshape(n, v, 4, 4)
   dst_T = np.asarray(geometry.camera_pose(geometry.action_to_matrix(jnp.asarray(actions.reshape(-1, 8))), he))
-  maps = jax.jit(jax.vmap(lambda s, d: geometry.plane_maps(camera, s, d, plane_z)))
+  maps = jax.jit(jax.vmap(lambda S, d: jax.vmap(lambda s: geometry.plane_maps(camera, s, d, plane_z))(S)))
   src_rows = np.repeat(np.arange(n), t)
-  out = np.empty((n * t,) + images.shape[1:], np.uint8)
+  out = np.empty((n * t,) + frame, np.uint8)
 
   def one(i, r, uv, valid):
-    out[r] = warp(images[src_rows[r]], uv[i], valid[i], keep, fill=None if fill_rows is None else fill_rows[r])
+    n_r = src_rows[r]
+    dist = np.linalg.norm(src_T[n_r, 1:, :3, 3] - dst_T[r, :3, 3], axis=-1)
+    order = np.concatenate([[0], 1 + np.argsort(dist, kind="stable")])
+    out[r] = warp_views(images[n_r][order], uv[i][order], valid[i][order], keep,
+                        fill=None if fill_rows is None else fill_rows[r])
 
   # OpenCV releases the GIL: the frames of a batch are warped and inpainted on every core
+  step = max(1, batch // v)
   with concurrent.futures.ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
-    for lo in range(0, n * t, batch):
-      rows = np.arange(lo, min(n * t, lo + batch))
+    for lo in range(0, n * t, step):
+      rows = np.arange(lo, min(n * t, lo + step))
       uv, valid = jax.device_get(maps(src_T[src_rows[rows]], dst_T[rows]))
       list(pool.map(one, range(len(rows)), rows, [uv] * len(rows), [valid] * len(rows)))
-  return out.reshape((n, t) + images.shape[1:])
+  return out.reshape((n, t) + frame)
 
 
-def reprojected_pivots(demos, plan, plane_z: float = 0.0, fill: np.ndarray | None = None) -> np.ndarray:
+def neighbour_frames(length: int, m: int, views: int) -> list[int]:
+  """The frame indices of an episode of `length` frames that reproject I_m: m itself, then its neighbours
+  m-1, m+1, m-2, m+2, ... inside the episode, `views` in all (fewer when the episode is shorter)."""
+  if views < 1:
+    raise ValueError(f"views={views}: expected at least 1 (I_m itself)")
+  out = [m]
+  for d in range(1, length):
+    for j in (m - d, m + d):
+      if 0 <= j < length and len(out) < views:
+        out.append(j)
+  return out
+
+
+def reprojected_pivots(demos, plan, plane_z: float = 0.0, fill: np.ndarray | None = None,
+                       views: int = 1) -> np.ndarray:
   """uint8 [N, 2k, H, W, 3]: each clip's real pivot frame I_m reprojected to the poses a'_1 .. a'_2k of
   plan (corrective.Plan) through the plane z = plane_z, the gripper's pixels (`gripper_mask` over every
   demo frame) kept, the holes inpainted or, with fill [N, 2k, H, W, 3] (a generator's frames of the same
-  plan), taken from fill. The camera and hand-eye transform are the demos' (`shared_camera`: one camera
+  plan), taken from fill. views > 1 (`filter.reproject_views`): the pixels I_m does not see are taken from the
+  demo's frames around m (`neighbour_frames`: seen from their own recorded poses; the nearest camera first)
+  before they are holes. The camera and hand-eye transform are the demos' (`shared_camera`: one camera
   per dataset, as the world model assumes)."""
   camera, hand_eye = shared_camera(demos)
   keep = gripper_mask(np.concatenate([np.asarray(ep["image"]) for ep in demos]))
-  real = rollout.real_frames(demos, plan.episode, plan.pivot)
-  return reproject_clips(real, plan.pivot_action, plan.actions, camera, hand_eye, plane_z, keep, fill=fill)
+  if views == 1:
+    real = rollout.real_frames(demos, plan.episode, plan.pivot)
+    return reproject_clips(real, plan.pivot_action, plan.actions, camera, hand_eye, plane_z, keep, fill=fill)
+  rows = []
+  for e, m in zip(np.asarray(plan.episode), np.asarray(plan.pivot)):
+    ep = demos[int(e)]
+    idx = neighbour_frames(len(ep["image"]), int(m), views)
+    idx += [idx[-1]] * (views - len(idx))  # a short episode: its last neighbour repeated (sees nothing new)
+    rows.append(idx)
+  idx = np.asarray(rows)
+  images = np.stack([np.asarray(demos[int(e)]["image"])[i] for e, i in zip(plan.episode, idx)])
+  src = np.stack([np.concatenate([np.asarray(demos[int(e)]["pose"], np.float32)[i],
+                                  np.asarray(demos[int(e)]["gripper"], np.float32)[i][:, None]], axis=-1)
+                  for e, i in zip(plan.episode, idx)])
+  src[:, 0] = plan.pivot_action  # I_m's own pose as the plan has it (the same numbers)
+  return reproject_clips(images, src, plan.actions, camera, hand_eye, plane_z, keep, fill=fill)
+
+
+def configured_pivots(config, demos, plan, fill: np.ndarray | None = None) -> np.ndarray:
+  """`reprojected_pivots` with the run's `data.table_plane_z` and `filter.reproject_views` (1 for configs made
+  before that key)."""
+  return reprojected_pivots(demos, plan, float(config.data.table_plane_z), fill=fill,
+                            views=int(config.filter.get("reproject_views", 1)))

@@ -180,9 +180,8 @@ def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
   if "true_frames" in shards:
     clip_objects = ((truth["object_names"], truth["true_recovery_object_iou"])
                     if "true_recovery_object_iou" in truth else None)
-    plane_z = float(config.data.table_plane_z)
-    reprojected = reproject.reprojected_pivots(demos, plan, plane_z)
-    composited = reproject.reprojected_pivots(demos, plan, plane_z, fill=frames)
+    reprojected = reproject.configured_pivots(config, demos, plan)
+    composited = reproject.configured_pivots(config, demos, plan, fill=frames)
     lap("reproject")
     report["ground_truth"] = fidelity.ground_truth(config, frames, shards["true_frames"], real, keep, wm_bundle,
                                                    out_dir / FIGURES_DIR, known={name: sim}, clip_objects=clip_objects,

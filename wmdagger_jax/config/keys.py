@@ -218,6 +218,11 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
           "1/phase_bins of the demos, by where the clip's pivot lies (a departure: aggregation/filtering.py)",
           inert="none"),
         K("phase_bins", 4, r.positive_int, "filter.groups='phase': how many parts of each demo", inert=4),
+        K("reproject_views", 1, r.positive_int,
+          "how many of the demo's real frames the reprojection of I_m through the table draws on (the fidelity "
+          "table's reprojection sources, and reproject_pivot / wm_dagger_reproject, whose policies depend on this "
+          "stage): I_m first, then, for the pixels I_m did not see, its neighbours I_{m-1}, I_{m+1}, I_{m-2}, "
+          "... from their recorded poses, the nearest camera first (a departure; 1 = I_m alone)", inert=1),
         K("min_kept_fraction", 0.01, r.in_range(0.0, 1.0),
           "the filter stage stops when it keeps fewer than ceil(this x the clips) (0: never)"),
         K("batch_size", 256, r.positive_int, tiny=64),

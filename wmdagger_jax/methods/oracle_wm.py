@@ -59,7 +59,7 @@ def pivot_copies(inputs: Inputs) -> tuple[list, dict]:
 
 def pivot_reprojections(inputs: Inputs) -> tuple[list, dict]:
   from wmdagger_jax.aggregation import reproject  # lazy: the config and the CLI read this registry, no JAX
-  frames = reproject.reprojected_pivots(inputs.demos, inputs.run.plan(), float(inputs.config.data.table_plane_z))
+  frames = reproject.configured_pivots(inputs.config, inputs.demos, inputs.run.plan())
   return _with_frames(inputs, frames, "I_m reprojected through the table's plane")
 
 

@@ -41,8 +41,7 @@ def with_every_clip(inputs: Inputs) -> tuple[list, dict]:
 def _reprojected_clips(inputs: Inputs, kept_only: bool) -> tuple[list, dict]:
   from wmdagger_jax.aggregation import reproject  # lazy: the config and the CLI read this registry, no JAX
   generated = inputs.run.shards(inputs.config.synthesis.shard_size)["frames"]
-  frames = reproject.reprojected_pivots(inputs.demos, inputs.run.plan(), float(inputs.config.data.table_plane_z),
-                                        fill=generated)
+  frames = reproject.configured_pivots(inputs.config, inputs.demos, inputs.run.plan(), fill=generated)
   virtual = inputs.run.clips(inputs.config, inputs.demos, frames, kept_only=kept_only)
   for ep in virtual:
     ep["meta"]["frames"] = "I_m reprojected through the table, the world model's frames in the holes"
