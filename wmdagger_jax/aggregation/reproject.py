@@ -16,7 +16,11 @@ table and disocclusions, reprojections of I_m. On 48 clips of the 5-shot push pl
 closer to the simulator than either trained generator, in PSNR and far more in where the objects are.
 It is used as a frame source of the filter stage's fidelity table and as the diagnostic method
 `reproject_pivot` (methods/oracle_wm.py): every recovery frame replaced by the reprojection of I_m to
-its pose, labels unchanged. It is not the paper's method and no default uses it.
+its pose, labels unchanged. With `fill` the holes take a generator's frame of the same pose instead of the
+inpainting: the world model's, for the departures `wm_dagger_reproject(_no_filter)` (methods/wm_dagger.py)
+and the fidelity table's `reproject_wm` source. With several views (`filter.reproject_views`) the pixels
+I_m did not see come from the demo's neighbouring frames first. It is not the paper's method and no
+default uses it.
 """
 
 from __future__ import annotations

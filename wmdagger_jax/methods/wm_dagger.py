@@ -16,8 +16,9 @@ lists):
   wm_dagger_reproject     the filter's clips with each recovery frame the real pivot frame I_m
                           reprojected to its pose through the table's plane where the pivot camera saw
                           the table, and the world model's frame in the holes (aggregation/reproject.py,
-                          `data.table_plane_z`): geometry where it knows the answer, the world model where
-                          it does not; the filter's verdict is the world model's own frames'
+                          `data.table_plane_z`, `filter.reproject_views`): geometry where it knows the
+                          answer, the world model where it does not; the filter's verdict is the world
+                          model's own frames'
   wm_dagger_reproject_no_filter  the same for every clip
 """
 
