@@ -41,7 +41,7 @@ def main(argv=None) -> int:
   if "episode" in fr and not np.array_equal(fr["episode"][:n], plan["episode"][:n]):
     raise SystemExit(f"{a.frames} was saved from another plan than {a.plan} (its clips' episodes differ)")
   demos = RunDir(a.demos_workdir).expert_demos()
-  keep = reproject.gripper_mask(np.concatenate([np.asarray(ep["image"]) for ep in demos]))
+  keep = reproject.demos_gripper_mask(demos)
   camera, hand_eye = shared_camera(demos)
   def reprojected(fill=None):
     return reproject.reproject_clips(real, plan["pivot_action"][:n], plan["actions"][:n, k:], camera, hand_eye,

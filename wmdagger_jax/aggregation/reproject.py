@@ -36,6 +36,7 @@ import numpy as np
 from wmdagger_jax import geometry
 from wmdagger_jax.aggregation import rollout
 from wmdagger_jax.data.episodes import shared_camera
+from wmdagger_jax.models.world_model import frame_actions
 
 GRIPPER_MAX_STD = 12.0  # the gripper: pixels whose colour's std over the demos' frames is below this (0-255)
 INPAINT_RADIUS = 3.0   # pixels, cv2.inpaint's neighbourhood
@@ -49,6 +50,11 @@ def gripper_mask(frames: np.ndarray, max_std: float = GRIPPER_MAX_STD) -> np.nda
   if frames.ndim != 4 or frames.shape[-1] != 3 or len(frames) < 2:
     raise ValueError(f"gripper_mask needs frames [T >= 2, H, W, 3], got shape {frames.shape}")
   return frames.astype(np.float32).std(axis=0).max(axis=-1) < max_std
+
+
+def demos_gripper_mask(demos, max_std: float = GRIPPER_MAX_STD) -> np.ndarray:
+  """`gripper_mask` over every frame of the demos."""
+  return gripper_mask(np.concatenate([np.asarray(ep["image"]) for ep in demos]), max_std)
 
 
 def sample(image: np.ndarray, uv: np.ndarray, valid: np.ndarray, keep: np.ndarray | None = None):
@@ -177,7 +183,7 @@ def reprojected_pivots(demos, plan, plane_z: float = 0.0, fill: np.ndarray | Non
   before they are holes. The camera and hand-eye transform are the demos' (`shared_camera`: one camera
   per dataset, as the world model assumes)."""
   camera, hand_eye = shared_camera(demos)
-  keep = gripper_mask(np.concatenate([np.asarray(ep["image"]) for ep in demos]))
+  keep = demos_gripper_mask(demos)
   if views == 1:
     real = rollout.real_frames(demos, plan.episode, plan.pivot)
     return reproject_clips(real, plan.pivot_action, plan.actions, camera, hand_eye, plane_z, keep, fill=fill)
@@ -189,9 +195,8 @@ def reprojected_pivots(demos, plan, plane_z: float = 0.0, fill: np.ndarray | Non
     rows.append(idx)
   idx = np.asarray(rows)
   images = np.stack([np.asarray(demos[int(e)]["image"])[i] for e, i in zip(plan.episode, idx)])
-  src = np.stack([np.concatenate([np.asarray(demos[int(e)]["pose"], np.float32)[i],
-                                  np.asarray(demos[int(e)]["gripper"], np.float32)[i][:, None]], axis=-1)
-                  for e, i in zip(plan.episode, idx)])
+  src = np.stack([frame_actions(np.asarray(demos[int(e)]["pose"])[i], np.asarray(demos[int(e)]["gripper"])[i], None,
+                                "pose") for e, i in zip(plan.episode, idx)])
   src[:, 0] = plan.pivot_action  # I_m's own pose as the plan has it (the same numbers)
   return reproject_clips(images, src, plan.actions, camera, hand_eye, plane_z, keep, fill=fill)
 
