@@ -43,11 +43,13 @@ def main(argv=None) -> int:
   demos = RunDir(a.demos_workdir).expert_demos()
   keep = reproject.demos_gripper_mask(demos)
   camera, hand_eye = shared_camera(demos)
+
   def reprojected(fill=None):
     return reproject.reproject_clips(real, plan["pivot_action"][:n], plan["actions"][:n, k:], camera, hand_eye,
                                      a.plane_z, keep, fill=fill)
 
-  generated = {key[len("frames_"):]: fr[key] for key in fr.files if key.startswith("frames_") and key != "frames_simulator"}
+  generated = {key[len("frames_"):]: fr[key] for key in fr.files
+               if key.startswith("frames_") and key != "frames_simulator"}
   sources = {"reproject": reprojected(), **generated}
   sources.update({f"reproject_{name}": reprojected(fill=frames) for name, frames in generated.items()})
   sources["copy_pivot"] = np.broadcast_to(real[:, None], sim.shape)

@@ -344,7 +344,7 @@ def project(camera: Camera, points: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 def plane_maps(camera: Camera, src_T: jax.Array, dst_T: jax.Array, plane_z: float = 0.0):
   """Where each pixel of the destination camera looks in the source camera, through the plane z = plane_z
-  # ([H, W, 2] float32, [H, W] bool).
+  ([H, W, 2] float32, [H, W] bool).
 
   camera: both cameras' model; src_T, dst_T [4, 4]: world-from-camera (OpenCV axes) of the source and the
   destination. Returns the source pixel coordinates (`project`'s convention: the centre of pixel

@@ -6,9 +6,9 @@ target camera its ray is intersected with the plane z = plane_z (world frame, me
 is 0: `data.table_plane_z`), the point is projected into the source camera (`geometry.plane_maps` and
 `geometry.project`, pinhole or fisheye) and the source image is sampled there (bilinear, cv2.remap).
 Pixels the source cannot supply are holes: rays that miss the plane (above the horizon), points outside
-the source image or behind it, and points the gripper hides in the source. Holes are filled by OpenCV's inpainting (Telea).
-The gripper is fixed in the camera's frame, so its pixels (`gripper_mask`: those whose colour does not
-change over the demos' frames) are copied from the source as they are.
+the source image or behind it, and points the gripper hides in the source. Holes are filled by OpenCV's
+inpainting (Telea). The gripper is fixed in the camera's frame, so its pixels (`gripper_mask`: those whose
+colour does not change over the demos' frames) are copied from the source as they are.
 
 What it is for (RESULTS.md, 2026-12-24, twenty-second session): the corrective clips are pure
 translations of the camera over a nearly static scene, so their true frames are, up to parallax above the
