@@ -217,3 +217,26 @@ def test_a_second_view_fills_the_pixels_the_first_did_not_see():
   assert _psnr(both, img_b) > _psnr(only_a, img_b) + 3
   with pytest.raises(ValueError, match=r"\[N, V, 8\]"):
     reproject.reproject_clips(np.stack([img_a, img_c])[None], act(a)[None], dst, cam, he)
+
+
+def test_several_fills_in_one_pass_equal_one_call_each():
+  """fills=(None, fill): the inpainted and the filled frames of the same clips from one pass are the two
+  single calls' frames exactly, with two views, a gripper mask and several target poses."""
+  cam, he, tex = sp.make_camera(SIZE), HAND_EYE, sp.make_texture(3, tiles=6)
+  a, b, c = _pose([0.40, 0.50, 0.30], 0.2), _pose([0.50, 0.44, 0.30], 0.5), _pose([0.47, 0.46, 0.31], 0.4)
+  img_a, img_c = sp.render(np.stack([a, c]), cam, he, tex)
+  act = lambda p: np.concatenate([p, [1.0]]).astype(np.float32)  # noqa: E731
+  images = np.stack([img_a, img_c])[None]
+  src = np.stack([act(a), act(c)])[None]
+  dst = np.stack([act(b), act(c), act(a)])[None]
+  keep = np.zeros((SIZE, SIZE), bool)
+  keep[-4:, :6] = True
+  fill = np.random.default_rng(0).integers(0, 256, (1, 3, SIZE, SIZE, 3), dtype=np.uint8)
+  inpainted, filled = reproject.reproject_clips(images, src, dst, cam, he, keep=keep, fills=(None, fill))
+  np.testing.assert_array_equal(inpainted, reproject.reproject_clips(images, src, dst, cam, he, keep=keep))
+  np.testing.assert_array_equal(filled, reproject.reproject_clips(images, src, dst, cam, he, keep=keep, fill=fill))
+  assert (inpainted != filled).any()  # the first pose leaves holes, so the two differ there
+  with pytest.raises(ValueError, match="not both"):
+    reproject.reproject_clips(images, src, dst, cam, he, fill=fill, fills=(None,))
+  with pytest.raises(ValueError, match="fill"):
+    reproject.reproject_clips(images, src, dst, cam, he, fills=(None, fill[:, :2]))

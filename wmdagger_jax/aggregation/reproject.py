@@ -74,12 +74,10 @@ def sample(image: np.ndarray, uv: np.ndarray, valid: np.ndarray, keep: np.ndarra
   return out, hole
 
 
-def warp_views(images: np.ndarray, uvs: np.ndarray, valids: np.ndarray, keep: np.ndarray | None = None,
-               inpaint_radius: float = INPAINT_RADIUS, fill: np.ndarray | None = None) -> np.ndarray:
-  """uint8 [H, W, 3]: one target view from V source views, images [V, H, W, 3] with their maps uvs [V, H, W, 2]
-  and valids [V, H, W] (`sample`): each pixel from the first view in which it is not a hole, the pixels no
-  view sees inpainted (or, with fill [H, W, 3], taken from fill), and the `keep` pixels copied from the
-  first view."""
+def gather_views(images: np.ndarray, uvs: np.ndarray, valids: np.ndarray, keep: np.ndarray | None = None):
+  """(uint8 [H, W, 3], bool hole [H, W]): one target view gathered from V source views, images [V, H, W, 3]
+  with their maps uvs [V, H, W, 2] and valids [V, H, W] (`sample`): each pixel from the first view in
+  which it is not a hole; hole marks the pixels no view sees (`fill_holes` finishes the frame)."""
   out, hole = sample(images[0], uvs[0], valids[0], keep)
   for v in range(1, len(images)):
     if not hole.any():
@@ -88,13 +86,32 @@ def warp_views(images: np.ndarray, uvs: np.ndarray, valids: np.ndarray, keep: np
     take = hole & ~other_hole
     out[take] = other[take]
     hole &= other_hole
+  return out, hole
+
+
+def fill_holes(gathered: np.ndarray, hole: np.ndarray, first: np.ndarray, keep: np.ndarray | None = None,
+               inpaint_radius: float = INPAINT_RADIUS, fill: np.ndarray | None = None) -> np.ndarray:
+  """uint8 [H, W, 3]: `gather_views`' frame with its holes inpainted (or, with fill [H, W, 3], taken from
+  fill) and the `keep` pixels copied from the first view's image `first` [H, W, 3]; gathered is not
+  modified, so one gathering can be finished with several fills."""
+  out = np.array(gathered)
   if fill is not None:
     out[hole] = np.asarray(fill)[hole]
   elif hole.any() and inpaint_radius > 0:
     out = cv2.inpaint(np.ascontiguousarray(out), hole.astype(np.uint8), inpaint_radius, cv2.INPAINT_TELEA)
   if keep is not None:
-    out[keep] = images[0][keep]
+    out[keep] = first[keep]
   return out
+
+
+def warp_views(images: np.ndarray, uvs: np.ndarray, valids: np.ndarray, keep: np.ndarray | None = None,
+               inpaint_radius: float = INPAINT_RADIUS, fill: np.ndarray | None = None) -> np.ndarray:
+  """uint8 [H, W, 3]: one target view from V source views, images [V, H, W, 3] with their maps uvs [V, H, W, 2]
+  and valids [V, H, W] (`sample`): each pixel from the first view in which it is not a hole, the pixels no
+  view sees inpainted (or, with fill [H, W, 3], taken from fill), and the `keep` pixels copied from the
+  first view (`gather_views`, then `fill_holes`)."""
+  out, hole = gather_views(images, uvs, valids, keep)
+  return fill_holes(out, hole, images[0], keep, inpaint_radius, fill)
 
 
 def warp(image: np.ndarray, uv: np.ndarray, valid: np.ndarray, keep: np.ndarray | None = None,
@@ -107,15 +124,20 @@ def warp(image: np.ndarray, uv: np.ndarray, valid: np.ndarray, keep: np.ndarray 
 
 def reproject_clips(images: np.ndarray, src_actions: np.ndarray, actions: np.ndarray, camera: geometry.Camera,
                     hand_eye: np.ndarray, plane_z: float = 0.0, keep: np.ndarray | None = None,
-                    batch: int = 4096, fill: np.ndarray | None = None) -> np.ndarray:
+                    batch: int = 4096, fill: np.ndarray | None = None, fills=None):
   """uint8 [N, T, H, W, 3]: each images[n] [H, W, 3], seen from the pose src_actions[n] [8] (an action
   [t, q, g] of the end effector), reprojected to the poses actions[n] [T, 8] through the plane z = plane_z
   (`geometry.plane_maps`, `warp_views`); keep: the gripper's pixels (`gripper_mask`) or None; fill: None
   (holes inpainted) or uint8 [N, T, H, W, 3], the frame each hole's pixels are taken from.
   Several views: images [N, V, H, W, 3] and src_actions [N, V, 8]; each target pixel comes from the first
   view (images[n, 0]) where it sees it, else from the other views in the order of their camera's distance
-  to the target camera, nearest first."""
+  to the target camera, nearest first.
+  fills: instead of fill, a sequence of fills (each None or [N, T, H, W, 3]): a tuple of outputs, one per
+  fill, from one pass of the plane maps and the sampling (the inpainted and the composited frames of the
+  same clips at the cost of one)."""
   images, src_actions, actions = np.asarray(images), np.asarray(src_actions), np.asarray(actions)
+  if fills is not None and fill is not None:
+    raise ValueError("reproject_clips: pass fill or fills, not both")
   if images.ndim == 4:
     images, src_actions = images[:, None], src_actions[:, None]
   n, t = actions.shape[:2]
@@ -124,10 +146,12 @@ def reproject_clips(images: np.ndarray, src_actions: np.ndarray, actions: np.nda
     raise ValueError(f"reproject_clips: images {images.shape}, src_actions {src_actions.shape} and actions "
                      f"{actions.shape} must be [N, H, W, 3] (or [N, V, H, W, 3]), [N, 8] (or [N, V, 8]) and [N, T, 8]")
   frame = images.shape[2:]
-  if fill is not None and np.shape(fill) != (n, t) + frame:
-    raise ValueError(f"reproject_clips: fill {np.shape(fill)} must be the frames [N, T, H, W, 3] = "
-                     f"{(n, t) + frame} at the target poses")
-  fill_rows = None if fill is None else np.asarray(fill).reshape((n * t,) + frame)
+  fill_list = [fill] if fills is None else list(fills)
+  for f in fill_list:
+    if f is not None and np.shape(f) != (n, t) + frame:
+      raise ValueError(f"reproject_clips: fill {np.shape(f)} must be the frames [N, T, H, W, 3] = "
+                       f"{(n, t) + frame} at the target poses")
+  fill_rows = [None if f is None else np.asarray(f).reshape((n * t,) + frame) for f in fill_list]
   if frame[:2] != (camera.height, camera.width):
     raise ValueError(f"images of {frame[:2]} for a camera of {(camera.height, camera.width)}")
   he = jnp.asarray(hand_eye, jnp.float32)
@@ -141,14 +165,15 @@ def reproject_clips(images: np.ndarray, src_actions: np.ndarray, actions: np.nda
   dst_T = np.asarray(geometry.camera_pose(geometry.action_to_matrix(jnp.asarray(actions.reshape(-1, 8))), he))
   maps = jax.jit(jax.vmap(lambda S, d: jax.vmap(lambda s: geometry.plane_maps(camera, s, d, plane_z))(S)))
   src_rows = np.repeat(np.arange(n), t)
-  out = np.empty((n * t,) + frame, np.uint8)
+  outs = [np.empty((n * t,) + frame, np.uint8) for _ in fill_list]
 
   def one(i, r, uv, valid):
     n_r = src_rows[r]
     dist = np.linalg.norm(src_T[n_r, 1:, :3, 3] - dst_T[r, :3, 3], axis=-1)
     order = np.concatenate([[0], 1 + np.argsort(dist, kind="stable")])
-    out[r] = warp_views(images[n_r][order], uv[i][order], valid[i][order], keep,
-                        fill=None if fill_rows is None else fill_rows[r])
+    gathered, hole = gather_views(images[n_r][order], uv[i][order], valid[i][order], keep)
+    for out, rows in zip(outs, fill_rows):
+      out[r] = fill_holes(gathered, hole, images[n_r][0], keep, fill=None if rows is None else rows[r])
 
   # OpenCV releases the GIL: the frames of a batch are warped and inpainted on every core
   step = max(1, batch // v)
@@ -157,7 +182,8 @@ def reproject_clips(images: np.ndarray, src_actions: np.ndarray, actions: np.nda
       rows = np.arange(lo, min(n * t, lo + step))
       uv, valid = jax.device_get(maps(src_T[src_rows[rows]], dst_T[rows]))
       list(pool.map(one, range(len(rows)), rows, [uv] * len(rows), [valid] * len(rows)))
-  return out.reshape((n, t) + frame)
+  outs = [out.reshape((n, t) + frame) for out in outs]
+  return outs[0] if fills is None else tuple(outs)
 
 
 def neighbour_frames(length: int, m: int, views: int) -> list[int]:
@@ -174,19 +200,21 @@ def neighbour_frames(length: int, m: int, views: int) -> list[int]:
 
 
 def reprojected_pivots(demos, plan, plane_z: float = 0.0, fill: np.ndarray | None = None,
-                       views: int = 1) -> np.ndarray:
+                       views: int = 1, fills=None):
   """uint8 [N, 2k, H, W, 3]: each clip's real pivot frame I_m reprojected to the poses a'_1 .. a'_2k of
   plan (corrective.Plan) through the plane z = plane_z, the gripper's pixels (`gripper_mask` over every
   demo frame) kept, the holes inpainted or, with fill [N, 2k, H, W, 3] (a generator's frames of the same
   plan), taken from fill. views > 1 (`filter.reproject_views`): the pixels I_m does not see are taken from the
   demo's frames around m (`neighbour_frames`: seen from their own recorded poses; the nearest camera first)
   before they are holes. The camera and hand-eye transform are the demos' (`shared_camera`: one camera
-  per dataset, as the world model assumes)."""
+  per dataset, as the world model assumes). fills: several fills in one pass, a tuple of outputs
+  (`reproject_clips`)."""
   camera, hand_eye = shared_camera(demos)
   keep = demos_gripper_mask(demos)
   if views == 1:
     real = rollout.real_frames(demos, plan.episode, plan.pivot)
-    return reproject_clips(real, plan.pivot_action, plan.actions, camera, hand_eye, plane_z, keep, fill=fill)
+    return reproject_clips(real, plan.pivot_action, plan.actions, camera, hand_eye, plane_z, keep, fill=fill,
+                           fills=fills)
   rows = []
   for e, m in zip(np.asarray(plan.episode), np.asarray(plan.pivot)):
     ep = demos[int(e)]
@@ -198,11 +226,12 @@ def reprojected_pivots(demos, plan, plane_z: float = 0.0, fill: np.ndarray | Non
   src = np.stack([frame_actions(np.asarray(demos[int(e)]["pose"])[i], np.asarray(demos[int(e)]["gripper"])[i], None,
                                 "pose") for e, i in zip(plan.episode, idx)])
   src[:, 0] = plan.pivot_action  # I_m's own pose as the plan has it (the same numbers)
-  return reproject_clips(images, src, plan.actions, camera, hand_eye, plane_z, keep, fill=fill)
+  return reproject_clips(images, src, plan.actions, camera, hand_eye, plane_z, keep, fill=fill,
+                         fills=fills)
 
 
-def configured_pivots(config, demos, plan, fill: np.ndarray | None = None) -> np.ndarray:
+def configured_pivots(config, demos, plan, fill: np.ndarray | None = None, fills=None):
   """`reprojected_pivots` with the run's `data.table_plane_z` and `filter.reproject_views` (1 for configs made
   before that key)."""
   return reprojected_pivots(demos, plan, float(config.data.table_plane_z), fill=fill,
-                            views=int(config.filter.get("reproject_views", 1)))
+                            views=int(config.filter.get("reproject_views", 1)), fills=fills)

@@ -180,8 +180,7 @@ def run_filter(config, demos, synth_dir, out_dir, wm_bundle) -> dict:
   if "true_frames" in shards:
     clip_objects = ((truth["object_names"], truth["true_recovery_object_iou"])
                     if "true_recovery_object_iou" in truth else None)
-    reprojected = reproject.configured_pivots(config, demos, plan)
-    composited = reproject.configured_pivots(config, demos, plan, fill=frames)
+    reprojected, composited = reproject.configured_pivots(config, demos, plan, fills=(None, frames))
     lap("reproject")
     report["ground_truth"] = fidelity.ground_truth(config, frames, shards["true_frames"], real, keep, wm_bundle,
                                                    out_dir / FIGURES_DIR, known={name: sim}, clip_objects=clip_objects,
