@@ -220,6 +220,17 @@ def test_psnr_ssim_against_bruteforce():
   luma = lambda u: (u[0] / 255.0) @ np.array([0.299, 0.587, 0.114])
   np.testing.assert_allclose(s, _ssim_bruteforce(luma(b), luma(a)), rtol=1e-4)
   assert float(ssim(a / 255.0, a / 255.0)) == pytest.approx(1.0, abs=1e-6)
+  # a batch with leading axes [2, 3]: the mean over its images' windows (all of one size)
+  xs = r.integers(0, 256, (2, 3, 16, 21, 3)).astype(np.uint8)
+  ys = np.clip(xs + r.normal(0, 1, (2, 3, 1, 1, 1)) * r.normal(0, 25, xs.shape), 0, 255).astype(np.uint8)
+  luma_all = lambda u: (u / 255.0) @ np.array([0.299, 0.587, 0.114])  # noqa: E731
+  pairs = zip(luma_all(xs).reshape(6, 16, 21), luma_all(ys).reshape(6, 16, 21))
+  want = np.mean([_ssim_bruteforce(p, q) for p, q in pairs])
+  np.testing.assert_allclose(float(ssim(xs / 255.0, ys / 255.0)), want, rtol=1e-4)
+  # an image smaller than the window: one window of its smaller side
+  small_a, small_b = luma_all(xs[0, 0, :7, :9]), luma_all(ys[0, 0, :7, :9])
+  np.testing.assert_allclose(float(ssim(xs[0, 0, :7, :9] / 255.0, ys[0, 0, :7, :9] / 255.0)),
+                             _ssim_bruteforce(small_a, small_b, win=7), rtol=1e-4)
 
 
 def recording_dit(seen: dict, name: str):

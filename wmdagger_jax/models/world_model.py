@@ -453,15 +453,19 @@ def window_psnr_ssim(pred_u8, target_u8):
 
 @functools.partial(jax.jit, static_argnames=("win", "sigma"))
 def ssim(x, y, win: int = 11, sigma: float = 1.5):
-  """Mean SSIM of images in [0, 1] [..., H, W, 3], on luma (BT.601), 'valid' Gaussian windows."""
+  """Mean SSIM of images in [0, 1] [..., H, W, 3], on luma (BT.601), 'valid' Gaussian windows (images
+  smaller than win use a window of their smaller side, the same sigma)."""
+  win = min(win, x.shape[-3], x.shape[-2])
   w = jnp.asarray([0.299, 0.587, 0.114], x.dtype)
   x = (x @ w).reshape((-1,) + x.shape[-3:-1])
   y = (y @ w).reshape((-1,) + y.shape[-3:-1])
   g = jnp.exp(-0.5 * ((jnp.arange(win) - (win - 1) / 2) / sigma) ** 2)
   g = g / g.sum()
 
-  k = jnp.outer(g, g)
-  blur = jax.vmap(lambda im: jax.scipy.signal.convolve2d(im, k, mode="valid"))  # [N, H, W] -> valid
+  def blur(im):  # [N, H, W] -> 'valid' [N, H - win + 1, W - win + 1]: the separable Gaussian, rows then columns
+    h, w_ = im.shape[-2:]
+    rows = sum(g[i] * im[:, :, i:w_ - win + 1 + i] for i in range(win))
+    return sum(g[i] * rows[:, i:h - win + 1 + i] for i in range(win))
 
   c1, c2 = 0.01 ** 2, 0.03 ** 2
   mx, my = blur(x), blur(y)
