@@ -280,3 +280,9 @@ def test_plan_round_trips_and_plans_of_older_runs_load(tmp_path):
   np.savez(tmp_path / "bad.npz", pivot=plan.pivot)
   with pytest.raises(ValueError, match="not a synthesis plan"):
     corrective.Plan.load(tmp_path / "bad.npz")
+  sub = plan.take([5, 0, 5])  # the clips at those rows, in that order; the scalars the plan's
+  assert len(sub) == 3
+  for f in dataclasses.fields(corrective.Plan):
+    full = np.asarray(getattr(plan, f.name))
+    want = np.stack([full[5], full[0], full[5]]) if full.ndim else full
+    np.testing.assert_array_equal(getattr(sub, f.name), want)

@@ -73,6 +73,12 @@ class Plan:
   def __len__(self) -> int:
     return len(self.pivot)
 
+  def take(self, rows) -> "Plan":
+    """The plan of the clips at rows (indices into this plan, in that order); the scalar fields as they are."""
+    rows = np.asarray(rows, np.int64)
+    return Plan(**{f.name: (np.asarray(getattr(self, f.name))[rows] if np.ndim(getattr(self, f.name))
+                            else getattr(self, f.name)) for f in dataclasses.fields(self)})
+
   @property
   def deviation_steps(self) -> int:
     """k: the deviation (and recovery) steps of every clip."""

@@ -24,6 +24,8 @@ lists):
 
 from __future__ import annotations
 
+import numpy as np
+
 from wmdagger_jax.methods.base import Inputs, Method
 
 
@@ -42,7 +44,11 @@ def with_every_clip(inputs: Inputs) -> tuple[list, dict]:
 def _reprojected_clips(inputs: Inputs, kept_only: bool) -> tuple[list, dict]:
   from wmdagger_jax.aggregation import reproject  # lazy: the config and the CLI read this registry, no JAX
   generated = inputs.run.shards(inputs.config.synthesis.shard_size)["frames"]
-  frames = reproject.configured_pivots(inputs.config, inputs.demos, inputs.run.plan(), fill=generated)
+  plan = inputs.run.plan()
+  rows = np.flatnonzero(inputs.run.filter_scores()[1]) if kept_only else np.arange(len(plan))
+  frames = np.array(generated)  # the clips the filter dropped keep the world model's frames: never read
+  if len(rows):
+    frames[rows] = reproject.configured_pivots(inputs.config, inputs.demos, plan.take(rows), fill=generated[rows])
   virtual = inputs.run.clips(inputs.config, inputs.demos, frames, kept_only=kept_only)
   for ep in virtual:
     ep["meta"]["frames"] = "I_m reprojected through the table, the world model's frames in the holes"
