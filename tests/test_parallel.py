@@ -2,6 +2,8 @@
 JAX detects), and the mesh that jax.make_mesh builds. The 2-process run itself is tests/test_multihost.py
 (slow); the 4-device sharded training step is tests/training/test_training.py."""
 
+import os
+
 import jax
 import pytest
 
@@ -90,3 +92,22 @@ def _cache_round_trip(tmp_path, hits):
   parallel.use_compilation_cache(b)
   jax.jit(lambda x: jax.numpy.cos(x) - 2.0)(x).block_until_ready()
   assert any(b.iterdir()) and jax.config.jax_compilation_cache_dir == str(b.resolve())
+
+
+@pytest.mark.parametrize("files, cap", [
+    ({}, None),  # no cgroup files: the affinity mask alone
+    ({"cpu.max": "max 100000\n"}, None),  # v2, no quota
+    ({"cpu.max": "150000 100000\n"}, 2),  # v2, 1.5 CPUs: rounded up
+    ({"cpu.max": "100000 100000\n"}, 1),
+    ({"cpu/cpu.cfs_quota_us": "-1\n", "cpu/cpu.cfs_period_us": "100000\n"}, None),  # v1, no quota
+    ({"cpu/cpu.cfs_quota_us": "300000\n", "cpu/cpu.cfs_period_us": "100000\n"}, 3),  # v1, 3 CPUs
+    ({"cpu.max": "garbage"}, None),  # unreadable: ignored
+])
+def test_host_cpus_is_the_affinity_mask_capped_by_the_cgroup_quota(tmp_path, files, cap):
+  for name, text in files.items():
+    f = tmp_path / "sys" / "fs" / "cgroup" / name
+    f.parent.mkdir(parents=True, exist_ok=True)
+    f.write_text(text)
+  mask = len(os.sched_getaffinity(0))
+  assert parallel.host_cpus(str(tmp_path)) == (mask if cap is None else min(mask, cap))
+  assert parallel.host_cpus() >= 1

@@ -20,6 +20,7 @@ sweep.py, the notebooks' first cell, the tests' conftest) call it before JAX sta
 
 from __future__ import annotations
 
+import math
 import os
 import pathlib
 
@@ -155,3 +156,31 @@ def shard_batch(batch, mesh: Mesh):
 
 def is_main_process() -> bool:
   return jax.process_index() == 0
+
+
+def host_cpus(root: str = "/") -> int:
+  """How many CPUs this process may run on at once: the CPUs of its affinity mask (a SLURM step's or a
+  taskset's), fewer when the cgroup's CPU quota (a container's `--cpus`: cgroup v2 cpu.max, or v1
+  cpu.cfs_quota_us / cpu.cfs_period_us) allows less, at least 1. os.cpu_count() counts the host's every
+  CPU, so a thread pool sized by it oversubscribes a container. root: the file system the cgroup files
+  are read from (tests pass a fake one)."""
+  try:
+    n = len(os.sched_getaffinity(0))
+  except (AttributeError, OSError):  # not Linux
+    n = os.cpu_count() or 1
+  base = pathlib.Path(root) / "sys" / "fs" / "cgroup"
+  quota = None
+  try:
+    q, period = (base / "cpu.max").read_text().split()[:2]
+    if q != "max":
+      quota = int(q) / int(period)
+  except (OSError, ValueError):
+    try:
+      q = int((base / "cpu" / "cpu.cfs_quota_us").read_text())
+      if q > 0:
+        quota = q / int((base / "cpu" / "cpu.cfs_period_us").read_text())
+    except (OSError, ValueError):
+      pass
+  if quota is not None and quota > 0:
+    n = min(n, math.ceil(quota))
+  return max(1, n)

@@ -240,3 +240,48 @@ def test_several_fills_in_one_pass_equal_one_call_each():
     reproject.reproject_clips(images, src, dst, cam, he, fill=fill, fills=(None,))
   with pytest.raises(ValueError, match="fill"):
     reproject.reproject_clips(images, src, dst, cam, he, fills=(None, fill[:, :2]))
+
+
+def test_sample_is_bilinear_with_the_edge_outside_and_agrees_with_opencv():
+  """sample at random sub-pixel points, some outside the image: a brute-force bilinear interpolation
+  (numpy, one pixel at a time, the edge pixel outside) rounded to uint8, and cv2.remap with
+  BORDER_REPLICATE (OpenCV 5's exact weights; OpenCV 4 rounds the point to 1/32 px). The holes: the
+  points outside, the invalid ones and those whose 2 x 2 neighbourhood touches a kept pixel, against
+  cv2.remap of the mask."""
+  rng = np.random.default_rng(3)
+  h = w = 12
+  img = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+  keep = np.zeros((h, w), bool)
+  keep[:3, 4:8] = True
+  uv = rng.uniform(-1.5, w + 1.5, (h, w, 2)).astype(np.float32)
+  uv[~keep] = np.where(rng.random((int((~keep).sum()), 1)) < 0.5, uv[~keep],  # half of them exactly on a pixel
+                       np.round(uv[~keep]) + 0.5)
+  valid = rng.random((h, w)) > 0.1
+  got, hole = reproject.sample(img, uv, valid, keep)
+  ref, ref_hole = np.zeros_like(img), np.zeros((h, w), bool)
+  for i in range(h):
+    for j in range(w):
+      x, y = float(uv[i, j, 0]) - 0.5, float(uv[i, j, 1]) - 0.5
+      x0, y0 = int(np.floor(x)), int(np.floor(y))
+      acc, touches = np.zeros(3), False
+      for yy, wy in ((y0, 1 - (y - y0)), (y0 + 1, y - y0)):
+        for xx, wx in ((x0, 1 - (x - x0)), (x0 + 1, x - x0)):
+          acc += wx * wy * img[min(max(yy, 0), h - 1), min(max(xx, 0), w - 1)]
+          outside = not (0 <= yy < h and 0 <= xx < w)
+          touches |= wx * wy > 1e-3 and (outside or keep[min(max(yy, 0), h - 1), min(max(xx, 0), w - 1)])
+      ref[i, j] = np.clip(np.round(acc), 0, 255)
+      off = not valid[i, j] or x < -0.5 or y < -0.5 or x > w - 0.5 or y > h - 0.5
+      ref_hole[i, j] = (off or touches) and not keep[i, j]
+  seen = valid
+  assert np.abs(got[seen].astype(int) - ref[seen].astype(int)).max() <= 1  # float32 against float64 at .5 ties
+  assert (got[seen] != ref[seen]).mean() < 0.02
+  np.testing.assert_array_equal(hole, ref_hole)
+  mx = np.where(valid, uv[..., 0] - 0.5, -10).astype(np.float32)
+  my = np.where(valid, uv[..., 1] - 0.5, -10).astype(np.float32)
+  cv = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+  tol = 1 if int(cv2.__version__.split(".")[0]) >= 5 else 8
+  assert np.abs(got[seen].astype(int) - cv[seen].astype(int)).max() <= tol
+  hidden = cv2.remap(keep.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=1.0)
+  if tol == 1:
+    off = ~valid | (mx < -0.5) | (my < -0.5) | (mx > w - 0.5) | (my > h - 0.5)
+    np.testing.assert_array_equal(hole, (off | (hidden > 1e-3)) & ~keep)

@@ -4,10 +4,10 @@ geometry alone gives, with no learning.
 An eye-in-hand camera over a table sees mostly the table and what lies flat on it. For each pixel of the
 target camera its ray is intersected with the plane z = plane_z (world frame, metres; the sim's table top
 is 0: `data.table_plane_z`), the point is projected into the source camera (`geometry.plane_maps` and
-`geometry.project`, pinhole or fisheye) and the source image is sampled there (bilinear, cv2.remap).
-Pixels the source cannot supply are holes: rays that miss the plane (above the horizon), points outside
-the source image or behind it, and points the gripper hides in the source. Holes are filled by OpenCV's
-inpainting (Telea). The gripper is fixed in the camera's frame, so its pixels (`gripper_mask`: those whose
+`geometry.project`, pinhole or fisheye) and the source image is sampled there (bilinear, on the device, in
+cv2.remap's convention). Pixels the source cannot supply are holes: rays that miss the plane (above the
+horizon), points outside the source image or behind it, and points the gripper hides in the source. Holes
+are filled by OpenCV's inpainting (Telea, on the host's CPUs). The gripper is fixed in the camera's frame, so its pixels (`gripper_mask`: those whose
 colour does not change over the demos' frames) are copied from the source as they are.
 
 What it is for (RESULTS.md, 2026-12-24, twenty-second session): the corrective clips are pure
@@ -26,14 +26,13 @@ default uses it.
 from __future__ import annotations
 
 import concurrent.futures
-import os
 
 import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wmdagger_jax import geometry
+from wmdagger_jax import geometry, parallel
 from wmdagger_jax.aggregation import rollout
 from wmdagger_jax.data.episodes import shared_camera
 from wmdagger_jax.models.world_model import frame_actions
@@ -57,36 +56,77 @@ def demos_gripper_mask(demos, max_std: float = GRIPPER_MAX_STD) -> np.ndarray:
   return gripper_mask(np.concatenate([np.asarray(ep["image"]) for ep in demos]), max_std)
 
 
-def sample(image: np.ndarray, uv: np.ndarray, valid: np.ndarray, keep: np.ndarray | None = None):
-  """(uint8 [H, W, 3], bool hole [H, W]): image [H, W, 3] sampled at uv [H, W, 2] (`geometry.plane_maps`,
-  bilinear) and its holes: the pixels that are not valid, sample outside the image, or sample (bilinearly,
-  any weight) a `keep` pixel (bool [H, W], the gripper) of the source; `keep` pixels are never holes."""
+def _bilinear(image, x, y, border=None):
+  """float32 [h, w, C]: image [H, W, C] sampled bilinearly at x, y [h, w] (cv2.remap's grid: pixel centres
+  at integers), outside the image its edge pixels (border None, as cv2.BORDER_REPLICATE) or the value
+  `border` (cv2.BORDER_CONSTANT). The weights are exact (no fixed-point table): OpenCV 5's remap to
+  within float32 rounding (OpenCV 4 rounds the sample point to 1/32 px first)."""
+  H, W = image.shape[:2]
+  x = jnp.clip(x, -2.0, W + 1.0)  # further out samples the same border: keeps floor() finite
+  y = jnp.clip(y, -2.0, H + 1.0)
+  x0, y0 = jnp.floor(x), jnp.floor(y)
+  fx, fy = x - x0, y - y0
+  out = 0.0
+  for dy, wy in ((0, 1 - fy), (1, fy)):
+    for dx, wx in ((0, 1 - fx), (1, fx)):
+      xi, yi = x0 + dx, y0 + dy
+      v = image[jnp.clip(yi, 0, H - 1).astype(jnp.int32), jnp.clip(xi, 0, W - 1).astype(jnp.int32)]
+      if border is not None:
+        inside = (xi >= 0) & (xi <= W - 1) & (yi >= 0) & (yi <= H - 1)
+        v = jnp.where(inside[..., None], v, border)
+      out = out + (wx * wy)[..., None] * v
+  return out
+
+
+def _sample(image, uv, valid, keep):
+  """`sample` on the device: (uint8 [H, W, 3], bool hole [H, W]); keep is bool [H, W] or None."""
   h, w = image.shape[:2]
-  mx = np.where(valid, uv[..., 0] - 0.5, -10.0).astype(np.float32)  # cv2.remap: pixel centres at integers
-  my = np.where(valid, uv[..., 1] - 0.5, -10.0).astype(np.float32)
-  out = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+  mx = jnp.where(valid, uv[..., 0] - 0.5, -10.0)  # cv2.remap's grid: pixel centres at integers
+  my = jnp.where(valid, uv[..., 1] - 0.5, -10.0)
+  out = jnp.clip(jnp.round(_bilinear(image.astype(jnp.float32), mx, my)), 0, 255).astype(jnp.uint8)
   hole = ~valid | (mx < -0.5) | (my < -0.5) | (mx > w - 0.5) | (my > h - 0.5)
   if keep is not None:
-    hidden = cv2.remap(keep.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                       borderValue=1.0)
-    hole |= hidden > 1e-3
-    hole &= ~keep
+    hidden = _bilinear(keep.astype(jnp.float32)[..., None], mx, my, border=1.0)[..., 0]
+    hole = (hole | (hidden > 1e-3)) & ~keep
   return out, hole
+
+
+def _gather(images, uvs, valids, keep):
+  """`gather_views` on the device, for images [V, H, W, 3], uvs [V, H, W, 2], valids [V, H, W]."""
+  out, hole = _sample(images[0], uvs[0], valids[0], keep)
+  for v in range(1, images.shape[0]):
+    other, other_hole = _sample(images[v], uvs[v], valids[v], keep)
+    out = jnp.where((hole & ~other_hole)[..., None], other, out)
+    hole = hole & other_hole
+  return out, hole
+
+
+_gather_batch = jax.jit(jax.vmap(_gather, in_axes=(0, 0, 0, None)))
+
+
+def sample(image: np.ndarray, uv: np.ndarray, valid: np.ndarray, keep: np.ndarray | None = None):
+  """(uint8 [H, W, 3], bool hole [H, W]): image [H, W, 3] sampled at uv [H, W, 2] (`geometry.plane_maps`,
+  bilinear, the edge pixels outside) and its holes: the pixels that are not valid, sample outside the
+  image, or sample (bilinearly, any weight above 1e-3) a `keep` pixel (bool [H, W], the gripper) of the
+  source; `keep` pixels are never holes."""
+  return gather_views(np.asarray(image)[None], np.asarray(uv)[None], np.asarray(valid)[None], keep)
 
 
 def gather_views(images: np.ndarray, uvs: np.ndarray, valids: np.ndarray, keep: np.ndarray | None = None):
   """(uint8 [H, W, 3], bool hole [H, W]): one target view gathered from V source views, images [V, H, W, 3]
   with their maps uvs [V, H, W, 2] and valids [V, H, W] (`sample`): each pixel from the first view in
   which it is not a hole; hole marks the pixels no view sees (`fill_holes` finishes the frame)."""
-  out, hole = sample(images[0], uvs[0], valids[0], keep)
-  for v in range(1, len(images)):
-    if not hole.any():
-      break
-    other, other_hole = sample(images[v], uvs[v], valids[v], keep)
-    take = hole & ~other_hole
-    out[take] = other[take]
-    hole &= other_hole
-  return out, hole
+  out, hole = jax.device_get(_gather_batch(np.asarray(images)[None], np.asarray(uvs, np.float32)[None],
+                                           np.asarray(valids, bool)[None], None if keep is None else np.asarray(keep, bool)))
+  return np.array(out[0]), np.array(hole[0])
+
+
+def _inpaint(image: np.ndarray, hole: np.ndarray, radius: float = INPAINT_RADIUS) -> np.ndarray:
+  """uint8 [H, W, 3]: image's hole pixels (bool [H, W]) inpainted by OpenCV's Telea within `radius` px
+  (image itself when there is no hole or radius is 0)."""
+  if not hole.any() or radius <= 0:
+    return image
+  return cv2.inpaint(np.ascontiguousarray(image), hole.astype(np.uint8), radius, cv2.INPAINT_TELEA)
 
 
 def fill_holes(gathered: np.ndarray, hole: np.ndarray, first: np.ndarray, keep: np.ndarray | None = None,
@@ -97,8 +137,8 @@ def fill_holes(gathered: np.ndarray, hole: np.ndarray, first: np.ndarray, keep: 
   out = np.array(gathered)
   if fill is not None:
     out[hole] = np.asarray(fill)[hole]
-  elif hole.any() and inpaint_radius > 0:
-    out = cv2.inpaint(np.ascontiguousarray(out), hole.astype(np.uint8), inpaint_radius, cv2.INPAINT_TELEA)
+  else:
+    out = _inpaint(out, hole, inpaint_radius)
   if keep is not None:
     out[keep] = first[keep]
   return out
@@ -163,25 +203,31 @@ def reproject_clips(images: np.ndarray, src_actions: np.ndarray, actions: np.nda
                      f"the actions")
   src_T = src_T.reshape(n, v, 4, 4)
   dst_T = np.asarray(geometry.camera_pose(geometry.action_to_matrix(jnp.asarray(actions.reshape(-1, 8))), he))
-  maps = jax.jit(jax.vmap(lambda S, d: jax.vmap(lambda s: geometry.plane_maps(camera, s, d, plane_z))(S)))
+  maps = jax.jit(jax.vmap(jax.vmap(lambda s, d: geometry.plane_maps(camera, s, d, plane_z), in_axes=(0, None))))
   src_rows = np.repeat(np.arange(n), t)
   outs = [np.empty((n * t,) + frame, np.uint8) for _ in fill_list]
-
-  def one(i, r, uv, valid):
-    n_r = src_rows[r]
-    dist = np.linalg.norm(src_T[n_r, 1:, :3, 3] - dst_T[r, :3, 3], axis=-1)
-    order = np.concatenate([[0], 1 + np.argsort(dist, kind="stable")])
-    gathered, hole = gather_views(images[n_r][order], uv[i][order], valid[i][order], keep)
-    for out, rows in zip(outs, fill_rows):
-      out[r] = fill_holes(gathered, hole, images[n_r][0], keep, fill=None if rows is None else rows[r])
-
-  # OpenCV releases the GIL: the frames of a batch are warped and inpainted on every core
+  keep = None if keep is None else np.asarray(keep, bool)
   step = max(1, batch // v)
-  with concurrent.futures.ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+  # the sampling on the device, a batch of frames at a time; the inpainting (OpenCV, which releases the
+  # GIL) of the frames with holes on every CPU the process may use
+  with concurrent.futures.ThreadPoolExecutor(max_workers=parallel.host_cpus()) as pool:
     for lo in range(0, n * t, step):
       rows = np.arange(lo, min(n * t, lo + step))
-      uv, valid = jax.device_get(maps(src_T[src_rows[rows]], dst_T[rows]))
-      list(pool.map(one, range(len(rows)), rows, [uv] * len(rows), [valid] * len(rows)))
+      src = src_rows[rows]
+      dist = np.linalg.norm(src_T[src, 1:, :3, 3] - dst_T[rows, None, :3, 3], axis=-1)  # [B, V - 1]
+      order = np.concatenate([np.zeros((len(rows), 1), np.int64), 1 + np.argsort(dist, axis=-1, kind="stable")], 1)
+      uv, valid = maps(np.take_along_axis(src_T[src], order[..., None, None], axis=1), dst_T[rows])
+      gathered, hole = jax.device_get(_gather_batch(images[src[:, None], order], uv, valid, keep))
+      holed = np.flatnonzero(hole.any(axis=(1, 2)))
+      for out, fill_r in zip(outs, fill_rows):
+        part = out[lo:lo + len(rows)]
+        if fill_r is None:
+          part[:] = gathered
+          list(pool.map(lambda i: part.__setitem__(i, _inpaint(gathered[i], hole[i])), holed))
+        else:
+          part[:] = np.where(hole[..., None], fill_r[rows], gathered)
+        if keep is not None:
+          part[:, keep] = images[src, 0][:, keep]
   outs = [out.reshape((n, t) + frame) for out in outs]
   return outs[0] if fills is None else tuple(outs)
 
