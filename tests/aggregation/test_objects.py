@@ -102,6 +102,13 @@ def test_object_fidelity_against_moments_and_pixel_counts():
   assert objects.object_fidelity(frames, truth, push_like(), chunk=1) == got
   with pytest.raises(ValueError, match="one shape"):
     objects.object_fidelity(frames[:, :1], truth, push_like())
+  # the truth's labels passed in (one labelling for several sources) give the same figures
+  labels = objects.label_map(truth, push_like())
+  assert objects.object_fidelity(frames, truth, push_like(), truth_labels=labels) == got
+  np.testing.assert_array_equal(objects.per_clip_iou(frames, truth, push_like(), truth_labels=labels),
+                                objects.per_clip_iou(frames, truth, push_like()))
+  with pytest.raises(ValueError, match="truth_labels"):
+    objects.object_fidelity(frames, truth, push_like(), truth_labels=labels[:, :1])
 
 
 def test_an_object_the_truth_never_shows_has_no_figures():

@@ -373,6 +373,14 @@ def test_auto_divergence_threshold_is_the_tokenizer_ceiling_minus_the_margin():
   exact = Off8()
   exact.spec = wm_lib.WorldModelSpec(1, 1, (8, 8), TokenizerSpec(1, 3, 8, kind="pixels"), DiTSpec(latent_hw=(8, 8)))
   assert fidelity.divergence_threshold(f, frames, lambda: (exact, {"tokenizer": None})) == (22.0, None)
+  # the caller's round trip (here one off by 16 levels) is used instead of making another one
+  f.divergence = "auto"
+  given = (frames.astype(int) + 16).astype(np.uint8)
+  thr16, ceiling16 = fidelity.divergence_threshold(f, frames, lambda: (Off8(), {"tokenizer": None}),
+                                                   terminal_round_trip=given)
+  assert ceiling16 == pytest.approx(20 * np.log10(255 / 16), abs=1e-6) and thr16 == pytest.approx(ceiling16 - 6.0)
+  np.testing.assert_array_equal(fidelity.round_trip(frames[None], lambda: (Off8(), {"tokenizer": None}), batch=2)[0],
+                                frames + 8)  # round_trip: decode(encode(x)) of frames of any leading shape
 
 
 def test_change_fidelity_measures_how_much_of_the_true_change_a_frame_carries():

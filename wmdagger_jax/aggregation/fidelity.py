@@ -144,47 +144,75 @@ def recovery_fidelity(frames, true_frames, pivot_frames=None, classes=None) -> d
 
 
 def fidelity_sources(frames, true_frames, pivot_frames, wm_bundle=None, batch: int = 256, classes=None,
-                     reprojected=None, composited=None) -> dict:
+                     reprojected=None, composited=None, tokenizer_frames=None, seconds: dict | None = None) -> dict:
   """`fidelity` of every source of frames for the same plans, against the simulator's true_frames
   [N, 2k, H, W, 3]:
     world_model  the synthesised frames Î_1..Î_2k;
     copy_pivot   the real pivot frame I_m (pivot_frames [N, H, W, 3]) at every j: no generation at all;
     tokenizer    the tokenizer's round trip decode(encode(true frame)): the ceiling of any world model
-                 in this latent space (needs wm_bundle);
+                 in this latent space (tokenizer_frames: the caller's `round_trip` of true_frames, or
+                 made here with wm_bundle);
     reproject    I_m reprojected to each pose through the table's plane (reprojected [N, 2k, H, W, 3],
                  aggregation/reproject.py, when given): geometry alone, no learning;
     reproject_wm the same with the world model's frames in the reprojection's holes (composited, when
                  given; the frames of wm_dagger_reproject).
   Each with `change_fidelity`'s entries (the truth and the pivots blurred once for all of them) and, with
   the scene's objects.ColourClasses, "objects": `objects.object_fidelity` of its recovery frames
-  Î_{k+1..2k}. The DMD-style generator's frames are scored by `recovery_fidelity` (baselines/dmd.py)."""
+  Î_{k+1..2k} (the truth labelled once for all of them). The DMD-style generator's frames are scored by
+  `recovery_fidelity` (baselines/dmd.py). seconds: a dict that receives the wall seconds of each part."""
+  seconds = {} if seconds is None else seconds
+  t0 = time.time()
+
+  def lap(part: str) -> None:
+    nonlocal t0
+    seconds[part], t0 = round(time.time() - t0, 2), time.time()
+
   sources = {"world_model": frames, "copy_pivot": np.broadcast_to(pivot_frames[:, None], true_frames.shape)}
   if reprojected is not None:
     sources["reproject"] = reprojected
   if composited is not None:
     sources["reproject_wm"] = composited
-  if wm_bundle is not None:
-    wm, params = wm_bundle()
-    flat = true_frames.reshape((-1,) + true_frames.shape[2:])
-    sources["tokenizer"] = wm.reconstruct(params, flat, batch).reshape(true_frames.shape)
+  if tokenizer_frames is None and wm_bundle is not None:
+    tokenizer_frames = round_trip(true_frames, wm_bundle, batch)
+    lap("tokenizer_round_trip")
+  if tokenizer_frames is not None:
+    sources["tokenizer"] = tokenizer_frames
+  out = {name: fidelity(f, true_frames) for name, f in sources.items()}
+  lap("psnr_ssim")
   change = change_fidelity({**sources, "copy_pivot": pivot_frames}, true_frames, pivot_frames)
-  out = {name: {**fidelity(f, true_frames), **change[name]} for name, f in sources.items()}
+  out = {name: {**out[name], **change[name]} for name in sources}
+  lap("change")
   if classes is not None:
     k = true_frames.shape[1] // 2
+    truth_labels = objects.label_map(true_frames[:, k:], classes)
     for name, f in sources.items():
-      out[name]["objects"] = objects.object_fidelity(f[:, k:], true_frames[:, k:], classes)
+      out[name]["objects"] = objects.object_fidelity(f[:, k:], true_frames[:, k:], classes, truth_labels=truth_labels)
+    lap("objects")
   return out
 
 
-def divergence_threshold(f, true_terminal, wm_bundle, batch: int = 256) -> tuple[float, float | None]:
+def round_trip(frames, wm_bundle, batch: int = 256) -> np.ndarray:
+  """uint8 frames [..., H, W, 3] through the world model's tokenizer, decode(encode(frame)), `batch` frames a
+  call (wm_bundle() -> (WorldModel, params))."""
+  wm, params = wm_bundle()
+  frames = np.asarray(frames)
+  flat = frames.reshape((-1,) + frames.shape[-3:])
+  return wm.reconstruct(params, flat, batch).reshape(frames.shape)
+
+
+def divergence_threshold(f, true_terminal, wm_bundle, batch: int = 256,
+                         terminal_round_trip=None) -> tuple[float, float | None]:
   """(threshold dB, the tokenizer's mean PSNR on true_terminal [N, H, W, 3] or None) per the module
-  docstring's definition (f: the filter config section)."""
+  docstring's definition (f: the filter config section); terminal_round_trip: `round_trip` of
+  true_terminal when the caller has it."""
   if f.divergence == "absolute":
     return float(f.divergence_psnr), None
   wm, params = wm_bundle()
   if wm.spec.tokenizer.kind == "pixels":  # an exact round trip (100 dB): no ceiling to measure from
     return float(f.divergence_psnr), None
-  ceiling = float(rollout.psnr(wm.reconstruct(params, true_terminal, batch), true_terminal).mean())
+  if terminal_round_trip is None:
+    terminal_round_trip = wm.reconstruct(params, true_terminal, batch)
+  ceiling = float(rollout.psnr(terminal_round_trip, true_terminal).mean())
   return ceiling - float(f.divergence_margin_db), ceiling
 
 
@@ -200,18 +228,19 @@ def spearman(a, b) -> float | None:
 
 
 def evaluate_candidates(config, names, terminal, real, true_terminal, wm_bundle, known=None,
-                        clip_objects=None) -> dict:
+                        clip_objects=None, terminal_round_trip=None) -> dict:
   """Precision/recall, AUROC and Spearman of each candidate encoder in `names` on the clips with
   terminal frames [N, H, W, 3], the real pivot frames `real` and the true terminal frames; the
   keys starting with "_" hold arrays for the figures (similarities per encoder, terminal PSNR).
   known: {encoder name: similarities [N]} already computed on these clips (the filter's own encoder),
   used instead of building and running that encoder again. clip_objects: (object names [C], each clip's
   recovery-frame IoU [N, C], `per_clip`'s) adds "spearman_sim_object_iou" {object: rho} per candidate:
-  whether the similarity ranks the clips by where their objects went."""
+  whether the similarity ranks the clips by where their objects went. terminal_round_trip:
+  `divergence_threshold`'s."""
   f = config.filter
   mode = f.threshold if f.threshold != "none" else "mean"  # "none" rejects nothing: judge at the mean
   term_psnr = rollout.psnr(terminal, true_terminal)
-  threshold, ceiling = divergence_threshold(f, true_terminal, wm_bundle)
+  threshold, ceiling = divergence_threshold(f, true_terminal, wm_bundle, terminal_round_trip=terminal_round_trip)
   bad = term_psnr < threshold
   out = {"divergence_psnr": threshold, "tokenizer_psnr_true_terminal": ceiling,
          "num_truly_divergent": int(bad.sum()), "num_clips": int(len(bad)),
@@ -277,21 +306,29 @@ def ground_truth(config, frames, true_frames, real, keep, wm_bundle, fig_dir, kn
                  reprojected=None, composited=None) -> dict:
   """filter.json's "ground_truth" for the clips' frames [N, 2k, H, W, 3], the simulator's
   true_frames, the real pivot frames [N, H, W, 3] and the filter's keep [N] (known, clip_objects: as
-  `evaluate_candidates` takes them; reprojected, composited: `fidelity_sources`'); writes the figures. Its
-  "seconds" holds the wall seconds of the frame sources' fidelity, the candidates' and the figures."""
+  `evaluate_candidates` takes them; reprojected, composited: `fidelity_sources'`); writes the figures. Its
+  "seconds" holds the wall seconds of the frame sources' fidelity ("sources", and its parts:
+  `fidelity_sources`' seconds), the candidates' and the figures. The tokenizer's round trip of the true
+  frames is made once, for the sources' table and the divergence threshold."""
   f = config.filter
   t0 = time.time()
-  sources = fidelity_sources(frames, true_frames, real, wm_bundle, f.batch_size,
+  parts = {}
+  rt = round_trip(true_frames, wm_bundle, f.batch_size) if wm_bundle is not None else None
+  if rt is not None:
+    parts["tokenizer_round_trip"] = round(time.time() - t0, 2)
+  sources = fidelity_sources(frames, true_frames, real, None, f.batch_size,
                              objects.task_colour_classes(config.sim.task), reprojected=reprojected,
-                             composited=composited)
+                             composited=composited, tokenizer_frames=rt, seconds=parts)
   fid = {**sources["world_model"], "sources": sources}
   t1 = time.time()
   names = [x.strip() for x in f.candidates.split(",") if x.strip()]
-  cand = evaluate_candidates(config, names, frames[:, -1], real, true_frames[:, -1], wm_bundle, known, clip_objects)
+  cand = evaluate_candidates(config, names, frames[:, -1], real, true_frames[:, -1], wm_bundle, known, clip_objects,
+                             terminal_round_trip=None if rt is None else rt[:, -1])
   t2 = time.time()
   figures(fig_dir, fid, cand)
   pr_used = filtering.precision_recall(~keep, cand["_term_psnr"] < cand["divergence_psnr"])
-  seconds = {"sources": round(t1 - t0, 2), "candidates": round(t2 - t1, 2), "figures": round(time.time() - t2, 2)}
+  seconds = {"sources": round(t1 - t0, 2), "sources_parts": parts, "candidates": round(t2 - t1, 2),
+             "figures": round(time.time() - t2, 2)}
   return {"fidelity": fid, "filter_used": pr_used, **{k: v for k, v in cand.items() if not k.startswith("_")},
           "seconds": seconds}
 

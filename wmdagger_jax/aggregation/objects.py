@@ -174,25 +174,30 @@ def _mask_stats(a: np.ndarray, b: np.ndarray) -> dict:
   return out
 
 
-def _class_stats(frames, truth, classes: ColourClasses, chunk: int) -> dict:
+def _class_stats(frames, truth, classes: ColourClasses, chunk: int, truth_labels=None) -> dict:
   """{class name: `_mask_stats` of the truth's (a) and the frames' (b) masks of that class, [N, F, ...]}
-  of frames and truth (uint8 [N, F, H, W, 3]), labelled `chunk` clips at a time."""
+  of frames and truth (uint8 [N, F, H, W, 3]), labelled `chunk` clips at a time; truth_labels: the
+  truth's `label_map` (int8 [N, F, H, W]) when the caller has it (several sources against one truth)."""
   if np.shape(frames) != np.shape(truth) or np.ndim(frames) != 5:
     raise ValueError(f"frames {np.shape(frames)} and truth {np.shape(truth)}: expected one shape [N, F, H, W, 3]")
+  if truth_labels is not None and np.shape(truth_labels) != np.shape(truth)[:-1]:
+    raise ValueError(f"truth_labels {np.shape(truth_labels)}: expected the truth's label map {np.shape(truth)[:-1]}")
   parts = {c: [] for c in range(1, len(classes.names) + 1)}
   for i in range(0, len(truth), chunk):
-    lf, lt = label_map(frames[i:i + chunk], classes), label_map(truth[i:i + chunk], classes)
+    lf = label_map(frames[i:i + chunk], classes)
+    lt = label_map(truth[i:i + chunk], classes) if truth_labels is None else truth_labels[i:i + chunk]
     for c in parts:
       parts[c].append(_mask_stats(lt == c, lf == c))
   return {name: {k: np.concatenate([p[k] for p in parts[c]]) for k in parts[c][0]}
           for c, name in enumerate(classes.names, start=1)}
 
 
-def per_clip_iou(frames, truth, classes: ColourClasses, min_pixels: int = 10, chunk: int = 64) -> np.ndarray:
+def per_clip_iou(frames, truth, classes: ColourClasses, min_pixels: int = 10, chunk: int = 64,
+                 truth_labels=None) -> np.ndarray:
   """float32 [N, C]: each clip's mean IoU of each coloured object (classes.names' order) over the clip's
-  frames whose truth shows it (at least `min_pixels`), nan where none does."""
+  frames whose truth shows it (at least `min_pixels`), nan where none does (truth_labels: `_class_stats`')."""
   cols = []
-  for st in _class_stats(frames, truth, classes, chunk).values():
+  for st in _class_stats(frames, truth, classes, chunk, truth_labels).values():
     shown = st["area_a"] >= min_pixels
     iou = st["inter"] / np.maximum(st["union"], 1)
     n = shown.sum(1)
@@ -200,13 +205,14 @@ def per_clip_iou(frames, truth, classes: ColourClasses, min_pixels: int = 10, ch
   return np.stack(cols, -1).astype(np.float32) if cols else np.zeros((len(truth), 0), np.float32)
 
 
-def object_fidelity(frames, truth, classes: ColourClasses, min_pixels: int = 10, chunk: int = 64) -> dict:
+def object_fidelity(frames, truth, classes: ColourClasses, min_pixels: int = 10, chunk: int = 64,
+                    truth_labels=None) -> dict:
   """{class name: the module docstring's figures} of frames against truth (uint8 [N, F, H, W, 3], F
   frames of a clip; either may be a broadcast view), each as "<figure>_per_frame" [F] (None where no
   frame of that index shows the class) and over all frames; plus "frames_with_object" (how many (clip,
-  frame) pairs show it). Computed `chunk` clips at a time."""
+  frame) pairs show it). Computed `chunk` clips at a time (truth_labels: `_class_stats`')."""
   out = {}
-  for name, st in _class_stats(frames, truth, classes, chunk).items():
+  for name, st in _class_stats(frames, truth, classes, chunk, truth_labels).items():
     shown = st["area_a"] >= min_pixels
     iou = st["inter"] / np.maximum(st["union"], 1)
     gone = shown & (st["area_b"] < min_pixels)
