@@ -4,7 +4,9 @@ directory's demos and plan tiled to N clips (random frames stand in for the worl
 device, the host's CPUs, both revisions' times for the inpainted and the filled frames in one pass
 (the filter stage's call) and for the filled frames alone (the composite methods' call), their ratios,
 and how far the outputs differ (the sampling's float rounding against OpenCV's).
-  python bench/reproject_sampling.py RUN_DIR [N] [--views V] [--old REV]   # REV default 4c5cf2d
+  python bench/reproject_sampling.py RUN_DIR [N] [--views V] [--old REV_OR_FILE]   # default 4c5cf2d
+--old: a git revision, or the path of that revision's reproject.py (where the checkout has no .git, e.g. a
+copy made by `git show 4c5cf2d:wmdagger_jax/aggregation/reproject.py > bench/reproject_4c5cf2d.py`).
 """
 import argparse
 import dataclasses
@@ -25,12 +27,18 @@ from wmdagger_jax.data import rlds
 
 
 def old_module(rev: str):
-  """aggregation/reproject.py as it was at git revision rev, imported under another name."""
-  root = pathlib.Path(__file__).resolve().parents[1]
-  src = subprocess.run(["git", "-C", str(root), "show", f"{rev}:wmdagger_jax/aggregation/reproject.py"],
-                       check=True, capture_output=True, text=True).stdout
-  path = pathlib.Path(tempfile.mkdtemp()) / "reproject_old.py"
-  path.write_text(src)
+  """aggregation/reproject.py as it was at git revision rev (or in the file rev), imported under another
+  name."""
+  if pathlib.Path(rev).is_file():
+    path = pathlib.Path(rev)
+  else:
+    root = pathlib.Path(__file__).resolve().parents[1]
+    got = subprocess.run(["git", "-C", str(root), "show", f"{rev}:wmdagger_jax/aggregation/reproject.py"],
+                         capture_output=True, text=True)
+    if got.returncode:
+      raise SystemExit(f"--old {rev}: neither a file nor a revision git can show ({got.stderr.strip()})")
+    path = pathlib.Path(tempfile.mkdtemp()) / "reproject_old.py"
+    path.write_text(got.stdout)
   spec = importlib.util.spec_from_file_location("reproject_old", path)
   mod = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(mod)
