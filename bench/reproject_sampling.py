@@ -6,7 +6,7 @@ device, the host's CPUs, both revisions' times for the inpainted and the filled 
 and how far the outputs differ (the sampling's float rounding against OpenCV's).
   python bench/reproject_sampling.py RUN_DIR [N] [--views V] [--old REV_OR_FILE]   # default 4c5cf2d
 --old: a git revision, or the path of that revision's reproject.py (where the checkout has no .git, e.g. a
-copy made by `git show 4c5cf2d:wmdagger_jax/aggregation/reproject.py > bench/reproject_4c5cf2d.py`).
+copy made by `git show 4c5cf2d:wmdagger_jax/aggregation/reproject.py > reproject_4c5cf2d.py`).
 """
 import argparse
 import dataclasses
