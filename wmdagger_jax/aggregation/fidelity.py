@@ -306,7 +306,7 @@ def ground_truth(config, frames, true_frames, real, keep, wm_bundle, fig_dir, kn
                  reprojected=None, composited=None) -> dict:
   """filter.json's "ground_truth" for the clips' frames [N, 2k, H, W, 3], the simulator's
   true_frames, the real pivot frames [N, H, W, 3] and the filter's keep [N] (known, clip_objects: as
-  `evaluate_candidates` takes them; reprojected, composited: `fidelity_sources'`); writes the figures. Its
+  `evaluate_candidates` takes them; reprojected, composited: `fidelity_sources`'); writes the figures. Its
   "seconds" holds the wall seconds of the frame sources' fidelity ("sources", and its parts:
   `fidelity_sources`' seconds), the candidates' and the figures. The tokenizer's round trip of the true
   frames is made once, for the sources' table and the divergence threshold."""

@@ -7,8 +7,9 @@ is 0: `data.table_plane_z`), the point is projected into the source camera (`geo
 `geometry.project`, pinhole or fisheye) and the source image is sampled there (bilinear, on the device, in
 cv2.remap's convention). Pixels the source cannot supply are holes: rays that miss the plane (above the
 horizon), points outside the source image or behind it, and points the gripper hides in the source. Holes
-are filled by OpenCV's inpainting (Telea, on the host's CPUs). The gripper is fixed in the camera's frame, so its pixels (`gripper_mask`: those whose
-colour does not change over the demos' frames) are copied from the source as they are.
+are filled by OpenCV's inpainting (Telea, on the host's CPUs). The gripper is fixed in the camera's frame,
+so its pixels (`gripper_mask`: those whose colour does not change over the demos' frames) are copied from
+the source as they are.
 
 What it is for (RESULTS.md, 2026-12-24, twenty-second session): the corrective clips are pure
 translations of the camera over a nearly static scene, so their true frames are, up to parallax above the
@@ -116,8 +117,9 @@ def gather_views(images: np.ndarray, uvs: np.ndarray, valids: np.ndarray, keep: 
   """(uint8 [H, W, 3], bool hole [H, W]): one target view gathered from V source views, images [V, H, W, 3]
   with their maps uvs [V, H, W, 2] and valids [V, H, W] (`sample`): each pixel from the first view in
   which it is not a hole; hole marks the pixels no view sees (`fill_holes` finishes the frame)."""
+  keep = None if keep is None else np.asarray(keep, bool)
   out, hole = jax.device_get(_gather_batch(np.asarray(images)[None], np.asarray(uvs, np.float32)[None],
-                                           np.asarray(valids, bool)[None], None if keep is None else np.asarray(keep, bool)))
+                                           np.asarray(valids, bool)[None], keep))
   return np.array(out[0]), np.array(hole[0])
 
 
@@ -223,7 +225,8 @@ def reproject_clips(images: np.ndarray, src_actions: np.ndarray, actions: np.nda
         part = out[lo:lo + len(rows)]
         if fill_r is None:
           part[:] = gathered
-          list(pool.map(lambda i: part.__setitem__(i, _inpaint(gathered[i], hole[i])), holed))
+          for i, frame_i in zip(holed, pool.map(_inpaint, gathered[holed], hole[holed])):
+            part[i] = frame_i
         else:
           part[:] = np.where(hole[..., None], fill_r[rows], gathered)
         if keep is not None:
