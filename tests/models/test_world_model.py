@@ -36,8 +36,15 @@ def test_conditions_are_action2image_per_clip():
   acts = make_actions(3, 5)
   got = np.asarray(jax.jit(lambda a: conditions(spec, a, cam, he))(acts))
   for b in range(3):
-    ref = geometry.action2image(acts[b, 1], acts[b], cam, he, height=8, width=8)
-    np.testing.assert_allclose(got[b], np.asarray(ref), atol=1e-4)
+    ref = np.asarray(geometry.action2image(acts[b, 1], acts[b], cam, he, height=8, width=8))
+    np.testing.assert_allclose(got[b][..., :3], ref[..., :3], atol=1e-4)
+    np.testing.assert_allclose(got[b][..., 6:], ref[..., 6:], atol=1e-4)
+    # ΔD is the ray shift d_{t+i} - d_t over its length: the shift's float32 rounding (rays of length 1,
+    # a few 1e-8) divided by that length, which is 1e-4 rad and less at some pixels here, so its error
+    # bound grows as 1 / |shift| (jit and eager round differently, and by the host's vector width)
+    raw = np.asarray(geometry.action2image(acts[b, 1], acts[b], cam, he, height=8, width=8, shift="raw"))
+    length = np.linalg.norm(raw[..., 3:6], axis=-1, keepdims=True)
+    assert (np.abs(got[b][..., 3:6] - ref[..., 3:6]) <= 1e-4 + 5e-7 / np.maximum(length, 1e-12)).all()
   np.testing.assert_allclose(got[:, 1, ..., :6], 0.0, atol=1e-6)  # the anchor frame has no motion
 
 
