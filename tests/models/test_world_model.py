@@ -234,6 +234,10 @@ def test_psnr_ssim_against_bruteforce():
   pairs = zip(luma_all(xs).reshape(6, 16, 21), luma_all(ys).reshape(6, 16, 21))
   want = np.mean([_ssim_bruteforce(p, q) for p, q in pairs])
   np.testing.assert_allclose(float(ssim(xs / 255.0, ys / 255.0)), want, rtol=1e-4)
+  # the fidelity table's SSIM of uint8 frames (scaled to [0, 1] on the device): the same brute force
+  from wmdagger_jax.aggregation import fidelity
+  first = np.mean([_ssim_bruteforce(p, q) for p, q in zip(luma_all(xs[0]), luma_all(ys[0]))])
+  np.testing.assert_allclose(fidelity.frame_ssim(xs[0], ys[0]), first, rtol=1e-4)
   # an image smaller than the window: one window of its smaller side
   small_a, small_b = luma_all(xs[0, 0, :7, :9]), luma_all(ys[0, 0, :7, :9])
   np.testing.assert_allclose(float(ssim(xs[0, 0, :7, :9] / 255.0, ys[0, 0, :7, :9] / 255.0)),

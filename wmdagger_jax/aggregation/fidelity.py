@@ -110,15 +110,19 @@ def change_fidelity(sources: dict, true_frames, pivot_frames, frame_indices=None
   return out
 
 
+def frame_ssim(a, b) -> float:
+  """Mean SSIM (`world_model.ssim`) of uint8 frames a and b [N, H, W, 3]: sent to the device as they are
+  (a quarter of float32's bytes) and scaled to [0, 1] there."""
+  return float(ssim(jnp.asarray(a).astype(jnp.float32) / 255.0, jnp.asarray(b).astype(jnp.float32) / 255.0))
+
+
 def fidelity(frames, true_frames) -> dict:
   """Per frame index j = 1..2k: mean PSNR (dB) and SSIM of frames [N, 2k, H, W, 3] vs the simulator's
   true_frames (same shape); plus the means over the recovery phase j = k+1..2k (the frames D_virtual
   keeps) and over the deviation phase j = 1..k."""
   k = frames.shape[1] // 2
   ps = rollout.psnr(frames, true_frames)  # [N, 2k]
-  ss = np.asarray([float(ssim(jnp.asarray(frames[:, j], np.float32) / 255.0,
-                              jnp.asarray(true_frames[:, j], np.float32) / 255.0))
-                   for j in range(frames.shape[1])])
+  ss = np.asarray([frame_ssim(frames[:, j], true_frames[:, j]) for j in range(frames.shape[1])])
   return {"psnr_per_frame": ps.mean(0).round(3).tolist(), "ssim_per_frame": ss.round(4).tolist(),
           "terminal_psnr_mean": float(ps[:, -1].mean()), "recovery_psnr_mean": float(ps[:, k:].mean()),
           "recovery_ssim_mean": float(ss[k:].mean()), "deviation_psnr_mean": float(ps[:, :k].mean())}
@@ -131,8 +135,7 @@ def recovery_fidelity(frames, true_frames, pivot_frames=None, classes=None) -> d
   objects.ColourClasses, "objects": `objects.object_fidelity` of the recovery frames."""
   k = frames.shape[1] // 2
   ps = rollout.psnr(frames[:, k:], true_frames[:, k:])  # [N, k]
-  ss = [float(ssim(jnp.asarray(frames[:, j], np.float32) / 255.0,
-                   jnp.asarray(true_frames[:, j], np.float32) / 255.0)) for j in range(k, 2 * k)]
+  ss = [frame_ssim(frames[:, j], true_frames[:, j]) for j in range(k, 2 * k)]
   out = {"psnr_per_frame": [None] * k + ps.mean(0).round(3).tolist(),
          "ssim_per_frame": [None] * k + np.round(ss, 4).tolist(), "terminal_psnr_mean": float(ps[:, -1].mean()),
          "recovery_psnr_mean": float(ps.mean()), "recovery_ssim_mean": float(np.mean(ss))}
