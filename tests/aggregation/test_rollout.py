@@ -2,6 +2,7 @@
 virtual.py) end to end on the ray-cast plane scene (tests/helpers/synthetic_plane.py), where the exact
 renderer is both an oracle world model and the ground-truth simulator."""
 
+import concurrent.futures
 import json
 
 import cv2
@@ -420,6 +421,9 @@ def test_change_fidelity_measures_how_much_of_the_true_change_a_frame_carries():
   both = fidelity.change_fidelity({"half": half, "noisy": noisy}, true, m)  # blurred by default; one pass
   assert both["half"]["recovery_change_gain"] == pytest.approx(0.5, abs=1e-4)  # linear
   assert both["noisy"] == fidelity.change_fidelity({"noisy": noisy}, true, m)["noisy"]  # sources do not mix
+  with concurrent.futures.ThreadPoolExecutor(2) as pool:  # the sources scored side by side: the same figures
+    assert fidelity.change_fidelity({"half": half, "noisy": noisy, "still": noisy[:, 0]}, true, m, pool=pool) == \
+        fidelity.change_fidelity({"half": half, "noisy": noisy, "still": noisy[:, 0]}, true, m)
   still = noisy[:, 1]  # one frame a clip held at every j, given as [N, H, W, 3], blurred once: as its repeat
   assert fidelity.change_fidelity({"x": still}, true, m) == \
       fidelity.change_fidelity({"x": np.repeat(still[:, None], two_k, 1)}, true, m)

@@ -20,6 +20,7 @@ similarity at ranking them and its Spearman correlation with the terminal PSNR.
 
 from __future__ import annotations
 
+import concurrent.futures
 import pathlib
 import time
 
@@ -29,7 +30,7 @@ import numpy as np
 from flax import nnx
 from scipy import stats
 
-from wmdagger_jax import plots
+from wmdagger_jax import parallel, plots
 from wmdagger_jax.aggregation import filtering, objects, rollout
 from wmdagger_jax.models import dinov2
 from wmdagger_jax.models.world_model import ssim
@@ -61,7 +62,7 @@ def auroc(score, positive) -> float | None:
 
 
 def change_fidelity(sources: dict, true_frames, pivot_frames, frame_indices=None,
-                    sigma: float | None = None) -> dict:
+                    sigma: float | None = None, pool=None) -> dict:
   """How much of each frame's true change from the pivot frame I_m each source's frames carry, per
   frame index j (all of them, or `frame_indices`): with c = Î_j - I_m and t = I_j - I_m (the
   simulator's), all images first blurred by a Gaussian of `sigma` px (default H / 32: 2 px at 64 px;
@@ -75,7 +76,9 @@ def change_fidelity(sources: dict, true_frames, pivot_frames, frame_indices=None
   frame that stays near I_m scores well wherever the true change is small. sources {name: frames
   [N, 2k, H, W, 3] uint8, or [N, H, W, 3]: one frame a clip held at every j, blurred once (a copy of
   I_m)}, true_frames [N, 2k, H, W, 3], pivot_frames [N, H, W, 3]; the truth and the pivots are blurred
-  once for all sources, one frame index at a time. Returns {name: entries}."""
+  once for all sources, one frame index at a time. pool: a concurrent.futures executor the sources of a
+  frame index are scored on (OpenCV's blur and numpy's sums release the GIL; each source's figures are
+  its own, the same with or without it). Returns {name: entries}."""
   import cv2  # lazy, as the data readers' (its import is slow)
   two_k = true_frames.shape[1]
   k = two_k // 2
@@ -83,16 +86,19 @@ def change_fidelity(sources: dict, true_frames, pivot_frames, frame_indices=None
   sigma = true_frames.shape[2] / 32 if sigma is None else float(sigma)
   blur = lambda x: np.asarray(x, np.float32) if sigma <= 0 else np.stack(  # noqa: E731
       [cv2.GaussianBlur(np.asarray(f, np.float32), (0, 0), sigma) for f in x])
+  run = map if pool is None else pool.map
   m = blur(pivot_frames).reshape(len(pivot_frames), -1)
   acc = {name: {"gain": {}, "cos": {}, "num": 0.0, "den": 0.0, "cs": []} for name in sources}
-  held = {name: blur(f).reshape(len(m), -1) - m for name, f in sources.items() if np.ndim(f) == 4}
+  fixed = [name for name, f in sources.items() if np.ndim(f) == 4]
+  held = dict(zip(fixed, run(lambda name: blur(sources[name]).reshape(len(m), -1) - m, fixed)))
   for j in js:
     t = blur(true_frames[:, j]).reshape(len(m), -1) - m
     tt = (t * t).sum(1, dtype=np.float64)
     moved = tt > 0
-    for name, frames in sources.items():
+
+    def score(name, j=j, t=t, tt=tt, moved=moved):  # one source at frame index j: only acc[name] changes
       a = acc[name]
-      c = held[name] if name in held else blur(frames[:, j]).reshape(len(m), -1) - m
+      c = held[name] if name in held else blur(sources[name][:, j]).reshape(len(m), -1) - m
       dot, cc = (c * t).sum(1, dtype=np.float64), (c * c).sum(1, dtype=np.float64)
       a["gain"][j] = float(dot.sum() / tt.sum()) if tt.sum() > 0 else None
       cj = dot[moved] / np.sqrt(np.maximum(tt[moved] * cc[moved], 1e-12))
@@ -100,6 +106,8 @@ def change_fidelity(sources: dict, true_frames, pivot_frames, frame_indices=None
       if j >= k:
         a["num"], a["den"] = a["num"] + dot.sum(), a["den"] + tt.sum()
         a["cs"].append(cj)
+
+    list(run(score, sources))
   per = lambda d: [None if d.get(j) is None else round(d[j], 4) for j in range(two_k)]  # noqa: E731
   out = {}
   for name, a in acc.items():
@@ -180,17 +188,23 @@ def fidelity_sources(frames, true_frames, pivot_frames, wm_bundle=None, batch: i
     lap("tokenizer_round_trip")
   if tokenizer_frames is not None:
     sources["tokenizer"] = tokenizer_frames
-  out = {name: fidelity(f, true_frames) for name, f in sources.items()}
-  lap("psnr_ssim")
-  change = change_fidelity({**sources, "copy_pivot": pivot_frames}, true_frames, pivot_frames)
-  out = {name: {**out[name], **change[name]} for name in sources}
-  lap("change")
-  if classes is not None:
-    k = true_frames.shape[1] // 2
-    truth_labels = objects.label_map(true_frames[:, k:], classes)
-    for name, f in sources.items():
-      out[name]["objects"] = objects.object_fidelity(f[:, k:], true_frames[:, k:], classes, truth_labels=truth_labels)
-    lap("objects")
+  names = list(sources)
+  # the sources are scored side by side on the host's CPUs (numpy, OpenCV and JAX release the GIL); each
+  # source's figures are computed as they would be alone
+  with concurrent.futures.ThreadPoolExecutor(max_workers=min(len(names), parallel.host_cpus())) as pool:
+    out = dict(zip(names, pool.map(lambda name: fidelity(sources[name], true_frames), names)))
+    lap("psnr_ssim")
+    change = change_fidelity({**sources, "copy_pivot": pivot_frames}, true_frames, pivot_frames, pool=pool)
+    out = {name: {**out[name], **change[name]} for name in names}
+    lap("change")
+    if classes is not None:
+      k = true_frames.shape[1] // 2
+      truth_labels = objects.label_map(true_frames[:, k:], classes)
+      found = pool.map(lambda name: objects.object_fidelity(sources[name][:, k:], true_frames[:, k:], classes,
+                                                            truth_labels=truth_labels), names)
+      for name, objs in zip(names, found):
+        out[name]["objects"] = objs
+      lap("objects")
   return out
 
 
