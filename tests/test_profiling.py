@@ -105,7 +105,9 @@ def test_profile_of_a_cpu_program_sums_the_raw_trace(tmp_path):
   def f(x, w):
     return jnp.tanh(x @ w @ w).sum() + jax.nn.logsumexp(x, axis=-1).sum()
 
-  x, w = jnp.ones((384, 384)), jnp.full((384, 384), 1e-3)
+  # [128, 1024] @ [1024, 1024]: the products are 0.83 of the time unloaded (at [384, 384] they were 0.55-0.65
+  # against the suite's -O0 elementwise code, and 0.39 once on a loaded CI host)
+  x, w = jnp.ones((128, 1024)), jnp.full((1024, 1024), 1e-3)
   compiled = jax.jit(jax.grad(f)).lower(x, w).compile()
   s = profiling.profile(compiled, lambda: compiled(x, w), steps=3, trace_dir=str(tmp_path))
   # brute force: every complete event of this module that names an HLO op, summed by hand
@@ -115,7 +117,7 @@ def test_profile_of_a_cpu_program_sums_the_raw_trace(tmp_path):
   insts = profiling.parse_hlo(compiled.as_text())
   total = sum(e["dur"] for e in mine if profiling.classify(e["args"]["hlo_op"], insts) != "control")
   assert s["counted_ms_per_step"] == pytest.approx(total / 1e3 / 3)
-  assert s["share"]["matmul"] > 0.5  # three 384^3 products forward, more backward, against cheap elementwise work
+  assert s["share"]["matmul"] > 0.5  # the products forward and backward, against cheap elementwise work
   assert sum(s["share"].values()) == pytest.approx(1.0)
   assert 0.0 < s["busy_fraction"] <= 1.0
 
