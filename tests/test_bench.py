@@ -36,13 +36,14 @@ def test_bench_policy_command_prints_its_figures(capsys):
 @pytest.mark.slow
 def test_bench_sim_dinov2_synthesis_commands_run(capsys, tmp_path):
   """The other benchmark commands at CPU sizes (MJX and ViT-S compiles: slow on a CPU), the synthesis
-  one with the simulator's replay, and the world model's train step with its profile."""
+  one with the simulator's replay and the reprojection, and the world model's train step with its profile."""
   sim = bench.main(["sim", "--envs", "2", "--steps", "3", "--image", "16"])[0]
   assert sim["env_steps_per_s"] > 0 and sim["envs"] == 2
   dino = bench.main(["dinov2", "--batch", "2", "--dtype", "float32", "bfloat16"])
   assert [d["dtype"] for d in dino] == ["float32", "bfloat16"] and all(d["images_per_s"] > 0 for d in dino)
-  out = bench.main(["synthesis", "--config", "push:tiny", "--num_clips", "8", "--replay"])
+  out = bench.main(["synthesis", "--config", "push:tiny", "--num_clips", "8", "--replay", "--reproject"])
   assert out and json.dumps(out) and out["replay_s"] > 0 and out["replay_batch"] == 8
+  assert out["reproject_filled_frames_per_s"] > 0 and out["reproject_inpainted_and_filled_s"] > 0
   capsys.readouterr()
   bench.main(["world_model", "--size", "tiny", "--skip-sample", "--steps", "1", "--profile", str(tmp_path),
               "--profile-steps", "1"])

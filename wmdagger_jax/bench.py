@@ -2,7 +2,8 @@
 
   python -m wmdagger_jax.bench world_model --size tiny|gpu [--image-size 64] [--attention-impl cudnn|xla,jax]
                                            [--profile DIR]
-  python -m wmdagger_jax.bench synthesis   --config push:gpu --num_clips 1500   (synthesis + filter)
+  python -m wmdagger_jax.bench synthesis   --config push:gpu --num_clips 1500 [--replay] [--reproject]
+                                           (synthesis + filter; the sim's replay, the reprojection)
   python -m wmdagger_jax.bench sim         --task push --envs 1024 4096 --image 64 --steps 50 [--no-palm-contacts]
   python -m wmdagger_jax.bench policy      --config push:gpu [--batch 256]
   python -m wmdagger_jax.bench dinov2      [--batch 256] [--dtype bfloat16] [--attention-impl auto,xla]
@@ -19,7 +20,8 @@ valid actions.
          GPU command buffers are turned off first, so that the trace shows each kernel.
   sample: generated frames/s of WorldModel.rollout for B clips x 2k frames (VAE encode of the context,
          ray maps, Euler steps, VAE decode: the synthesis stage's call).
-synthesis: aggregation/benchmark.py (plan, world-model rollout, filter encoders) for a config.
+synthesis: aggregation/benchmark.py (plan, world-model rollout, filter encoders; the simulator's replay and
+  the filter stage's reprojection when asked) for a config.
 sim: env-steps/s of the MJX scene with the eye-in-hand JAX renderer, the scripted expert acting.
 policy: latency of one action chunk at batch 1 (jitted, warm: median and 99th percentile of single
   calls) and chunks/s at --batch, for the config's policy with random weights; with --episodes > 0 also

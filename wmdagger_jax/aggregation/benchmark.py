@@ -2,13 +2,17 @@
 minute on one H100). Weights do not change the compute, so the world model and DINOv2 ViT-S/14 are
 randomly initialised and the demos are random-walk poses with noise images of the config's size.
 
-  python -m wmdagger_jax.aggregation.benchmark --config push:gpu --num_clips 1500 [--replay] [--out t.json]
+  python -m wmdagger_jax.aggregation.benchmark --config push:gpu --num_clips 1500 [--replay] [--reproject]
+                                                [--out t.json]
 
 Prints (and writes) JSON: seconds for planning, world-model rollout (first batch = compile, then the
 rest), and embedding + filtering with each encoder (dinov2 ViT-S at 224 px, tokenizer, pixels). With
 --replay also the synthesize stage's simulator replay of the clips' 2k actions (the ground truth,
 rollout.make_replay on the config's MJX scene from freshly reset states): its first batch (the
-compilation) and the rest, so that the stage's two parts can be compared.
+compilation) and the rest, so that the stage's two parts can be compared. With --reproject also the
+filter stage's reprojection of the pivot frames to the clips' poses (aggregation/reproject.py, through
+the plane z = 0 below the random-walk cameras): inpainted and with the world model's frames in the holes
+in one pass (the filter stage's call), and the filled frames alone (a composite method's call).
 """
 
 from __future__ import annotations
@@ -70,6 +74,24 @@ def time_replay(config, actions) -> dict:
           "replay_clips_per_s": round(n / sec, 1)}
 
 
+def time_reproject(demos, plan, frames, camera, hand_eye) -> dict:
+  """Seconds of `reproject.reprojected_pivots` for the plan's clips (demos: fake_demos' episodes, given the
+  camera and hand-eye transform here): with fills=(None, frames), the inpainted and the composited frames in
+  one pass, and with fills=(frames,), each after a compiling call on two clips; frames/s of each."""
+  from wmdagger_jax.aggregation import reproject  # lazy: OpenCV
+  demos = [{**d, "camera": geometry.camera_to_dict(camera), "hand_eye": np.asarray(hand_eye, np.float32)}
+           for d in demos]
+  out, n_frames = {}, int(np.prod(frames.shape[:2]))
+  for name, fills in (("reproject_inpainted_and_filled", (None, frames)), ("reproject_filled", (frames,))):
+    two = tuple(None if f is None else f[:2] for f in fills)
+    reproject.reprojected_pivots(demos, plan.take(np.arange(2)), fills=two)  # compiles
+    t0 = time.time()
+    reproject.reprojected_pivots(demos, plan, fills=fills)
+    sec = time.time() - t0
+    out[f"{name}_s"], out[f"{name}_frames_per_s"] = round(sec, 2), round(n_frames / sec, 1)
+  return out
+
+
 def _block(x):
   return jax.block_until_ready(x)
 
@@ -79,6 +101,7 @@ def main(argv=None) -> dict:
   ap.add_argument("--config", default="push:gpu")
   ap.add_argument("--num_clips", type=int, default=1500)
   ap.add_argument("--replay", action="store_true", help="also time the simulator replay (needs mujoco / mjx)")
+  ap.add_argument("--reproject", action="store_true", help="also time the filter stage's reprojection of I_m")
   ap.add_argument("--out", default="")
   args = ap.parse_args(argv)
   config = wm_configs.load(args.config)
@@ -98,7 +121,8 @@ def main(argv=None) -> dict:
   wm = wm_lib.WorldModel(spec, tok.LatentStats.identity(spec.tokenizer.latent_channels), np.ones(7))
   params = jax.jit(wm.init_params)(jax.random.key(1))
   K = np.array([[w, 0, w / 2], [0, w, h / 2], [0, 0, 1]], np.float32)
-  roll = rollout.BatchedRollout(wm, params, geometry.pinhole(K, h, w), np.eye(4, dtype=np.float32),
+  camera = geometry.pinhole(K, h, w)
+  roll = rollout.BatchedRollout(wm, params, camera, np.eye(4, dtype=np.float32),
                                 batch_size=s.batch_size, num_steps=config.world_model.sample_steps,
                                 sampler=config.world_model.sampler)
   ctx = rollout.context_frames(demos, plan.episode, plan.pivot, p)
@@ -129,6 +153,8 @@ def main(argv=None) -> dict:
   res["total_synthesis_plus_dinov2_filter_s"] = round(res["plan_s"] + res["wm_rollout_s"] + res["filter_dinov2_s"], 2)
   if args.replay:
     res.update(time_replay(config, plan.actions))
+  if args.reproject:
+    res.update(time_reproject(demos, plan, frames, camera, np.eye(4, dtype=np.float32)))
   print(json.dumps(res))  # one line, as every `python -m wmdagger_jax.bench` figure
   if args.out:
     workdir.write_json(args.out, res)
