@@ -132,17 +132,22 @@ def _inpaint(image: np.ndarray, hole: np.ndarray, radius: float = INPAINT_RADIUS
 
 
 def fill_holes(gathered: np.ndarray, hole: np.ndarray, first: np.ndarray, keep: np.ndarray | None = None,
-               inpaint_radius: float = INPAINT_RADIUS, fill: np.ndarray | None = None) -> np.ndarray:
-  """uint8 [H, W, 3]: `gather_views`' frame with its holes inpainted (or, with fill [H, W, 3], taken from
-  fill) and the `keep` pixels copied from the first view's image `first` [H, W, 3]; gathered is not
-  modified, so one gathering can be finished with several fills."""
-  out = np.array(gathered)
-  if fill is not None:
-    out[hole] = np.asarray(fill)[hole]
+               inpaint_radius: float = INPAINT_RADIUS, fill: np.ndarray | None = None, pool=None) -> np.ndarray:
+  """uint8 [B, H, W, 3]: `gather_views`' frames gathered [B, H, W, 3] with their holes [B, H, W] inpainted
+  (each frame that has one; on the threads of `pool`, a concurrent.futures executor, when given: OpenCV
+  releases the GIL) or, with fill [B, H, W, 3], taken from fill, and the `keep` pixels copied from the
+  first views' images `first` [B, H, W, 3]; gathered is not modified, so one gathering can be finished
+  with several fills."""
+  if fill is None:
+    out = np.array(gathered)
+    holed = np.flatnonzero(hole.any(axis=(1, 2)))
+    run = map if pool is None else pool.map
+    for i, frame in zip(holed, run(lambda g, h: _inpaint(g, h, inpaint_radius), gathered[holed], hole[holed])):
+      out[i] = frame
   else:
-    out = _inpaint(out, hole, inpaint_radius)
+    out = np.where(hole[..., None], np.asarray(fill), gathered)
   if keep is not None:
-    out[keep] = first[keep]
+    out[:, keep] = first[:, keep]
   return out
 
 
@@ -153,7 +158,8 @@ def warp_views(images: np.ndarray, uvs: np.ndarray, valids: np.ndarray, keep: np
   view sees inpainted (or, with fill [H, W, 3], taken from fill), and the `keep` pixels copied from the
   first view (`gather_views`, then `fill_holes`)."""
   out, hole = gather_views(images, uvs, valids, keep)
-  return fill_holes(out, hole, images[0], keep, inpaint_radius, fill)
+  fill = None if fill is None else np.asarray(fill)[None]
+  return fill_holes(out[None], hole[None], np.asarray(images)[:1], keep, inpaint_radius, fill)[0]
 
 
 def warp(image: np.ndarray, uv: np.ndarray, valid: np.ndarray, keep: np.ndarray | None = None,
@@ -220,17 +226,10 @@ def reproject_clips(images: np.ndarray, src_actions: np.ndarray, actions: np.nda
       order = np.concatenate([np.zeros((len(rows), 1), np.int64), 1 + np.argsort(dist, axis=-1, kind="stable")], 1)
       uv, valid = maps(np.take_along_axis(src_T[src], order[..., None, None], axis=1), dst_T[rows])
       gathered, hole = jax.device_get(_gather_batch(images[src[:, None], order], uv, valid, keep))
-      holed = np.flatnonzero(hole.any(axis=(1, 2)))
+      first = images[src, 0]
       for out, fill_r in zip(outs, fill_rows):
-        part = out[lo:lo + len(rows)]
-        if fill_r is None:
-          part[:] = gathered
-          for i, frame_i in zip(holed, pool.map(_inpaint, gathered[holed], hole[holed])):
-            part[i] = frame_i
-        else:
-          part[:] = np.where(hole[..., None], fill_r[rows], gathered)
-        if keep is not None:
-          part[:, keep] = images[src, 0][:, keep]
+        out[lo:lo + len(rows)] = fill_holes(gathered, hole, first, keep, fill=None if fill_r is None else fill_r[rows],
+                                            pool=pool)
   outs = [out.reshape((n, t) + frame) for out in outs]
   return outs[0] if fills is None else tuple(outs)
 
