@@ -43,15 +43,13 @@ def main(argv=None) -> int:
   demos = RunDir(a.demos_workdir).expert_demos()
   keep = reproject.demos_gripper_mask(demos)
   camera, hand_eye = shared_camera(demos)
-
-  def reprojected(fill=None):
-    return reproject.reproject_clips(real, plan["pivot_action"][:n], plan["actions"][:n, k:], camera, hand_eye,
-                                     a.plane_z, keep, fill=fill)
-
   generated = {key[len("frames_"):]: fr[key] for key in fr.files
                if key.startswith("frames_") and key != "frames_simulator"}
-  sources = {"reproject": reprojected(), **generated}
-  sources.update({f"reproject_{name}": reprojected(fill=frames) for name, frames in generated.items()})
+  # one pass of the plane maps and the sampling: the holes inpainted, then filled by each generator's frames
+  inpainted, *filled = reproject.reproject_clips(real, plan["pivot_action"][:n], plan["actions"][:n, k:], camera,
+                                                 hand_eye, a.plane_z, keep, fills=(None, *generated.values()))
+  sources = {"reproject": inpainted, **generated}
+  sources.update({f"reproject_{name}": frames for name, frames in zip(generated, filled)})
   sources["copy_pivot"] = np.broadcast_to(real[:, None], sim.shape)
   classes = objects.task_colour_classes(a.task)
   out = {"clips": int(n), "recovery_frames": int(k), "gripper_pixels": float(keep.mean())}

@@ -4,7 +4,6 @@ frames stand in for the world model's: the cost does not depend on them). Prints
 and their ratio, and checks that the outputs are equal.
   python bench/reproject_fills.py RUN_DIR [N]    # e.g. a tiny run's workdir, 512
 """
-import dataclasses
 import os
 import platform
 import sys
@@ -20,12 +19,7 @@ from wmdagger_jax.data import rlds
 def main(run: str, n: int) -> None:
   demos = rlds.read_episodes(f"{run}/collect/demos")
   plan = Plan.load(f"{run}/synthesize/plan.npz")
-  reps = -(-n // len(plan))
-
-  def tile(x):  # the per-clip fields repeated to n clips; the plan's scalars as they are
-    return np.concatenate([x] * reps)[:n] if np.ndim(x) else x
-
-  plan = Plan(**{f.name: tile(getattr(plan, f.name)) for f in dataclasses.fields(plan)})
+  plan = plan.take(np.resize(np.arange(len(plan)), n))  # the clips repeated to n
   frames = np.random.default_rng(0).integers(0, 256, plan.actions.shape[:2] + demos[0]["image"].shape[1:],
                                              dtype=np.uint8)
   print(f"device: cpu {platform.processor() or platform.machine()}, {os.cpu_count()} cores; "
