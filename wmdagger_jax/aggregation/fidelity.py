@@ -224,11 +224,11 @@ def divergence_threshold(f, true_terminal, wm_bundle, batch: int = 256,
   true_terminal when the caller has it."""
   if f.divergence == "absolute":
     return float(f.divergence_psnr), None
-  wm, params = wm_bundle()
+  wm, _ = wm_bundle()
   if wm.spec.tokenizer.kind == "pixels":  # an exact round trip (100 dB): no ceiling to measure from
     return float(f.divergence_psnr), None
   if terminal_round_trip is None:
-    terminal_round_trip = wm.reconstruct(params, true_terminal, batch)
+    terminal_round_trip = round_trip(true_terminal, wm_bundle, batch)
   ceiling = float(rollout.psnr(terminal_round_trip, true_terminal).mean())
   return ceiling - float(f.divergence_margin_db), ceiling
 
