@@ -11,7 +11,10 @@ On disk, for a run directory DIR:
                          applied), written once the run's plan is accepted, before any stage runs.
   DIR/<stage>.partial/   while a stage runs; its files stay there if the run is interrupted, and the
                          stage resumes from them (e.g. training checkpoints) when re-run with the same
-                         config. `_started.json` records the fingerprint it was started with.
+                         config. `_started.json` records the fingerprint it was started with (and
+                         the config values and upstream fingerprints behind it). A per-method stage
+                         (policy, evaluate) also resumes when only eval.methods changed: its outputs
+                         are kept per method, each under the method's own fingerprint.
   DIR/<stage>/           once complete: the partial directory renamed atomically, with `_stage.json`
                          holding the fingerprint, the config values the stage depends on, a summary
                          and timings. A complete stage is skipped.
@@ -63,16 +66,22 @@ class StageSpec:
   fn: Callable[["StageContext"], dict]
   sections: tuple[str, ...]
   deps: tuple[str, ...]
+  # outputs kept per method of eval.methods, each recorded with pipeline.method_fingerprint (so an
+  # interrupted run resumes when only eval.methods changed: _methods_only_change)
+  per_method: bool = False
 
 
 _REGISTRY: dict[str, StageSpec] = {}
 
 
-def stage(name: str, *, sections: Iterable[str], deps: Iterable[str] = ()):
+def stage(name: str, *, sections: Iterable[str], deps: Iterable[str] = (), per_method: bool = False):
   """Registers `fn(ctx) -> summary dict` as pipeline stage `name`.
 
   sections: config sections (and top-level keys, e.g. "seed") whose values the outputs depend on.
   deps: upstream stages whose outputs this stage reads (`ctx.input_dir(dep)`).
+  per_method: the stage keeps its outputs per method of eval.methods, each marked with the method's
+    `method_fingerprint` and taken as done only under it; an interrupted run of it then resumes when
+    only eval.methods changed, keeping the methods it finished.
   """
   if name not in wm_config.STAGES:
     raise ValueError(f"unknown stage {name!r}; the pipeline's stages are {wm_config.STAGES}")
@@ -82,7 +91,7 @@ def stage(name: str, *, sections: Iterable[str], deps: Iterable[str] = ()):
       raise ValueError(f"stage {name!r} cannot depend on {d!r}, which runs after it")
 
   def register(fn):
-    _REGISTRY[name] = StageSpec(name, fn, tuple(sections), deps)
+    _REGISTRY[name] = StageSpec(name, fn, tuple(sections), deps, per_method)
     return fn
 
   return register
@@ -252,14 +261,42 @@ def _changed_why(workdir, name, spec, status, config, fps) -> str:
           f"edited or damaged. --config.run.rerun={name} rebuilds the stage")
 
 
-def _plan(config, workdir: pathlib.Path, specs, fps) -> tuple[dict[str, str], set[str]]:
-  """{stage: "run" | "skipped" | "not built" | "blocked" | "not selected"} and the stages whose
-  partial directory is discarded before they run; StageError (before any work) for a changed config,
-  a damaged record or a directory the pipeline did not write."""
+def _method_fingerprints(config, name: str, specs: dict[str, StageSpec]) -> dict[str, str]:
+  """{method: method_fingerprint} of a per-method stage for every method of config's eval.methods."""
+  return {m: method_fingerprint(config, name, m, specs) for m in wm_config.methods(config)}
+
+
+def _methods_only_change(spec: StageSpec, started: dict, config, fps: dict, specs: dict) -> list[str] | None:
+  """For an interrupted run of a per-method stage started with another fingerprint: the changed keys
+  if the run can resume, else None. It can when eval.methods is the only key of the stage's sections
+  that changed, the seed and every upstream stage that is not per method are the same, the start
+  record matches itself, and each method in both lists keeps its method_fingerprint: the outputs the
+  run finished are each marked with that fingerprint, so the stage keeps those of the methods still
+  listed (and takes no output as done under another)."""
+  old, dep_fps, old_methods = started.get("config"), started.get("dep_fingerprints"), started.get("method_fingerprints")
+  if not spec.per_method or not all(isinstance(v, dict) for v in (old, dep_fps, old_methods)):
+    return None  # not per method, or a start record written before these fields were kept
+  if started.get("seed") != config.seed or _fingerprint(spec.name, started["seed"], old, dep_fps) != started["fingerprint"]:
+    return None  # another seed; or the record was edited or damaged, so it is not trusted
+  if any(dep_fps.get(d) != fps[d] for d in spec.deps if not specs[d].per_method):
+    return None
+  changed = _diff(old, _section_values(config, spec))
+  if not changed or not all(c.startswith("eval.methods: ") for c in changed):
+    return None
+  now = _method_fingerprints(config, spec.name, specs)
+  return changed if all(now[m] == old_methods[m] for m in now.keys() & old_methods.keys()) else None
+
+
+def _plan(config, workdir: pathlib.Path, specs, fps) -> tuple[dict[str, str], set[str], set[str]]:
+  """{stage: "run" | "skipped" | "not built" | "blocked" | "not selected"}, the stages whose partial
+  directory is discarded before they run, and the per-method stages that resume an interrupted run
+  started with other eval.methods (_methods_only_change); StageError (before any work) for a changed
+  config, a damaged record or a directory the pipeline did not write."""
   selected = wm_config.selected_stages(config)
   rerun = set(wm_config.rerun_stages(config))
   plan: dict[str, str] = {}
   discard: set[str] = set()
+  retarget: set[str] = set()
   for name in wm_config.STAGES:
     spec = specs.get(name)
     if name not in selected:
@@ -300,11 +337,17 @@ def _plan(config, workdir: pathlib.Path, specs, fps) -> tuple[dict[str, str], se
     if started is None and name not in discard:
       wm_workdir.refuse_foreign(partial, STARTED, "is not an interrupted run of this pipeline")
     elif started is not None and started["fingerprint"] != fps[name]:
-      if not replace:
+      if name not in rerun and _methods_only_change(spec, started, config, fps, specs):
+        retarget.add(name)  # resumed: the methods it finished are kept
+      elif not replace:
+        old = started.get("config")
+        changed = _diff(old, _section_values(config, spec)) if isinstance(old, dict) else []
         raise StageError(
-            f"stage {name!r} has an interrupted run in {partial} started with a different config. "
-            f"Use --config.run.overwrite=True to discard it, or re-run with the config it was started with.")
-      discard.add(name)
+            f"stage {name!r} has an interrupted run in {partial} started with a different config"
+            + (":\n    " + "\n    ".join(changed) + "\n" if changed else ". ")
+            + "Use --config.run.overwrite=True to discard it, or re-run with the config it was started with.")
+      else:
+        discard.add(name)
     plan[name] = "run"
   for name in wm_config.STAGES:
     if plan[name] == "run":
@@ -312,7 +355,7 @@ def _plan(config, workdir: pathlib.Path, specs, fps) -> tuple[dict[str, str], se
       if missing:
         raise StageError(f"stage {name!r} needs {missing}, which are not complete in {workdir}; "
                          f"select them too (--config.run.stages) or run them first.")
-  return plan, discard
+  return plan, discard, retarget
 
 
 def run(config, workdir: str | os.PathLike | None = None, *, echo: Callable[[str], None] = print,
@@ -341,7 +384,7 @@ def run(config, workdir: str | os.PathLike | None = None, *, echo: Callable[[str
     except OSError as e:
       read_only = e
   try:
-    plan, discard = _plan(config, workdir, specs, fps)
+    plan, discard, retarget = _plan(config, workdir, specs, fps)
     todo = [n for n, s in plan.items() if s == "run"]
     if read_only is not None and todo:
       raise StageError(f"{workdir} is not writable ({read_only.strerror or read_only}) and stages "
@@ -374,7 +417,7 @@ def run(config, workdir: str | os.PathLike | None = None, *, echo: Callable[[str
         if stage_status(workdir, d) is None:
           raise StageError(f"stage {name!r} needs {d!r}, which did not complete")
       _run_stage(specs[name], config, workdir, fps, logger, is_main, echo, discard=name in discard,
-                 rerun=name in wm_config.rerun_stages(config))
+                 rerun=name in wm_config.rerun_stages(config), retarget=name in retarget, specs=specs)
       results[name] = "done"
   finally:
     logger.close()
@@ -398,7 +441,8 @@ def _open_compilation_cache(config, workdir: pathlib.Path, echo) -> None:
 
 
 def _run_stage(spec: StageSpec, config, workdir: pathlib.Path, fps: dict, logger, is_main: bool, echo, *,
-               discard: bool = False, rerun: bool = False) -> None:
+               discard: bool = False, rerun: bool = False, retarget: bool = False,
+               specs: dict[str, StageSpec] | None = None) -> None:
   from wmdagger_jax import profiling  # lazy: JAX, which the command line imports this module without
   fp = fps[spec.name]
   final = workdir / spec.name
@@ -409,9 +453,20 @@ def _run_stage(spec: StageSpec, config, workdir: pathlib.Path, fps: dict, logger
     if discard:  # only with run.overwrite / run.rerun (checked in _plan)
       wm_workdir.remove_tree(partial, STARTED)
     partial.mkdir(parents=True, exist_ok=True)
-    if not started.exists():
-      wm_workdir.write_json(started, {"stage": spec.name, "fingerprint": fp,
-                                  "started_at": datetime.datetime.now().isoformat(timespec="seconds")})
+    record = {"stage": spec.name, "fingerprint": fp, "config": _section_values(config, spec), "seed": config.seed,
+              "dep_fingerprints": {d: fps[d] for d in spec.deps},
+              "started_at": datetime.datetime.now().isoformat(timespec="seconds")}
+    if spec.per_method:
+      record["method_fingerprints"] = _method_fingerprints(config, spec.name, specs or registered_stages())
+    if retarget:  # an interrupted per-method run resumed with other eval.methods (_plan)
+      before = _started_record(workdir, spec.name)
+      echo(f"[{spec.name}] resuming the interrupted run started with eval.methods="
+           f"{wm_config.flatten(before['config']).get('eval.methods')!r}: the methods it finished are kept, "
+           f"now for eval.methods={config.eval.methods!r}")
+      wm_workdir.write_json(started, {**record, "started_at": before.get("started_at"),
+                                      "methods_changed_at": record["started_at"]})
+    elif not started.exists():
+      wm_workdir.write_json(started, record)
   # a run killed between writing the completion record and the rename: only the rename is left
   done = wm_workdir.read_record(partial / MARKER, what=f"the completion record of stage {spec.name!r}",
                                 fix=f"Remove {partial / MARKER}; the stage then finishes again.")

@@ -9,9 +9,10 @@ alone, so every method meets the same episodes. Success rates get Wilson 95% int
 
 Outputs (out_dir):
   results.json            {"num_episodes", "seed", "methods": {m: {"success": [bool], "length": [int]}}}
-  methods/<m>.json        the same per method as soon as it is done (resume after an interrupt), with
-                          its reuse_key: re-run with another eval.methods (run.overwrite=True), a
-                          method evaluated before with the same policy and episodes is copied, not re-run
+  methods/<m>.json        the same per method as soon as it is done (resume after an interrupt, also
+                          with other eval.methods), with its reuse_key, under which alone it counts as
+                          done: re-run with another eval.methods (run.overwrite=True), a method
+                          evaluated before with the same policy and episodes is copied, not re-run
   videos/<m>_<i>.mp4|gif  the first `eval.num_videos` episodes of each method
 """
 
@@ -77,8 +78,9 @@ def evaluate_methods(config, policy_dir, out_dir, harness: Callable, *, methods=
       clips = [c.name for c in (reuse_dir / rundir.VIDEOS).glob(f"{m}_*") if re.fullmatch(rf"{re.escape(m)}_\d+", c.stem)]
       pipeline.link_outputs(reuse_dir, out_dir, [*(f"{rundir.VIDEOS}/{c}" for c in clips),
                                                  f"{rundir.EVAL_METHODS_DIR}/{m}.json"])
-    if done.exists():
-      results[m] = {k: v for k, v in json.loads(done.read_text()).items() if k != "reuse_key"}
+    record = json.loads(done.read_text()) if done.exists() else None
+    if record is not None and (key is None or record.get("reuse_key") == key):  # done with this policy
+      results[m] = {k: v for k, v in record.items() if k != "reuse_key"}
       continue
     if not (policy_dir / m / policy_lib.META_FILE).exists():
       raise FileNotFoundError(f"no trained policy for method {m!r} in {policy_dir / m}: the policy stage "
@@ -106,7 +108,7 @@ def evaluate_methods(config, policy_dir, out_dir, harness: Callable, *, methods=
   return full
 
 
-@pipeline.stage("evaluate", sections=("seed", "sim", "data", "policy", "eval"), deps=("policy",))
+@pipeline.stage("evaluate", sections=("seed", "sim", "data", "policy", "eval"), deps=("policy",), per_method=True)
 def run(ctx) -> dict:
   harness = sim_harness(ctx.config, progress=ctx.progress)  # a bar over each method's episode batches
   res = evaluate_methods(ctx.config, ctx.input_dir("policy"), ctx.out_dir, harness,

@@ -10,9 +10,10 @@ leaves their fingerprint unchanged, so only what differs is recomputed.
 Outputs: out_dir/<method>/ (training/policy.py's layout: policy.json, params/, ckpt/), what a
 method writes besides (`Method.outputs`, variants/<method>/), out_dir/methods.json. A method whose
 directory already holds policy.json is complete (resume); otherwise its training resumes from its
-checkpoint. Re-run with another eval.methods (and run.overwrite=True), the stage links every method
-the last complete run trained with the same inputs (policy.json's `reuse_key`:
-pipeline.method_fingerprint) and trains only the others.
+checkpoint; an interrupted run resumed with another eval.methods keeps the methods it finished that
+are still listed (a per-method stage: pipeline.py). Re-run with another eval.methods once complete (and
+run.overwrite=True), the stage links every method the last complete run trained with the same inputs
+(policy.json's `reuse_key`: pipeline.method_fingerprint) and trains only the others.
 """
 
 from __future__ import annotations
@@ -89,6 +90,10 @@ def train_methods(ctx, names) -> dict:
     reused = not (mdir / policy_lib.META_FILE).exists() and _reusable(ctx, method, key)
     if (mdir / policy_lib.META_FILE).exists():  # completed before an interrupt, or reused
       meta = json.loads((mdir / policy_lib.META_FILE).read_text())
+      if meta.get("reuse_key") != key:  # the pipeline resumes a run only where every listed method's key holds
+        raise pipeline.StageError(
+            f"{mdir} holds a policy of method {name!r} trained with other inputs (reuse_key "
+            f"{meta.get('reuse_key')!r}, this run's {key!r}): re-run with --config.run.rerun={ctx.name}")
       out[name] = {**meta.get("data", {}), **meta["summary"], **({"reused": True} if reused else {})}
       continue
     t0 = time.time()
@@ -113,7 +118,8 @@ def train_methods(ctx, names) -> dict:
   return out
 
 
-@pipeline.stage("policy", sections=("seed", "sim", "data", "policy", "eval.methods"), deps=("collect", "synthesize", "filter"))
+@pipeline.stage("policy", sections=("seed", "sim", "data", "policy", "eval.methods"), deps=("collect", "synthesize", "filter"),
+                per_method=True)
 def run(ctx) -> dict:
   per_method = train_methods(ctx, wm_config.methods(ctx.config))
   ctx.write_json(rundir.METHODS_JSON, per_method)
