@@ -225,8 +225,9 @@ def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it(
   """eval.objects, world_model.context_noise, world_model.target, policy.image_roundtrip,
   tokenizer.kind, filter.groups, filter.phase_bins, data.demo_selection, synthesis.guidance,
   synthesis.recovery_frames, synthesis.draws, data.play_object_fraction, data.table_plane_z and
-  world_model.reproject_condition and filter.reproject_views (added after runs existed; inert 'same', 0,
-  'frame', False, 'vae', 'none', 4, 'first', 0, 'rollout', 1, 0.6, 0, False and 1): a config
+  world_model.reproject_condition, filter.reproject_views and policy.ablation_ground_truth (added after
+  runs existed; inert 'same', 0, 'frame', False, 'vae', 'none', 4, 'first', 0, 'rollout', 1, 0.6, 0, False,
+  1 and True): a config
   without them, as an earlier run's, and one with them at those values fingerprint every stage alike,
   the saved section omits it, and another value changes only the stages from the first that reads the
   key on (eval.objects: evaluate; policy.image_roundtrip: policy; synthesis.guidance: synthesize;
@@ -240,7 +241,8 @@ def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it(
                                            "data.demo_selection": "first", "synthesis.guidance": 0.0,
                                            "synthesis.recovery_frames": "rollout", "synthesis.draws": 1,
                                            "data.play_object_fraction": 0.6, "data.table_plane_z": 0.0,
-                                           "world_model.reproject_condition": False, "filter.reproject_views": 1}
+                                           "world_model.reproject_condition": False, "filter.reproject_views": 1,
+                                           "policy.ablation_ground_truth": True}
   assert cfg.eval.objects == "same" and cfg.world_model.context_noise == 0.0 and cfg.world_model.target == "frame"
   before = cfg.copy_and_resolve_references()
   before.unlock()
@@ -260,6 +262,7 @@ def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it(
   del before.data["table_plane_z"]
   del before.world_model["reproject_condition"]
   del before.filter["reproject_views"]
+  del before.policy["ablation_ground_truth"]
   assert "objects" not in before.eval and "context_noise" not in before.world_model
   assert pipeline.fingerprints(before, specs) == pipeline.fingerprints(cfg, specs)
   assert "objects" not in pipeline._section_values(cfg, specs["evaluate"])["eval"]
@@ -268,9 +271,9 @@ def test_a_key_at_its_inert_value_keeps_the_fingerprints_of_runs_made_before_it(
   a, b = pipeline.fingerprints(cfg, specs), pipeline.fingerprints(unseen, specs)
   assert {s for s in a if a[s] != b[s]} == {"evaluate", "report"}
   assert pipeline._section_values(unseen, specs["evaluate"])["eval"]["objects"] == "unseen"
-  for key in ("image_roundtrip", "roundtrip_augment"):
+  for key, value in (("image_roundtrip", True), ("roundtrip_augment", True), ("ablation_ground_truth", False)):
     rt = cfg.copy_and_resolve_references()
-    rt.policy[key] = True
+    rt.policy[key] = value
     a, b = pipeline.fingerprints(cfg, specs), pipeline.fingerprints(rt, specs)
     assert {s for s in a if a[s] != b[s]} == {"policy", "evaluate", "report"}
   assert "data.demo_selection" not in pipeline._section_values(cfg, specs["collect"])

@@ -94,3 +94,32 @@ def test_the_phase_filter_row_recomputes_only_the_filter():
   specs = pipeline.registered_stages()
   a, b = pipeline.fingerprints(cfg, specs), pipeline.fingerprints(var, specs)
   assert all(a[s] == b[s] for s in policy_stage.SHARED_STAGES) and a["filter"] != b["filter"]
+
+
+def test_ablations_without_the_replay_change_only_what_they_recompute():
+  """policy.ablation_ground_truth=False: w/o Dir.'s and w/o Play's nested runs, which synthesise their own
+  clips, do so without the simulator's replay and keep every other key of the run's config; the phase
+  filter's, which links the run's synthesize stage, keeps the replay (and so the link); at the default
+  each nested run replays as the run does."""
+  from wmdagger_jax import pipeline
+  from wmdagger_jax.stages import policy as policy_stage
+  cfg = wm_config.base_config("push", "tiny")
+  specs = pipeline.registered_stages()
+  off = cfg.copy_and_resolve_references()
+  off.policy.ablation_ground_truth = False
+  run_fps = pipeline.fingerprints(off, specs)
+  for name in ("wm_dagger_no_dir", "wm_dagger_no_play", "wm_dagger_phase_filter"):
+    method = methods.get(name)
+    assert policy_stage.variant_config(cfg, method).synthesis.ground_truth  # the default: as the run
+    var = policy_stage.variant_config(off, method)
+    wm_config.validate_config(var)
+    recomputes = pipeline.fingerprints(policy_stage.variant_config(cfg, method), specs)["synthesize"] != \
+        pipeline.fingerprints(cfg, specs)["synthesize"]
+    assert var.synthesis.ground_truth == (not recomputes), name
+    assert recomputes == (name != "wm_dagger_phase_filter")
+    flat, want = wm_config.flatten(var.to_dict()), wm_config.flatten(off.to_dict())
+    changed = {k for k in flat if flat[k] != want[k]}
+    assert changed == set(method.overrides) | ({"synthesis.ground_truth"} if recomputes else set()) | \
+        {"run.stages"}, (name, changed)
+    fps = pipeline.fingerprints(var, specs)
+    assert all(fps[s] == run_fps[s] for s in ("collect", "tokenizer")), name  # still linked from the run

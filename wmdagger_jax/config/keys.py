@@ -251,6 +251,13 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
           "round trip, so that the decoder's look is no cue only the synthesised recovery data carries; "
           "acting sees the raw frames (a departure from the paper; exclusive with image_roundtrip)",
           inert=False),
+        K("ablation_ground_truth", True, r.boolean,
+          "the nested runs the ablations are built from (methods with config overrides: w/o Play, w/o Dir.; "
+          "stages/policy.py) replay the simulator for their fidelity diagnostics when synthesis.ground_truth "
+          "does for the run; False leaves the replay out of those that synthesise their own clips: their "
+          "frames, filter and training sets are the same, their synthesize and filter summaries lack the "
+          "ground-truth figures, and each costs about 110 s less on a GPU (the replay and the filter's "
+          "comparisons)", inert=True),
         K("encoder_channels", (32, 64, 128, 256), r.int_tuple, tiny=(16, 32, 64, 64)),
         K("hidden_size", 512, r.positive_int, tiny=256),
         K("steps", 3000, r.positive_int, tiny=600),

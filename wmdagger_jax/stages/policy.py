@@ -36,12 +36,18 @@ def variant_dir(out_dir, method: str) -> pathlib.Path:
 
 
 def variant_config(config, method: methods.Method):
-  """The config of `method`'s nested run: `config` with `method.overrides`, running collect..filter."""
+  """The config of `method`'s nested run: `config` with `method.overrides`, running collect..filter;
+  with policy.ablation_ground_truth off, a nested run that synthesises its own clips does so without
+  the simulator's replay (synthesis.ground_truth)."""
   cfg = config.copy_and_resolve_references()
   cfg.unlock()
   for key, value in method.overrides.items():
     sec, name = key.split(".")
     cfg[sec][name] = value
+  if not config.policy.ablation_ground_truth:  # only where the nested run synthesises its own clips:
+    specs = pipeline.registered_stages()       # one that links the run's keeps the run's replay
+    if pipeline.fingerprints(cfg, specs).get("synthesize") != pipeline.fingerprints(config, specs).get("synthesize"):
+      cfg.synthesis.ground_truth = False
   cfg.run.stages = "collect,tokenizer,world_model,synthesize,filter"
   cfg.run.overwrite, cfg.run.rerun = False, ""
   cfg.lock()
