@@ -39,6 +39,9 @@ echo "rc=$rc wall=$(( $(date +%s) - start ))s" | tee -a "$OUT/train.log"
 tail -c 6000 "$OUT/train.err"
 snapshot
 ls -la "$OUT/run.tgz"
+# the persistent compilation cache this machine holds now (entries, size): what carrying it to a fresh
+# machine of the same card would save is the stages' `compile` seconds
+echo "compilation cache: $(ls "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null | wc -l) entries, $(du -sh "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null | cut -f1)"
 for f in "$W"/*/_stage.json; do python -c "
 import json,sys; d=json.load(open('$f')); print('$f'.split('/')[-2], round(d.get('seconds',0),1), 'compile', json.dumps(d.get('compile',{})), json.dumps(d.get('summary',{}))[:600])"; done
 exit $rc  # the pipeline's status (124: stopped at SECONDS; run again to resume)
