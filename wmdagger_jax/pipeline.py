@@ -241,7 +241,7 @@ def _is_main_process() -> bool:
     return True
 
 
-def _changed_why(workdir, name, spec, status, config, fps) -> str:
+def changed_why(workdir, name, spec, status, config, fps) -> str:
   """Why a complete stage's fingerprint differs from this config's: the changed keys, the upstream
   stages re-run since, or a record that no longer matches itself."""
   changed = _diff(status["config"], _section_values(config, spec))
@@ -324,7 +324,7 @@ def _plan(config, workdir: pathlib.Path, specs, fps) -> tuple[dict[str, str], se
     if status is not None and status["fingerprint"] != fps[name] and not replace:
       raise StageError(
           f"stage {name!r} in {workdir} was completed with a different config:\n    "
-          f"{_changed_why(workdir, name, spec, status, config, fps)}\n"
+          f"{changed_why(workdir, name, spec, status, config, fps)}\n"
           f"Use another --workdir, or --config.run.overwrite=True to replace its outputs.")
     partial = workdir / f"{name}.partial"
     try:
