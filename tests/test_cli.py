@@ -138,7 +138,7 @@ def test_packaged_sweeps_resolve_their_base():
       sw = wm_configs.load(f"{name}:{variant}", sweep=True)
       short = wm_configs.load(f"{name.split('/')[1]}:{variant}", sweep=True)  # "push_demos" finds sweeps/push_demos
       assert sw.to_dict() == short.to_dict()
-      got, workdir, want_help = sweep.parse_sweep_args(["--sweep", f"{name}:{variant}", "--workdir", "/tmp/w"])
+      got, workdir, want_help, *_ = sweep.parse_sweep_args(["--sweep", f"{name}:{variant}", "--workdir", "/tmp/w"])
       assert got.to_dict() == sw.to_dict() and workdir == "/tmp/w" and not want_help
       base = sweep.base_config(sw)
       assert base.to_dict() == wm_configs.load(f"{sw.base}:{variant}").to_dict()

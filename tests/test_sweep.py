@@ -78,7 +78,8 @@ def test_command_line_overrides_hold_in_every_cell_and_the_swept_key_is_refused(
   from wmdagger_jax import cli
   args = ["--sweep", "sweeps/push_demos:tiny", "--config.world_model.condition=plucker",
           "--config.world_model.reproject_condition", "--config.policy.steps=77"]
-  sw, workdir, _ = sweep.parse_sweep_args(args)
+  sw, workdir, _, points, report_only = sweep.parse_sweep_args(args)
+  assert points is None and report_only is False
   assert workdir is None
   for point in sw.points:
     cell = wm_config.flatten(sweep.cell_config(sw, point))
@@ -95,3 +96,113 @@ def test_command_line_overrides_hold_in_every_cell_and_the_swept_key_is_refused(
     sweep.parse_sweep_args(["--sweep", "sweeps/push_demos:tiny", "--config.policy.stepz=3"])
   with pytest.raises(cli.UsageError, match="expected an integer|expected int"):
     sweep.parse_sweep_args(["--sweep", "sweeps/push_demos:tiny", "--config.policy.steps=many"])
+
+
+# ----------------------------------------------------------------------------------------------------
+# Cells run apart (--points) and assembled later (--report-only)
+
+
+def _evaluated_run(d, cfg, wins: dict, n: int = 8):
+  """d as the pipeline leaves an evaluated run of cfg: evaluate's completion record (the fingerprint cfg
+  gives it), evaluate/results.json with `wins[m]` of n episodes solved, and the report stage's report.json."""
+  import json
+  from wmdagger_jax import pipeline, rundir, workdir
+  from wmdagger_jax import report as wm_report
+  specs = pipeline.registered_stages()
+  fps = pipeline.fingerprints(cfg, specs)
+  workdir.write_json(d / "evaluate" / pipeline.MARKER, {
+      "stage": "evaluate", "fingerprint": fps["evaluate"], "seed": cfg.seed,
+      "config": pipeline._section_values(cfg, specs["evaluate"]), "dep_fingerprints": {"policy": fps["policy"]}})
+  (d / "evaluate" / rundir.RESULTS_JSON).write_text(json.dumps({"num_episodes": n, "seed": cfg.eval.seed, "methods": {
+      m: {"success": [i < wins[m] for i in range(n)], "length": [10] * n} for m in cfg.eval.methods.split(",")}}))
+  rep = wm_report.build_report(cfg, d, d / "report")
+  wm_report.write_report(rep, d / "report")
+  wm_report.copy_to_workdir(rep, d)
+
+
+def _row(md: str, label: str) -> list[str]:
+  line = next(ln for ln in md.splitlines() if ln.startswith(f"| {label} |"))
+  return [c.strip() for c in line.split("|")[2:-1]]
+
+
+def test_points_runs_only_the_cells_named_and_unknown_points_are_refused(tmp_path, monkeypatch):
+  from wmdagger_jax import cli
+  seen = []
+  monkeypatch.setattr(sweep.pipeline, "run", lambda cfg, d, **kw: seen.append(d) or {})
+  sw = wm_configs.load("sweeps/push_demos:tiny", sweep=True)
+  assert sweep.select_points(sw, "5,1") == [1, 5]  # the sweep's order
+  sweep.run_sweep(sw, tmp_path, points=[3], echo=lambda m: None)
+  assert seen == [sweep.cell_dir(tmp_path, "demos", 3)]
+  args = sweep.parse_sweep_args(["--sweep", "sweeps/tasks:tiny", "--points", "insert,fold"])
+  assert args.points == [p for p in args.sweep.points if p in ("insert", "fold")] and len(args.points) == 2
+  with pytest.raises(cli.UsageError, match=r"unknown point\(s\) 2; the sweep's demos points are 1, 3, 5"):
+    sweep.parse_sweep_args(["--sweep", "sweeps/push_demos:tiny", "--points=1,2"])
+  with pytest.raises(cli.UsageError, match="drop --points"):
+    sweep.parse_sweep_args(["--sweep", "sweeps/push_demos:tiny", "--points=1", "--report-only"])
+
+
+def test_report_only_assembles_the_cells_run_elsewhere_and_marks_the_rest_not_run(tmp_path):
+  """Cells 1 and 5 of the tiny demos sweep, evaluated apart (as copies of runs made on other machines):
+  the table has their Wilson intervals, cell 3 reads "not run", and the report's methods are cell 5's,
+  the cell whose config is the base run's (push tiny has 5 demos)."""
+  from wmdagger_jax import stats
+  sw = wm_configs.load("sweeps/push_demos:tiny", sweep=True)
+  assert sweep.base_config(sw).data.num_demos == 5
+  for point, wins in ((1, {"bc": 2, "wm_dagger": 6}), (5, {"bc": 4, "wm_dagger": 7})):
+    _evaluated_run(sweep.cell_dir(tmp_path, "demos", point), sweep.cell_config(sw, point), wins)
+  msgs = []
+  rep = sweep.write_sweep_report(sw, tmp_path, echo=msgs.append)
+  assert rep is not None and "not run: 3" in msgs[-1]
+  assert rep["methods"]["wm_dagger"]["successes"] == 7 and rep["sweep_points"] == {"demos": [1, 3, 5]}
+  md = (tmp_path / "report.md").read_text()
+  md = md[md.index("**Success (%) vs"):]  # the sweep's table
+  # the paper's 10 and 20 shots are columns too, blank: the tiny sweep does not plan them
+  assert _row(md, "Method") == ["1-shot", "3-shot", "5-shot", "10-shot", "20-shot"]
+  lo, hi = stats.wilson_interval(6, 8)
+  assert _row(md, "Standard BC") == ["25.0 " + f"[{100 * stats.wilson_interval(2, 8)[0]:.1f}, "
+                                         f"{100 * stats.wilson_interval(2, 8)[1]:.1f}]", "not run",
+                                         "50.0 " + f"[{100 * stats.wilson_interval(4, 8)[0]:.1f}, "
+                                         f"{100 * stats.wilson_interval(4, 8)[1]:.1f}]", "", ""]
+  assert _row(md, "WM-DAgger (ours)")[0] == f"75.0 [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+
+def test_report_only_refuses_a_cell_of_another_config_before_writing(tmp_path):
+  sw = wm_configs.load("sweeps/push_demos:tiny", sweep=True)
+  _evaluated_run(sweep.cell_dir(tmp_path, "demos", 5), sweep.cell_config(sw, 5), {"bc": 4, "wm_dagger": 7})
+  other = sweep.with_overrides(sweep.cell_config(sw, 1), {"eval.num_episodes": 99})
+  _evaluated_run(sweep.cell_dir(tmp_path, "demos", 1), other, {"bc": 1, "wm_dagger": 2})
+  stray = sweep.cell_dir(tmp_path, "demos", 3)
+  stray.mkdir(parents=True)
+  (stray / "report.json").write_text("{}")
+  with pytest.raises(sweep.pipeline.StageError) as e:
+    sweep.write_sweep_report(sw, tmp_path, echo=lambda m: None)
+  assert "2 cell(s)" in str(e.value) and "eval.num_episodes: 99 -> " in str(e.value)
+  assert "no completed evaluate stage" in str(e.value)
+  assert not (tmp_path / "report.json").exists()
+
+
+def test_the_base_run_may_list_other_methods_but_not_other_settings(tmp_path):
+  """WORKDIR's own evaluated run is the report's base when it is the base config but for eval.methods
+  (e.g. the whole main table); one of another config keeps its own report and no table is written."""
+  sw = wm_configs.load("sweeps/push_demos:tiny", sweep=True)
+  _evaluated_run(sweep.cell_dir(tmp_path, "demos", 1), sweep.cell_config(sw, 1), {"bc": 2, "wm_dagger": 6})
+  base = sweep.with_overrides(sweep.base_config(sw), {"eval.methods": "bc,wm_dagger,oracle_wm"})
+  _evaluated_run(tmp_path, base, {"bc": 3, "wm_dagger": 5, "oracle_wm": 8})
+  rep = sweep.write_sweep_report(sw, tmp_path, echo=lambda m: None)
+  assert set(rep["methods"]) == {"bc", "wm_dagger", "oracle_wm"}
+  assert "not run" in (tmp_path / "report.md").read_text()
+  elsewhere = tmp_path / "other"
+  _evaluated_run(sweep.cell_dir(elsewhere, "demos", 1), sweep.cell_config(sw, 1), {"bc": 2, "wm_dagger": 6})
+  _evaluated_run(elsewhere, sweep.with_overrides(sweep.base_config(sw), {"policy.steps": 777}), {"bc": 1, "wm_dagger": 1})
+  before = (elsewhere / "report.json").read_text()
+  msgs = []
+  assert sweep.write_sweep_report(sw, elsewhere, echo=msgs.append) is None
+  assert "policy.steps" in msgs[-1] and (elsewhere / "report.json").read_text() == before
+
+
+def test_report_only_on_the_command_line(tmp_path, capsys):
+  sw = wm_configs.load("sweeps/push_demos:tiny", sweep=True)
+  argv = ["sweep", "--sweep", "sweeps/push_demos:tiny", "--workdir", str(tmp_path), "--report-only"]
+  assert sweep.main(argv) == 1 and "tables not written" in capsys.readouterr().out  # nothing evaluated yet
+  _evaluated_run(sweep.cell_dir(tmp_path, "demos", 5), sweep.cell_config(sw, 5), {"bc": 4, "wm_dagger": 7})
+  assert sweep.main(argv) == 0 and (tmp_path / "report.md").exists()

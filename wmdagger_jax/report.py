@@ -7,6 +7,8 @@ report.json:
    "methods": {method: {"success_rate", "ci95": [lo, hi], "successes", "n_episodes", "train": {...}}},
    "stages": {stage: summary of its _stage.json} (tokenizer, world_model, synthesize, filter, ...),
    "sweeps": {"demos" | "samples" | ...: {method: [{"x", "success_rate", "ci95", "n_episodes"}]}},
+   "sweep_points": {axis: [x]} (the points the sweep plans, written by `wmdagger_jax.sweep`: a planned
+                   point without a cell is "not run" in the table; absent in a run's own report),
    "paired": {"reference": "bc", "methods": {method: stats.paired_comparison(method, reference)}}
              (every method evaluated on the same episodes as the reference; {} without the reference),
    "videos": {"rollouts": {method: [relpath]}, "synthesis": [relpath]}}
@@ -93,20 +95,23 @@ def success_table(methods: dict, order: Iterable[str], title: str, paper: tuple[
   return out + (["", _paper_note(setting)] if with_paper else []) + [""]  # a blank line ends the table
 
 
-def sweep_table(axis: str, sweep: dict, paper: tuple[dict, str] = ({}, "")) -> list[str]:
+def sweep_table(axis: str, sweep: dict, paper: tuple[dict, str] = ({}, ""), planned: Sequence = ()) -> list[str]:
   """Methods as rows, the sweep's x values as columns (the paper's Table 1 / Table 2 layout); paper:
   ({method: {x: %}}, setting) of paper.sweep_reference: under each method the paper reports, a row of
-  its numbers, over the union of both x values (a blank cell: not run, or not reported)."""
+  its numbers, over the union of both x values; planned: the sweep's points, each a column whose
+  missing cells read "not run" (any other blank cell: not reported)."""
   ref, setting = paper
   ref = {m: v for m, v in ref.items() if m in sweep}
-  xs = sorted({p["x"] for pts in sweep.values() for p in pts} | {x for v in ref.values() for x in v},
+  planned = set(planned)
+  xs = sorted({p["x"] for pts in sweep.values() for p in pts} | {x for v in ref.values() for x in v} | planned,
               key=lambda x: (isinstance(x, str), x))
   unit = {"demos": "-shot"}.get(axis, "")
   out = [f"**Success (%) vs {SWEEP_AXES.get(axis, axis).lower()}** (95% CI in brackets)", "",
          "| Method | " + " | ".join(f"{x}{unit}" for x in xs) + " |", "|---|" + "---:|" * len(xs)]
   for m, pts in sweep.items():
     by_x = {p["x"]: p for p in pts}
-    cells = [f"{_pct(by_x[x]['success_rate'])} {_ci(by_x[x])}" if x in by_x else "" for x in xs]
+    cells = [f"{_pct(by_x[x]['success_rate'])} {_ci(by_x[x])}" if x in by_x else "not run" if x in planned else ""
+             for x in xs]
     out.append(f"| {methods_registry.label(m)} | " + " | ".join(cells) + " |")
     if m in ref:
       out.append(f"| {methods_registry.label(m)}, paper | "
@@ -215,7 +220,7 @@ def render_markdown(report: dict, out_dir) -> str:
     if not sweep:
       continue
     sweep_ref = paper.sweep_reference(axis, task, objects)
-    lines += sweep_table(axis, sweep, paper=sweep_ref)
+    lines += sweep_table(axis, sweep, paper=sweep_ref, planned=(report.get("sweep_points") or {}).get(axis, ()))
     if all(isinstance(p["x"], (int, float)) for pts in sweep.values() for p in pts):
       rel = pathlib.Path("plots") / f"success_vs_{axis}.png"
       plots.plot_sweep(axis, sweep, out_dir / rel, xlabel=SWEEP_AXES.get(axis, axis), label=methods_registry.label,
@@ -257,16 +262,19 @@ def write_report(report: dict, out_dir) -> tuple[pathlib.Path, pathlib.Path]:
 # Building report.json from a run directory
 
 
-def load_sweeps(root) -> dict:
+def load_sweeps(root, only: dict | None = None) -> dict:
   """{axis: {method: [{"x", "success_rate", "ci95", "n_episodes"}]}} from
-  DIR/sweeps/<axis>/<x>/report.json (x a number, or a name for categorical sweeps)."""
+  DIR/sweeps/<axis>/<x>/report.json (x a number, or a name for categorical sweeps); only ({axis: [x]}):
+  of those axes, only these cells (the ones a sweep checked)."""
   out = {}
   root = pathlib.Path(root) / "sweeps"
   if not root.exists():
     return out
+  only = {a: {str(x) for x in xs} for a, xs in (only or {}).items()}
   for axis_dir in sorted(p for p in root.iterdir() if p.is_dir()):
     sweep: dict[str, list] = {}
-    for cell in sorted(p for p in axis_dir.iterdir() if (p / "report.json").exists()):
+    for cell in sorted(p for p in axis_dir.iterdir() if (p / "report.json").exists()
+                       and (axis_dir.name not in only or p.name in only[axis_dir.name])):
       try:
         x = float(cell.name)
         x = int(x) if x.is_integer() else x
@@ -367,9 +375,12 @@ def paired_table(paired: dict) -> list[str]:
   return lines + [""]
 
 
-def build_report(config, root, out_dir, log_clip=None) -> dict:
+def build_report(config, root, out_dir, log_clip=None, *, sweeps_root=None, sweep_points=None,
+                 sweep_cells=None) -> dict:
   """The report.json dict of the run directory `root` (videos/figures copied under out_dir);
-  log_clip(i, frames) receives each synthesised-vs-true clip."""
+  log_clip(i, frames) receives each synthesised-vs-true clip. The sweep tables come from
+  sweeps_root/sweeps/ (default root's; sweep_cells: load_sweeps' `only`); sweep_points ({axis: [x]},
+  the sweep's plan) is kept as "sweep_points" when given."""
   run, out_dir = RunDir(root), pathlib.Path(out_dir)
   results, train = run.results(), run.policy_facts()
   methods = {}
@@ -386,7 +397,8 @@ def build_report(config, root, out_dir, log_clip=None) -> dict:
           "num_demos": int(config.data.num_demos), "objects": wm_config.eval_objects(config),
           "num_episodes": results.get("num_episodes"), "eval_seed": results.get("seed"),
           "methods": methods, "paired": paired_section(results), "stages": stages, "fidelity": load_fidelity(run),
-          "sweeps": load_sweeps(run.root), "videos": videos}
+          "sweeps": load_sweeps(run.root if sweeps_root is None else sweeps_root, only=sweep_cells), "videos": videos,
+          **({"sweep_points": {a: list(v) for a, v in sweep_points.items()}} if sweep_points else {})}
 
 
 def copy_to_workdir(rep: dict, root, md_dir=None) -> None:
