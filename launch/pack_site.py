@@ -43,6 +43,7 @@ def pack(wheel_dir: str | pathlib.Path, archive: str | pathlib.Path) -> list[str
     for w in wheels:
       with zipfile.ZipFile(w) as z:
         z.extractall(site)
+    archive.parent.mkdir(parents=True, exist_ok=True)  # e.g. build/, absent in a fresh clone
     part = archive.with_name(archive.name + ".part")
     with tarfile.open(part, "w:xz") as tar:
       for p in sorted(site.iterdir()):

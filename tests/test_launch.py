@@ -44,7 +44,7 @@ def test_pack_site_unpacks_every_wheel_into_one_archive(tmp_path):
   b = {"pkg_b/sub/mod.py": "B = 2\n", "pkg_b-2.0.dist-info/RECORD": "", "top.py": "x = 3\n"}
   _wheel(wheels / "pkg_a-1.0-py3-none-any.whl", a)
   _wheel(wheels / "pkg_b-2.0-py3-none-any.whl", b)
-  out = tmp_path / "site.tar.xz"
+  out = tmp_path / "build" / "site.tar.xz"  # its folder made as it is written
   run = lambda *args: subprocess.run(["python3", str(script), *map(str, args)], capture_output=True, text=True, timeout=60)  # noqa: E731
   r = run(wheels, out)
   assert r.returncode == 0 and "2 wheels" in r.stdout, r.stderr
@@ -59,6 +59,6 @@ def test_pack_site_unpacks_every_wheel_into_one_archive(tmp_path):
   (wheels / "pkg_c-1.0-py3-none-any.whl").write_text("not a zip")
   r = run(wheels, out)
   assert r.returncode == 2 and "is not a wheel" in r.stderr
-  assert out.read_bytes() == before and not list(tmp_path.glob("*.part"))
+  assert out.read_bytes() == before and not list(out.parent.glob("*.part"))
   r = run(tmp_path / "empty_nowhere", out)
   assert r.returncode == 2 and "is not a folder of wheels" in r.stderr
