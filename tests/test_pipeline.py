@@ -347,4 +347,6 @@ def test_a_stage_record_counts_what_the_stage_compiled(tmp_path):
   pipeline.run(cfg, tmp_path, specs=specs, echo=lines.append)
   rec = json.loads((tmp_path / "collect" / "_stage.json").read_text())
   assert rec["compile"]["programs"] == 2 and rec["compile"]["compile_seconds"] > 0
-  assert any(l.startswith("[collect] done") and "2 programs" in l for l in lines), lines
+  assert any(l.startswith("[collect] done") and "2 programs" in l and "most in jit(<lambda>): 2 for" in l
+             for l in lines), lines
+  assert rec["compile"]["slowest"][0]["fun"] == "jit(<lambda>)" and rec["compile"]["slowest"][0]["programs"] == 2

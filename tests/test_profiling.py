@@ -197,6 +197,10 @@ def test_compile_stats_counts_each_new_program_once_nested_and_from_the_cache(tm
     with profiling.compile_stats() as inner:
       f(np.ones((6, 6), np.float32)).block_until_ready()
   assert outer.summary()["programs"] == 4 and inner.summary()["programs"] == 1
+  # per function: the lambda's four programs, named as JAX names the jitted function
+  (top,) = [e for e in outer.summary()["slowest"] if e["programs"] == 4]
+  assert "lambda" in top["fun"] and 0 < top["seconds"] <= outer.summary()["compile_seconds"] + 0.01
+  assert sum(e["programs"] for e in outer.summary()["slowest"]) == 4
   assert outer.summary()["compile_seconds"] >= inner.summary()["compile_seconds"] > 0
   with profiling.compile_stats() as after:  # listeners gone: the closed blocks no longer count
     f(np.ones((7, 7), np.float32)).block_until_ready()

@@ -503,8 +503,11 @@ def _run_stage(spec: StageSpec, config, workdir: pathlib.Path, fps: dict, logger
   logger.event(spec.name, "done", seconds=round(seconds, 2), compile=compiled, summary=summary)
   # CPU seconds of this process (all its threads): on a shared machine the wall time says more about
   # the other jobs than about the stage
+  top = (compiled.get("slowest") or [None])[0]
   compiling = (f", compiling {compiled['compile_seconds']:.1f}s: {compiled['programs']} programs, "
-               f"{compiled['cache_hits']} from the cache") if compiled.get("programs") else ""
+               f"{compiled['cache_hits']} from the cache"
+               + (f"; most in {top['fun']}: {top['programs']} for {top['seconds']:.1f}s" if top else "")) \
+      if compiled.get("programs") else ""
   echo(f"[{spec.name}] done in {seconds:.1f}s (cpu {cpu_seconds:.1f}s{compiling}): "
        f"{json.dumps(summary, default=wm_workdir.json_default)[:300]}")
 

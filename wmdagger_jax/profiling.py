@@ -294,8 +294,11 @@ class compile_stats:
   blocks'). After the block `stats.summary()` is {"compile_seconds": XLA's compile time, a program
   loaded from the persistent cache counted with its load time; "trace_seconds": tracing and lowering to
   MLIR; "programs": programs compiled or loaded; "cache_hits" / "cache_misses": the persistent
-  cache's answers (0 / 0 when none is configured); "cache_saved_seconds": compile time the hits saved},
-  or {} where this JAX lacks `jax.monitoring`'s listener API.
+  cache's answers (0 / 0 when none is configured); "cache_saved_seconds": compile time the hits saved;
+  "slowest": the jitted functions that took the most compile time, [{"fun": JAX's name for it, e.g.
+  "jit(step)", "programs": how many programs it compiled (one per new shape or static argument),
+  "seconds"}], at most TOP_FUNCTIONS of them, where JAX names the function in its event}, or {} where
+  this JAX lacks `jax.monitoring`'s listener API.
   The pipeline writes it into each stage's completion record (`compile`), so a stage's fixed cost
   shows beside its wall time."""
 
@@ -304,12 +307,18 @@ class compile_stats:
     self._lock = threading.Lock()
     self.compile_seconds = self.trace_seconds = self.cache_saved_seconds = 0.0
     self.programs = self.cache_hits = self.cache_misses = 0
+    self.by_function: dict[str, list] = {}  # fun_name -> [programs, seconds]
 
-  def _on_duration(self, event: str, duration: float, *_, **__):  # JAX's (event, duration, **metadata)
+  def _on_duration(self, event: str, duration: float, *_, **metadata):  # JAX's (event, duration, **metadata)
     with self._lock:
       if event == _COMPILE_EVENT:
         self.compile_seconds += duration
         self.programs += 1
+        name = metadata.get("fun_name")
+        if name:
+          entry = self.by_function.setdefault(str(name), [0, 0.0])
+          entry[0] += 1
+          entry[1] += duration
       elif event in _TRACE_EVENTS:
         self.trace_seconds += duration
       elif event == _SAVED_EVENT:
@@ -322,6 +331,7 @@ class compile_stats:
       elif event == _MISS_EVENT:
         self.cache_misses += 1
 
+  TOP_FUNCTIONS = 8
   _API = ("register_event_duration_secs_listener", "register_event_listener",
           "unregister_event_duration_listener", "unregister_event_listener")
 
@@ -346,4 +356,6 @@ class compile_stats:
     with self._lock:
       return {"compile_seconds": round(self.compile_seconds, 2), "trace_seconds": round(self.trace_seconds, 2),
               "programs": self.programs, "cache_hits": self.cache_hits, "cache_misses": self.cache_misses,
-              "cache_saved_seconds": round(self.cache_saved_seconds, 2)}
+              "cache_saved_seconds": round(self.cache_saved_seconds, 2),
+              "slowest": [{"fun": f, "programs": n, "seconds": round(t, 2)} for f, (n, t) in
+                          sorted(self.by_function.items(), key=lambda kv: -kv[1][1])[:self.TOP_FUNCTIONS]]}
