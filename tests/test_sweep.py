@@ -181,7 +181,7 @@ def test_report_only_refuses_a_cell_of_another_config_before_writing(tmp_path):
   assert not (tmp_path / "report.json").exists()
 
 
-def test_the_base_run_may_list_other_methods_but_not_other_settings(tmp_path):
+def test_the_base_run_may_list_other_methods_but_not_other_settings(tmp_path, monkeypatch):
   """WORKDIR's own evaluated run is the report's base when it is the base config but for eval.methods
   (e.g. the whole main table); one of another config keeps its own report and no table is written."""
   sw = wm_configs.load("sweeps/push_demos:tiny", sweep=True)
@@ -191,6 +191,14 @@ def test_the_base_run_may_list_other_methods_but_not_other_settings(tmp_path):
   rep = sweep.write_sweep_report(sw, tmp_path, echo=lambda m: None)
   assert set(rep["methods"]) == {"bc", "wm_dagger", "oracle_wm"}
   assert "not run" in (tmp_path / "report.md").read_text()
+  # a stale cell beside the one a job runs: the job ends normally, the table is not rewritten
+  stale = sweep.cell_dir(tmp_path, "demos", 3)
+  _evaluated_run(stale, sweep.with_overrides(sweep.cell_config(sw, 3), {"eval.num_episodes": 99}), {"bc": 1, "wm_dagger": 1})
+  before, msgs = (tmp_path / "report.json").read_text(), []
+  monkeypatch.setattr(sweep.pipeline, "run", lambda cfg, d, **kw: {})
+  sweep.run_sweep(sw, tmp_path, points=[1], echo=msgs.append)
+  assert "tables not written" in msgs[-1] and "eval.num_episodes" in msgs[-1]
+  assert (tmp_path / "report.json").read_text() == before
   elsewhere = tmp_path / "other"
   _evaluated_run(sweep.cell_dir(elsewhere, "demos", 1), sweep.cell_config(sw, 1), {"bc": 2, "wm_dagger": 6})
   _evaluated_run(elsewhere, sweep.with_overrides(sweep.base_config(sw), {"policy.steps": 777}), {"bc": 1, "wm_dagger": 1})

@@ -105,7 +105,8 @@ def select_points(sweep, text: str) -> list:
 
 def run_sweep(sweep, workdir, *, points=None, echo=print, specs=None) -> dict:
   """Runs the cells of `sweep` (points: only these, default all; see the module docstring), then
-  write_sweep_report; returns {value: pipeline results}."""
+  write_sweep_report (a cell it refuses is reported through `echo`: the cells run are complete all the
+  same); returns {value: pipeline results}."""
   workdir = pathlib.Path(workdir)
   results, sources = {}, [workdir]
   for value in sweep.points if points is None else points:
@@ -119,7 +120,10 @@ def run_sweep(sweep, workdir, *, points=None, echo=print, specs=None) -> dict:
     echo(f"[sweep {sweep.axis}={value}] shared stages: {', '.join(linked) or 'none'}")
     results[value] = pipeline.run(cfg, d, specs=specs, echo=lambda m, v=value: echo(f"[{sweep.axis}={v}] {m}"))
     sources.append(d)
-  write_sweep_report(sweep, workdir, echo=echo, specs=specs)
+  try:
+    write_sweep_report(sweep, workdir, echo=echo, specs=specs)
+  except pipeline.StageError as e:  # another cell is stale: the cells run here are complete all the same
+    echo(f"[sweep {sweep.axis}] tables not written: {e}")
   return results
 
 
