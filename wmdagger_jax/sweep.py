@@ -293,8 +293,10 @@ def with_cli_overrides(sweep, base, flags):
 
 
 def main(argv: list[str] | None = None) -> int:
-  """`python -m wmdagger_jax.sweep --sweep NAME[:VARIANT] [--workdir DIR] [--config.KEY=VALUE ...]`; returns the exit status
-  (2 and one line on stderr for a usage or config error)."""
+  """`python -m wmdagger_jax.sweep --sweep NAME[:VARIANT] [--workdir DIR] [--points X,Y | --report-only]
+  [--config.KEY=VALUE ...]`; returns the exit status (2 and one line on stderr for a usage or config
+  error, or a cell --report-only refuses; 1 when --report-only finds no evaluated run of the base config
+  to write the tables beside)."""
   argv = sys.argv if argv is None else list(argv)
   try:
     sweep, workdir, want_help, points, report_only = parse_sweep_args(argv[1:])
