@@ -166,6 +166,18 @@ def test_report_only_assembles_the_cells_run_elsewhere_and_marks_the_rest_not_ru
   assert _row(md, "WM-DAgger (ours)")[0] == f"75.0 [{100 * lo:.1f}, {100 * hi:.1f}]"
 
 
+def test_only_the_main_process_of_a_multi_host_job_writes_the_tables(tmp_path, monkeypatch):
+  sw = wm_configs.load("sweeps/push_demos:tiny", sweep=True)
+  _evaluated_run(sweep.cell_dir(tmp_path, "demos", 5), sweep.cell_config(sw, 5), {"bc": 4, "wm_dagger": 7})
+  monkeypatch.setattr(sweep.parallel, "is_main_process", lambda: False)
+  rep = sweep.write_sweep_report(sw, tmp_path, echo=lambda m: None)
+  assert rep["methods"]["wm_dagger"]["successes"] == 7 and rep["sweep_points"] == {"demos": [1, 3, 5]}
+  assert not (tmp_path / "report.json").exists() and not (tmp_path / "report").exists()
+  monkeypatch.setattr(sweep.parallel, "is_main_process", lambda: True)
+  assert sweep.write_sweep_report(sw, tmp_path, echo=lambda m: None) == rep
+  assert (tmp_path / "report.json").exists()
+
+
 def test_report_only_refuses_a_cell_of_another_config_before_writing(tmp_path):
   sw = wm_configs.load("sweeps/push_demos:tiny", sweep=True)
   _evaluated_run(sweep.cell_dir(tmp_path, "demos", 5), sweep.cell_config(sw, 5), {"bc": 4, "wm_dagger": 7})

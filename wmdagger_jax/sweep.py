@@ -150,7 +150,8 @@ def _evaluated(config, run_dir, specs) -> bool | None:
 
 def write_sweep_report(sweep, workdir, *, echo=print, specs=None) -> dict | None:
   """WORKDIR/report.{json,md} with the tables of the sweep's evaluated cells (module docstring); returns
-  the report (None when there is no evaluated run of the base config to write it beside).
+  the report (None when there is no evaluated run of the base config to write it beside). Only the
+  main process of a multi-host job writes (the others return the same report).
   pipeline.StageError, before anything is written, when a cell holds a run of another config, or a
   report.json without its evaluation."""
   workdir = pathlib.Path(workdir)
@@ -192,6 +193,8 @@ def write_sweep_report(sweep, workdir, *, echo=print, specs=None) -> dict | None
     return None
   rep = wm_report.build_report(base_run_cfg if base_state else base_cfg, root, workdir / "report", sweeps_root=workdir,
                                sweep_points={sweep.axis: list(sweep.points)}, sweep_cells={sweep.axis: done})
+  if not parallel.is_main_process():  # a multi-host job: every process reads the cells, one writes the tables
+    return rep
   wm_report.write_report(rep, workdir / "report")
   wm_report.copy_to_workdir(rep, workdir)
   echo(f"[sweep {sweep.axis}] report: {workdir / 'report.md'} ({len(done)} of {len(sweep.points)} cells"
