@@ -98,6 +98,26 @@ def test_command_line_overrides_hold_in_every_cell_and_the_swept_key_is_refused(
     sweep.parse_sweep_args(["--sweep", "sweeps/push_demos:tiny", "--config.policy.steps=many"])
 
 
+def test_the_space_form_of_an_override_reads_as_the_run_command_reads_it():
+  """`--config.KEY VALUE` (absl's other form): the same cells as `--config.KEY=VALUE`, and the same base
+  values as `python -m wmdagger_jax.train` gives the same flags; after a boolean key the next word is not
+  its value (a bare boolean flag means true), as train refuses it."""
+  from wmdagger_jax import cli
+  flags_eq = ["--config.policy.steps=77", "--config.world_model.condition=plucker", "--config.world_model.reproject_condition"]
+  flags_sp = ["--config.policy.steps", "77", "--config.world_model.condition", "plucker", "--config.world_model.reproject_condition"]
+  sw_eq = sweep.parse_sweep_args(["--sweep", "sweeps/push_demos:tiny", *flags_eq]).sweep
+  sw_sp = sweep.parse_sweep_args(["--sweep", "sweeps/push_demos:tiny", *flags_sp, "--workdir", "w"]).sweep
+  assert wm_config.flatten(sw_sp.overrides) == wm_config.flatten(sw_eq.overrides)
+  run = wm_config.flatten(cli.parse_run_args(["--config", "push:tiny", *flags_sp]).config)
+  for key, value in wm_config.flatten(sw_sp.overrides).items():
+    if key != "eval.methods":  # the sweep file's own override
+      assert run[key] == value, key
+  with pytest.raises(cli.UsageError, match="unexpected argument 'yes'"):
+    sweep.parse_sweep_args(["--sweep", "sweeps/push_demos:tiny", "--config.world_model.reproject_condition", "yes"])
+  with pytest.raises(cli.UsageError, match="unexpected argument 'yes'"):
+    cli.parse_run_args(["--config", "push:tiny", "--config.world_model.reproject_condition", "yes"])
+
+
 # ----------------------------------------------------------------------------------------------------
 # Cells run apart (--points) and assembled later (--report-only)
 

@@ -206,7 +206,7 @@ def parse_run_args(args: list[str]) -> RunArgs:
       if name.startswith("--noconfig."):
         value = "false"
       elif value is None:
-        default = _lookup(config, key)
+        default = lookup(config, key)
         if not isinstance(default, bool) and takes_next:
           value, i = args[i + 1], i + 1
       apply_override(config, key, value)
@@ -240,7 +240,7 @@ def parse_run_args(args: list[str]) -> RunArgs:
   return out
 
 
-def _lookup(config, key: str):
+def lookup(config, key: str):
   """The current value at dotted `key`, or None where there is none (apply_override then names it)."""
   node = config
   for part in key.split("."):

@@ -212,7 +212,7 @@ class SweepArgs(NamedTuple):
 
 def parse_sweep_args(args: list[str]) -> SweepArgs:
   """SweepArgs of `--sweep SPEC [--workdir DIR] [--points X,Y] [--report-only] [--config.KEY=VALUE ...]`;
-  cli.UsageError (one line). Each --config.KEY=VALUE (typed by the base config's value, as
+  cli.UsageError (one line). Each --config.KEY=VALUE or --config.KEY VALUE (typed by the base config's value, as
   `python -m wmdagger_jax.train` types it) joins the sweep's overrides, so it holds in every cell and in
   the base run; the swept key and the keys a point sets itself are refused."""
   if any(a in ("-h", "--help", "-help", "--helpfull") for a in args):
@@ -237,7 +237,11 @@ def parse_sweep_args(args: list[str]) -> SweepArgs:
     elif name == "--report-only" and not eq:
       report_only = True
     elif name.startswith(("--config.", "--noconfig.")):
-      flags.append((name.split(".", 1)[1], "false" if name.startswith("--noconfig.") else (value if eq else None)))
+      following = None  # `--config.KEY VALUE`: VALUE is the key's unless the key is a boolean (resolved below)
+      if name.startswith("--config.") and not eq and i + 1 < len(args) and not args[i + 1].startswith("--"):
+        following, i = args[i + 1], i + 1
+      flags.append((name.split(".", 1)[1], "false" if name.startswith("--noconfig.") else (value if eq else None),
+                    following))
     else:
       raise cli.UsageError(f"unexpected argument {args[i]!r}; expected --sweep NAME[:VARIANT], --workdir DIR, "
                            "--points X[,Y...], --report-only and --config.KEY=VALUE")
@@ -254,7 +258,7 @@ def parse_sweep_args(args: list[str]) -> SweepArgs:
         raise cli.UsageError(f"--sweep {spec}: the sweep has no {key!r} (expected base, variant, axis, key, points)")
     base = base_config(sweep)
     if flags:
-      sweep = with_cli_overrides(sweep, base, flags)
+      sweep = with_cli_overrides(sweep, base, _space_form_values(flags, base))
     wm_config.validate_config(with_overrides(base, wm_config.flatten(sweep.get("overrides", {}))))
     for point in sweep.points:
       cell_config(sweep, point)  # each cell's base loads and its config is valid
@@ -266,6 +270,20 @@ def parse_sweep_args(args: list[str]) -> SweepArgs:
   except KeyError as e:
     raise cli.UsageError(f"--sweep {spec}: {e.args[0]}") from None
   return SweepArgs(sweep, workdir, False, points, report_only)
+
+
+def _space_form_values(flags, base) -> list:
+  """[(key, text or None)] of parse_sweep_args' [(key, text, following)]: a `--config.KEY VALUE` takes VALUE
+  as `python -m wmdagger_jax.train` does, unless KEY is a boolean of `base` (a bare boolean flag means
+  true, and VALUE is then an argument of its own, refused as train refuses it)."""
+  out = []
+  for key, text, following in flags:
+    if following is not None:
+      if isinstance(cli.lookup(base, key), bool):
+        raise cli.UsageError(f"unexpected argument {following!r} (flags take the form --config.KEY=VALUE)")
+      text = following
+    out.append((key, text))
+  return out
 
 
 def with_cli_overrides(sweep, base, flags):
