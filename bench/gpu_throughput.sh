@@ -9,6 +9,7 @@
 # harness; wm_attn times JAX's attention, models/layers.xla_attention and cuDNN's in turn in one process;
 # sim_norender / sim_sub5 split the sim's step into physics and render (no render; half the substeps);
 # sim_nopalm: the push scene without its palm's 9 contact pairs (tasks/push.drop_palm_contacts);
+# sim_ls4: the solver's line-search cap 4 instead of the scene's 8 (not the same physics: BENCHMARKS.md 2026-12-25);
 # synthesis times the plan, the world-model rollout, the filter's encoders and the simulator's replay at the gpu config;
 # wm_profile / wm_profile_xla: where the train step's time goes (cuDNN / XLA attention; profiling.py).
 # The world-model rows are the pipeline's gpu size (384 x 8, patch 2, 1152 tokens a clip, batch 64)
@@ -44,6 +45,7 @@ declare -A B=(
   [sim_norender]="120 sim --envs 4096 --steps 50 --no-render"
   [sim_sub5]="120 sim --envs 4096 --steps 50 --substeps 5"
   [sim_nopalm]="120 sim --envs 4096 --steps 50 --no-palm-contacts"
+  [sim_ls4]="120 sim --envs 4096 --steps 50 --ls-iterations 4"
   [synthesis]="200 synthesis --config push:gpu --num_clips 1500 --replay"
   [wm_b128]="90 world_model --size gpu --skip-sample --steps 40 --attention-impl cudnn --set batch_size=128"
   [wm_d4]="90 world_model --size gpu --skip-sample --steps 40 --attention-impl cudnn --set depth=4"

@@ -30,8 +30,8 @@ from wmdagger_jax import bench as wm_bench  # noqa: E402  (the implementation: `
 
 
 def bench(task: str, num_envs: int, steps: int, image: int, render: bool, substeps: int,
-          palm_contacts: bool = True) -> dict:
-  return {**wm_bench.bench_sim(task, num_envs, steps, image, render, substeps, palm_contacts),
+          palm_contacts: bool = True, ls_iterations: int | None = None) -> dict:
+  return {**wm_bench.bench_sim(task, num_envs, steps, image, render, substeps, palm_contacts, ls_iterations),
           "device": str(jax.devices()[0])}
 
 
@@ -40,7 +40,8 @@ def main(argv=None):
   wm_bench.add_sim_arguments(p)
   a = p.parse_args(argv)
   for n in a.envs:
-    print(json.dumps(bench(a.task, n, a.steps, a.image, not a.no_render, a.substeps, not a.no_palm_contacts)), flush=True)
+    print(json.dumps(bench(a.task, n, a.steps, a.image, not a.no_render, a.substeps, not a.no_palm_contacts,
+                           a.ls_iterations)), flush=True)
 
 
 if __name__ == "__main__":

@@ -4,7 +4,7 @@
                                            [--profile DIR]
   python -m wmdagger_jax.bench synthesis   --config push:gpu --num_clips 1500 [--replay] [--reproject]
                                            (synthesis + filter; the sim's replay, the reprojection)
-  python -m wmdagger_jax.bench sim         --task push --envs 1024 4096 --image 64 --steps 50 [--no-palm-contacts]
+  python -m wmdagger_jax.bench sim         --task push --envs 1024 4096 --image 64 --steps 50 [--no-palm-contacts] [--ls-iterations N]
   python -m wmdagger_jax.bench policy      --config push:gpu [--batch 256]
   python -m wmdagger_jax.bench dinov2      [--batch 256] [--dtype bfloat16] [--attention-impl auto,xla]
 
@@ -183,17 +183,18 @@ def bench_sample(size, reps=3, **kw) -> dict:
 
 
 def bench_sim(task: str, num_envs: int, steps: int, image: int, render: bool = True, substeps: int = 10,
-              palm_contacts: bool = True) -> dict:
+              palm_contacts: bool = True, ls_iterations: int | None = None) -> dict:
   """Env-steps/s of `num_envs` envs for `steps` control steps (one jitted reset + the sim's one closed
   loop, sim/rollout.py, of one plan of `steps` steps, the scripted expert acting), timed on a second call.
   palm_contacts=False (push only): the scene without its 9 palm-particle pairs
-  (tasks/push.drop_palm_contacts), to measure what they cost. The result counts the candidate contacts
-  and constraint rows."""
+  (tasks/push.drop_palm_contacts), to measure what they cost. ls_iterations: the solver's line-search
+  cap instead of the scene's (Env's; not the same physics to the bit). The result counts the candidate
+  contacts and constraint rows."""
   # lazy: mujoco/mjx, which the world_model command does without (module docstring)
   from wmdagger_jax.sim import env as sim_env
   from wmdagger_jax.sim import expert, rollout, tasks  # lazy: the same
   env = sim_env.Env(tasks.get_task(task), image_size=(image, image), render=render, substeps=substeps,
-                    max_episode_steps=10 ** 6)
+                    max_episode_steps=10 ** 6, ls_iterations=ls_iterations)
   if not palm_contacts:
     from wmdagger_jax.sim.tasks import push  # lazy: the same
     push.drop_palm_contacts(env)
@@ -220,7 +221,8 @@ def bench_sim(task: str, num_envs: int, steps: int, image: int, render: bool = T
   dt = time.perf_counter() - t0
   return {"task": task, "envs": num_envs, "steps": steps, "image": image if render else 0, "substeps": substeps,
           "env_steps_per_s": num_envs * steps / dt, "seconds": dt, "first_call_s": first,
-          "palm_contacts": palm_contacts, "contacts": int(env._data0._impl.ncon),
+          "palm_contacts": palm_contacts, "ls_iterations": int(env.mj_model.opt.ls_iterations),
+          "contacts": int(env._data0._impl.ncon),
           "constraint_rows": int(env._data0._impl.efc_J.shape[0])}
 
 
@@ -318,6 +320,8 @@ def add_sim_arguments(ap: argparse.ArgumentParser) -> None:
   ap.add_argument("--no-render", action="store_true")
   ap.add_argument("--no-palm-contacts", action="store_true",
                   help="push: the scene without its palm-particle contact pairs (an A/B of what they cost)")
+  ap.add_argument("--ls-iterations", type=int, default=None,
+                  help="the MJX solver's line-search cap instead of the scene's (an A/B; not the same physics)")
 
 
 def _main_other(argv):
@@ -335,8 +339,8 @@ def _main_other(argv):
   dev = jax.devices()[0]
   print(f"device: {dev.platform} {getattr(dev, 'device_kind', '')} x{jax.device_count()}, jax {jax.__version__}")
   if a.what == "sim":
-    res = [bench_sim(a.task, n, a.steps, a.image, not a.no_render, a.substeps, not a.no_palm_contacts)
-           for n in a.envs]
+    res = [bench_sim(a.task, n, a.steps, a.image, not a.no_render, a.substeps, not a.no_palm_contacts,
+                     a.ls_iterations) for n in a.envs]
   elif a.what == "policy":
     res = [bench_policy(a.config, a.batch, episodes=a.episodes)]
   else:

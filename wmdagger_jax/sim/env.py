@@ -93,9 +93,13 @@ class Env:
 
   def __init__(self, task, *, image_size=(64, 64), fovy_deg=75.0, control_dt=0.05, substeps=10,
                max_episode_steps=120, render=True, max_speed=0.5, max_ang_speed=3.0,
-               workspace=WORKSPACE):
+               workspace=WORKSPACE, ls_iterations: int | None = None):
+    """ls_iterations: the Newton solver's line-search cap (None: the scene file's own), for the A/B of
+    what the cap costs (bench.py's `sim --ls-iterations`)."""
     if substeps <= 0 or control_dt <= 0:
       raise ValueError(f"substeps={substeps} and control_dt={control_dt} must be positive")
+    if ls_iterations is not None and int(ls_iterations) < 1:
+      raise ValueError(f"ls_iterations={ls_iterations}: expected a positive integer or None (the scene's own)")
     self.task = task
     self.height, self.width = int(image_size[0]), int(image_size[1])
     self.substeps = int(substeps)
@@ -107,6 +111,8 @@ class Env:
 
     mj = mujoco.MjModel.from_xml_string(task.xml())
     mj.opt.timestep = self.control_dt / self.substeps
+    if ls_iterations is not None:
+      mj.opt.ls_iterations = int(ls_iterations)
     cam = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_CAMERA, "eye")
     if cam < 0:
       raise ValueError(f"task {task.name!r}: scene has no camera named 'eye'")
