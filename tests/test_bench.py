@@ -38,7 +38,9 @@ def test_bench_sim_dinov2_synthesis_commands_run(capsys, tmp_path):
   """The other benchmark commands at CPU sizes (MJX and ViT-S compiles: slow on a CPU), the synthesis
   one with the simulator's replay and the reprojection, and the world model's train step with its profile."""
   sim = bench.main(["sim", "--envs", "2", "--steps", "3", "--image", "16"])[0]
-  assert sim["env_steps_per_s"] > 0 and sim["envs"] == 2
+  assert sim["env_steps_per_s"] > 0 and sim["envs"] == 2 and sim["ls_iterations"] == 8
+  with pytest.raises(ValueError, match="at most 8 envs a jitted call"):  # refused before compiling (a CPU test)
+    bench.bench_sim("push", 9, 3, 16)
   dino = bench.main(["dinov2", "--batch", "2", "--dtype", "float32", "bfloat16"])
   assert [d["dtype"] for d in dino] == ["float32", "bfloat16"] and all(d["images_per_s"] > 0 for d in dino)
   out = bench.main(["synthesis", "--config", "push:tiny", "--num_clips", "8", "--replay", "--reproject"])

@@ -193,6 +193,11 @@ def bench_sim(task: str, num_envs: int, steps: int, image: int, render: bool = T
   # lazy: mujoco/mjx, which the world_model command does without (module docstring)
   from wmdagger_jax.sim import env as sim_env
   from wmdagger_jax.sim import expert, rollout, tasks  # lazy: the same
+  if expert.safe_batch(num_envs) < num_envs:  # before the tens of seconds of compiling
+    raise ValueError(f"sim --envs {num_envs}: on the {jax.default_backend()} backend at most "
+                     f"{expert.CPU_MAX_BATCH} envs a jitted call (sim.expert.CPU_MAX_BATCH: larger vmapped MJX "
+                     "rollouts deadlocked XLA:CPU's thread pool, docs/simulation.md); pass a smaller --envs, or "
+                     "measure on a GPU")
   env = sim_env.Env(tasks.get_task(task), image_size=(image, image), render=render, substeps=substeps,
                     max_episode_steps=10 ** 6, ls_iterations=ls_iterations)
   if not palm_contacts:
@@ -339,8 +344,11 @@ def _main_other(argv):
   dev = jax.devices()[0]
   print(f"device: {dev.platform} {getattr(dev, 'device_kind', '')} x{jax.device_count()}, jax {jax.__version__}")
   if a.what == "sim":
-    res = [bench_sim(a.task, n, a.steps, a.image, not a.no_render, a.substeps, not a.no_palm_contacts,
-                     a.ls_iterations) for n in a.envs]
+    try:
+      res = [bench_sim(a.task, n, a.steps, a.image, not a.no_render, a.substeps, not a.no_palm_contacts,
+                       a.ls_iterations) for n in a.envs]
+    except ValueError as e:  # a refused size or cap: one line, no traceback
+      raise SystemExit(f"python -m wmdagger_jax.bench: {e}") from None
   elif a.what == "policy":
     res = [bench_policy(a.config, a.batch, episodes=a.episodes)]
   else:
