@@ -186,6 +186,26 @@ def test_report_only_assembles_the_cells_run_elsewhere_and_marks_the_rest_not_ru
   assert _row(md, "WM-DAgger (ours)")[0] == f"75.0 [{100 * lo:.1f}, {100 * hi:.1f}]"
 
 
+def test_a_cell_linked_whole_from_the_base_run_is_in_the_table(tmp_path):
+  """The base config's cell, when WORKDIR holds the base run, is every stage linked (the sweep skips it
+  all, so the cell gets no report.json of its own): its column holds the base run's evaluation, not
+  "not run" (the twenty-ninth session's tiny sweep read "not run" there)."""
+  from wmdagger_jax import rundir, stats
+  sw = wm_configs.load("sweeps/push_demos:tiny", sweep=True)
+  _evaluated_run(tmp_path, sweep.base_config(sw), {"bc": 3, "wm_dagger": 5})
+  cell = sweep.cell_dir(tmp_path, "demos", 5)
+  assert rundir.link_matching_stages(sweep.cell_config(sw, 5), [tmp_path], cell) == ["evaluate"]  # (no other stage here)
+  assert not (cell / "report.json").exists()
+  _evaluated_run(sweep.cell_dir(tmp_path, "demos", 1), sweep.cell_config(sw, 1), {"bc": 1, "wm_dagger": 2})
+  sweep.write_sweep_report(sw, tmp_path, echo=lambda m: None)
+  md = (tmp_path / "report.md").read_text()
+  md = md[md.index("**Success (%) vs"):]
+  lo, hi = stats.wilson_interval(5, 8)
+  assert _row(md, "WM-DAgger (ours)")[:3] == [f"{100 * 2 / 8:.1f} [{100 * stats.wilson_interval(2, 8)[0]:.1f}, "
+                                              f"{100 * stats.wilson_interval(2, 8)[1]:.1f}]", "not run",
+                                              f"62.5 [{100 * lo:.1f}, {100 * hi:.1f}]"]
+
+
 def test_only_the_main_process_of_a_multi_host_job_writes_the_tables(tmp_path, monkeypatch):
   sw = wm_configs.load("sweeps/push_demos:tiny", sweep=True)
   _evaluated_run(sweep.cell_dir(tmp_path, "demos", 5), sweep.cell_config(sw, 5), {"bc": 4, "wm_dagger": 7})

@@ -32,7 +32,7 @@ from wmdagger_jax import config as wm_config
 from wmdagger_jax import methods as methods_registry
 from wmdagger_jax import paper, plots, stats, video, workdir
 from wmdagger_jax.aggregation import synthesis
-from wmdagger_jax.rundir import RunDir
+from wmdagger_jax.rundir import RESULTS_JSON, RunDir
 
 SWEEP_AXES = {"demos": "Expert demonstrations", "samples": "Synthesised samples"}
 UPSTREAM = ("collect", "tokenizer", "world_model", "synthesize", "filter", "policy")
@@ -263,9 +263,10 @@ def write_report(report: dict, out_dir) -> tuple[pathlib.Path, pathlib.Path]:
 
 
 def load_sweeps(root, only: dict | None = None) -> dict:
-  """{axis: {method: [{"x", "success_rate", "ci95", "n_episodes"}]}} from
-  DIR/sweeps/<axis>/<x>/report.json (x a number, or a name for categorical sweeps); only ({axis: [x]}):
-  of those axes, only these cells (the ones a sweep checked)."""
+  """{axis: {method: [{"x", "success_rate", "ci95", "n_episodes"}]}} from the evaluations
+  DIR/sweeps/<axis>/<x>/evaluate/results.json (x a number, or a name for categorical sweeps; a cell's own
+  report.json is not needed: a cell whose stages are all linked from another run has none); only
+  ({axis: [x]}): of those axes, only these cells (the ones a sweep checked)."""
   out = {}
   root = pathlib.Path(root) / "sweeps"
   if not root.exists():
@@ -273,15 +274,15 @@ def load_sweeps(root, only: dict | None = None) -> dict:
   only = {a: {str(x) for x in xs} for a, xs in (only or {}).items()}
   for axis_dir in sorted(p for p in root.iterdir() if p.is_dir()):
     sweep: dict[str, list] = {}
-    for cell in sorted(p for p in axis_dir.iterdir() if (p / "report.json").exists()
+    for cell in sorted(p for p in axis_dir.iterdir() if (p / "evaluate" / RESULTS_JSON).exists()
                        and (axis_dir.name not in only or p.name in only[axis_dir.name])):
       try:
         x = float(cell.name)
         x = int(x) if x.is_integer() else x
       except ValueError:
         x = cell.name  # a categorical sweep (e.g. tasks): table only, no plot
-      rep = json.loads((cell / "report.json").read_text())
-      for m, e in rep.get("methods", {}).items():
+      for m, r in RunDir(cell).results()["methods"].items():
+        e = method_entry(r["success"])
         sweep.setdefault(m, []).append({"x": x, **{k: e[k] for k in ("success_rate", "ci95", "n_episodes")}})
     if sweep:
       out[axis_dir.name] = sweep

@@ -3,7 +3,7 @@ report.json and report.md at DIR/ (docs/DESIGN.md: `DIR/report.json`).
 
 Inputs: evaluate/results.json (per-method success flags), policy/methods.json (training-set facts),
 the `_stage.json` summaries of every completed upstream stage, evaluate/videos and the stages'
-figures (report.py's build_report). Sweeps: if `DIR/sweeps/<axis>/<value>/report.json` files exist
+figures (report.py's build_report). Sweeps: if `DIR/sweeps/<axis>/<value>/evaluate/results.json` files exist
 (written by `wmdagger_jax.sweep`), they become the report's sweep tables and plots.
 """
 
