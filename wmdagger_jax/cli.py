@@ -206,8 +206,7 @@ def parse_run_args(args: list[str]) -> RunArgs:
       if name.startswith("--noconfig."):
         value = "false"
       elif value is None:
-        default = lookup(config, key)
-        if not isinstance(default, bool) and takes_next:
+        if takes_value(config, key) and takes_next:
           value, i = args[i + 1], i + 1
       apply_override(config, key, value)
     elif name in ("--workdir", "--verbosity"):
@@ -231,7 +230,7 @@ def parse_run_args(args: list[str]) -> RunArgs:
       raise UsageError(f"unknown flag {name}{hint}; expected --config, --config.KEY=VALUE, --workdir, "
                        f"--print_config or --help")
     else:
-      raise UsageError(f"unexpected argument {a!r} (flags take the form --config.KEY=VALUE)")
+      raise unexpected_argument(a)
     i += 1
   try:
     wm_config.validate_config(config)
@@ -240,7 +239,17 @@ def parse_run_args(args: list[str]) -> RunArgs:
   return out
 
 
-def lookup(config, key: str):
+def takes_value(config, key: str) -> bool:
+  """Whether `--config.KEY VALUE` takes VALUE as KEY's: for every key but a boolean of `config` (a bare
+  boolean flag means true, and the next word is then an argument of its own)."""
+  return not isinstance(_lookup(config, key), bool)
+
+
+def unexpected_argument(arg: str) -> UsageError:
+  return UsageError(f"unexpected argument {arg!r} (flags take the form --config.KEY=VALUE)")
+
+
+def _lookup(config, key: str):
   """The current value at dotted `key`, or None where there is none (apply_override then names it)."""
   node = config
   for part in key.split("."):

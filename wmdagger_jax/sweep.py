@@ -150,8 +150,9 @@ def _evaluated(config, run_dir, specs) -> bool | None:
 
 def write_sweep_report(sweep, workdir, *, echo=print, specs=None) -> dict | None:
   """WORKDIR/report.{json,md} with the tables of the sweep's evaluated cells (module docstring); returns
-  the report (None when there is no evaluated run of the base config to write it beside). Only the
-  main process of a multi-host job writes (the others return the same report).
+  the report (None when there is no evaluated run of the base config to write it beside). In a
+  multi-host job only the main process writes the tables (report.json, report.md); build_report's copies
+  of the videos and figures under WORKDIR/report/ are made on every process, as in the report stage.
   pipeline.StageError, before anything is written, when a cell holds a run of another config, or a
   report.json without its evaluation."""
   workdir = pathlib.Path(workdir)
@@ -274,13 +275,13 @@ def parse_sweep_args(args: list[str]) -> SweepArgs:
 
 def _space_form_values(flags, base) -> list:
   """[(key, text or None)] of parse_sweep_args' [(key, text, following)]: a `--config.KEY VALUE` takes VALUE
-  as `python -m wmdagger_jax.train` does, unless KEY is a boolean of `base` (a bare boolean flag means
-  true, and VALUE is then an argument of its own, refused as train refuses it)."""
+  by `python -m wmdagger_jax.train`'s rule (cli.takes_value, on `base`), else VALUE is refused as train
+  refuses it."""
   out = []
   for key, text, following in flags:
     if following is not None:
-      if isinstance(cli.lookup(base, key), bool):
-        raise cli.UsageError(f"unexpected argument {following!r} (flags take the form --config.KEY=VALUE)")
+      if not cli.takes_value(base, key):
+        raise cli.unexpected_argument(following)
       text = following
     out.append((key, text))
   return out
