@@ -158,6 +158,14 @@ def is_main_process() -> bool:
   return jax.process_index() == 0
 
 
+def sync_processes(tag: str) -> None:
+  """Waits for every process of a multi-process run (nothing on one process): what the main process
+  wrote or renamed before it is then there for all of them to read."""
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils  # noqa: PLC0415
+    multihost_utils.sync_global_devices(tag)
+
+
 def host_cpus(root: str = "/") -> int:
   """How many CPUs this process may run on at once: the CPUs of its affinity mask (a SLURM step's or a
   taskset's), fewer when the cgroup's CPU quota (a container's `--cpus`: cgroup v2 cpu.max, or v1

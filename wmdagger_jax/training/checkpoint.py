@@ -22,6 +22,8 @@ import pathlib
 import jax
 import orbax.checkpoint as ocp
 
+from wmdagger_jax import parallel
+
 log = logging.getLogger(__name__)
 _DISK_FULL = ("No space left on device", "os_error_code='28'")
 
@@ -123,9 +125,7 @@ class Checkpointer:
       while dst.exists():
         dst, n = aside / f"{step}.{n}", n + 1
       os.replace(self.directory / str(step), dst)
-    if jax.process_count() > 1:
-      from jax.experimental import multihost_utils
-      multihost_utils.sync_global_devices(f"checkpoint_set_aside_{step}")
+    parallel.sync_processes(f"checkpoint_set_aside_{step}")
     self._mgr.reload()
     return dst
 
