@@ -14,7 +14,8 @@ On disk, for a run directory DIR:
                          config. `_started.json` records the fingerprint it was started with (and
                          the config values and upstream fingerprints behind it). A per-method stage
                          (policy, evaluate) also resumes when only eval.methods changed: its outputs
-                         are kept per method, each under the method's own fingerprint.
+                         are kept per method, each under the method's own fingerprint; a completed one
+                         is renamed back to this directory for it (_extends_methods).
   DIR/<stage>/           once complete: the partial directory renamed atomically, with `_stage.json`
                          holding the fingerprint, the config values the stage depends on, a summary
                          and timings. A complete stage is skipped.
@@ -273,30 +274,67 @@ def _methods_only_change(spec: StageSpec, started: dict, config, fps: dict, spec
   record matches itself, and each method in both lists keeps its method_fingerprint: the outputs the
   run finished are each marked with that fingerprint, so the stage keeps those of the methods still
   listed (and takes no output as done under another)."""
-  old, dep_fps, old_methods = started.get("config"), started.get("dep_fingerprints"), started.get("method_fingerprints")
-  if not spec.per_method or not all(isinstance(v, dict) for v in (old, dep_fps, old_methods)):
+  old_methods = started.get("method_fingerprints")
+  if not spec.per_method or not isinstance(old_methods, dict):
     return None  # not per method, or a start record written before these fields were kept
-  if started.get("seed") != config.seed or _fingerprint(spec.name, started["seed"], old, dep_fps) != started["fingerprint"]:
-    return None  # another seed; or the record was edited or damaged, so it is not trusted
-  if any(dep_fps.get(d) != fps[d] for d in spec.deps if not specs[d].per_method):
-    return None
-  changed = _diff(old, _section_values(config, spec))
-  if not changed or not all(c.startswith("eval.methods: ") for c in changed):
+  changed = _only_methods_changed(spec, started, config)
+  if changed is None or any(started["dep_fingerprints"].get(d) != fps[d] for d in spec.deps if not specs[d].per_method):
     return None
   now = _method_fingerprints(config, spec.name, specs)
   return changed if all(now[m] == old_methods[m] for m in now.keys() & old_methods.keys()) else None
 
 
-def _plan(config, workdir: pathlib.Path, specs, fps) -> tuple[dict[str, str], set[str], set[str]]:
+def _only_methods_changed(spec: StageSpec, record: dict, config) -> list[str] | None:
+  """The changed keys when a stage's start or completion record matches itself (its fingerprint is that of
+  the config, seed and upstream fingerprints it holds), has this config's seed, and differs from the
+  config in eval.methods alone; else None (an edited or damaged record is not trusted)."""
+  old, dep_fps = record.get("config"), record.get("dep_fingerprints")
+  if not isinstance(old, dict) or not isinstance(dep_fps, dict) or record.get("seed") != config.seed \
+      or _fingerprint(spec.name, record["seed"], old, dep_fps) != record["fingerprint"]:
+    return None
+  changed = _diff(old, _section_values(config, spec))
+  return changed if changed and all(c.startswith("eval.methods: ") for c in changed) else None
+
+
+def _extends_methods(workdir: pathlib.Path, spec: StageSpec, status: dict, config, fps: dict, specs: dict,
+                     extended: set[str]) -> str | None:
+  """For a stage completed with another fingerprint: "reopen" when it is a per-method stage whose only
+  change is eval.methods (_methods_only_change on its completion record and the method fingerprints
+  its start record kept): its directory becomes the interrupted run of the new list again, keeping
+  the methods it finished. "replace" when it is a stage computed from such stages (the report): the
+  same one change, and every upstream stage that changed is being extended in this run; it is made
+  again, its old outputs replaced once the new ones are complete. None otherwise (refused).
+  Never for a stage that is a symbolic link (a sweep's cell linked it from its base run) or that has
+  an interrupted run beside it."""
+  final, partial = workdir / spec.name, workdir / f"{spec.name}.partial"
+  if final.is_symlink() or partial.exists() or partial.is_symlink():
+    return None
+  if spec.per_method:
+    started = wm_workdir.read_record(final / STARTED, what=f"the start record of completed stage {spec.name!r}",
+                                     fix=f"--config.run.rerun={spec.name} rebuilds the stage.")
+    if not started or started.get("fingerprint") != status["fingerprint"]:
+      return None  # a record written before the stage kept one, or one that is not this run's
+    record = {**status, "method_fingerprints": started.get("method_fingerprints")}
+    return "reopen" if _methods_only_change(spec, record, config, fps, specs) else None
+  if _only_methods_changed(spec, status, config) is None:
+    return None
+  ups = [d for d in spec.deps if status["dep_fingerprints"].get(d) != fps[d]]
+  return "replace" if ups and all(d in extended for d in ups) else None
+
+
+def _plan(config, workdir: pathlib.Path, specs, fps) -> tuple[dict[str, str], set[str], set[str], set[str]]:
   """{stage: "run" | "skipped" | "not built" | "blocked" | "not selected"}, the stages whose partial
-  directory is discarded before they run, and the per-method stages that resume an interrupted run
-  started with other eval.methods (_methods_only_change); StageError (before any work) for a changed
-  config, a damaged record or a directory the pipeline did not write."""
+  directory is discarded before they run, the per-method stages that resume a run of other
+  eval.methods (_methods_only_change), and of those the ones that had completed (_extends_methods:
+  reopened); StageError (before any work) for a changed config, a damaged record or a directory the
+  pipeline did not write."""
   selected = wm_config.selected_stages(config)
   rerun = set(wm_config.rerun_stages(config))
   plan: dict[str, str] = {}
   discard: set[str] = set()
-  retarget: set[str] = set()
+  retarget: set[str] = set()  # per-method stages resumed with another eval.methods
+  reopen: set[str] = set()  # of those, the ones completed before: their directory becomes the partial one
+  extended: set[str] = set()  # every stage of this run whose only change is eval.methods
   for name in wm_config.STAGES:
     spec = specs.get(name)
     if name not in selected:
@@ -321,11 +359,21 @@ def _plan(config, workdir: pathlib.Path, specs, fps) -> tuple[dict[str, str], se
       plan[name] = "skipped"
       continue
     wm_workdir.refuse_foreign(workdir / f"{name}.old", MARKER, "is not the pipeline's")
-    if status is not None and status["fingerprint"] != fps[name] and not replace:
-      raise StageError(
-          f"stage {name!r} in {workdir} was completed with a different config:\n    "
-          f"{changed_why(workdir, name, spec, status, config, fps)}\n"
-          f"Use another --workdir, or --config.run.overwrite=True to replace its outputs.")
+    if status is not None and status["fingerprint"] != fps[name] and not replace:  # (replace: overwrite or rerun)
+      how = _extends_methods(workdir, spec, status, config, fps, specs, extended)
+      if how == "reopen":  # the completed per-method stage resumes as its own interrupted run
+        reopen.add(name)
+        retarget.add(name)
+        extended.add(name)
+        plan[name] = "run"
+        continue
+      if how != "replace":
+        raise StageError(
+            f"stage {name!r} in {workdir} was completed with a different config:\n    "
+            f"{changed_why(workdir, name, spec, status, config, fps)}\n"
+            f"Use another --workdir, or --config.run.overwrite=True to replace its outputs.")
+      extended.add(name)
+      replace = True
     partial = workdir / f"{name}.partial"
     try:
       started = _started_record(workdir, name)
@@ -339,6 +387,7 @@ def _plan(config, workdir: pathlib.Path, specs, fps) -> tuple[dict[str, str], se
     elif started is not None and started["fingerprint"] != fps[name]:
       if name not in rerun and _methods_only_change(spec, started, config, fps, specs):
         retarget.add(name)  # resumed: the methods it finished are kept
+        extended.add(name)
       elif not replace:
         old = started.get("config")
         changed = _diff(old, _section_values(config, spec)) if isinstance(old, dict) else []
@@ -355,7 +404,7 @@ def _plan(config, workdir: pathlib.Path, specs, fps) -> tuple[dict[str, str], se
       if missing:
         raise StageError(f"stage {name!r} needs {missing}, which are not complete in {workdir}; "
                          f"select them too (--config.run.stages) or run them first.")
-  return plan, discard, retarget
+  return plan, discard, retarget, reopen
 
 
 def run(config, workdir: str | os.PathLike | None = None, *, echo: Callable[[str], None] = print,
@@ -384,7 +433,7 @@ def run(config, workdir: str | os.PathLike | None = None, *, echo: Callable[[str
     except OSError as e:
       read_only = e
   try:
-    plan, discard, retarget = _plan(config, workdir, specs, fps)
+    plan, discard, retarget, reopen = _plan(config, workdir, specs, fps)
     todo = [n for n, s in plan.items() if s == "run"]
     if read_only is not None and todo:
       raise StageError(f"{workdir} is not writable ({read_only.strerror or read_only}) and stages "
@@ -417,7 +466,8 @@ def run(config, workdir: str | os.PathLike | None = None, *, echo: Callable[[str
         if stage_status(workdir, d) is None:
           raise StageError(f"stage {name!r} needs {d!r}, which did not complete")
       _run_stage(specs[name], config, workdir, fps, logger, is_main, echo, discard=name in discard,
-                 rerun=name in wm_config.rerun_stages(config), retarget=name in retarget, specs=specs)
+                 rerun=name in wm_config.rerun_stages(config), retarget=name in retarget,
+                 reopen=name in reopen, specs=specs)
       results[name] = "done"
   finally:
     logger.close()
@@ -441,7 +491,7 @@ def _open_compilation_cache(config, workdir: pathlib.Path, echo) -> None:
 
 
 def _run_stage(spec: StageSpec, config, workdir: pathlib.Path, fps: dict, logger, is_main: bool, echo, *,
-               discard: bool = False, rerun: bool = False, retarget: bool = False,
+               discard: bool = False, rerun: bool = False, retarget: bool = False, reopen: bool = False,
                specs: dict[str, StageSpec] | None = None) -> None:
   from wmdagger_jax import profiling  # lazy: JAX, which the command line imports this module without
   fp = fps[spec.name]
@@ -452,6 +502,11 @@ def _run_stage(spec: StageSpec, config, workdir: pathlib.Path, fps: dict, logger
   if is_main:
     if discard:  # only with run.overwrite / run.rerun (checked in _plan)
       wm_workdir.remove_tree(partial, STARTED)
+    if reopen:  # a completed per-method stage extended with other eval.methods (_plan): one rename makes
+      # it the interrupted run it was, then its completion record goes (a kill between the two leaves a
+      # record of the old fingerprint in the partial directory, which only the old config moves back)
+      os.replace(final, partial)
+      (partial / MARKER).unlink(missing_ok=True)
     partial.mkdir(parents=True, exist_ok=True)
     record = {"stage": spec.name, "fingerprint": fp, "config": _section_values(config, spec), "seed": config.seed,
               "dep_fingerprints": {d: fps[d] for d in spec.deps},
@@ -460,13 +515,15 @@ def _run_stage(spec: StageSpec, config, workdir: pathlib.Path, fps: dict, logger
       record["method_fingerprints"] = _method_fingerprints(config, spec.name, specs or registered_stages())
     if retarget:  # an interrupted per-method run resumed with other eval.methods (_plan)
       before = _started_record(workdir, spec.name)
-      echo(f"[{spec.name}] resuming the interrupted run started with eval.methods="
+      echo(f"[{spec.name}] {'extending the completed' if reopen else 'resuming the interrupted'} run started with eval.methods="
            f"{wm_config.flatten(before['config']).get('eval.methods')!r}: the methods it finished are kept, "
            f"now for eval.methods={config.eval.methods!r}")
       wm_workdir.write_json(started, {**record, "started_at": before.get("started_at"),
                                       "methods_changed_at": record["started_at"]})
     elif not started.exists():
       wm_workdir.write_json(started, record)
+  from wmdagger_jax import parallel  # lazy: JAX (module docstring)
+  parallel.sync_processes(f"stage_open_{spec.name}")  # the others read the partial directory once it is set up
   # a run killed between writing the completion record and the rename: only the rename is left
   done = wm_workdir.read_record(partial / MARKER, what=f"the completion record of stage {spec.name!r}",
                                 fix=f"Remove {partial / MARKER}; the stage then finishes again.")
