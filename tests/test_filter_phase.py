@@ -67,3 +67,43 @@ def test_command_reads_the_files_and_refuses_a_mismatch(tmp_path, capsys):
     filter_phase.main(["--filter", str(tmp_path / "filter.npz"), "--plan", str(tmp_path / "short.npz"),
                        "--continuation", "0"])
   assert "not the same synthesis" in capsys.readouterr().err
+
+
+def test_demo_rows_and_the_per_demo_mean_threshold_match_a_loop():
+  keep, sim, episode, pivot, direction, _ = _synthetic()
+  sim = sim + 0.05 * (episode == 2)  # one demo's clips score higher: a shared mean keeps more of them
+  keep = sim >= sim.mean()
+  psnr = 20 + 10 * sim
+  out = filter_phase.phase_table(keep, sim, episode, pivot, direction, truth={"true_terminal_psnr": psnr})
+  by_demo = np.zeros(len(sim), bool)
+  for e in range(3):
+    idx = [i for i in range(len(sim)) if episode[i] == e]
+    mean = sum(sim[i] for i in idx) / len(idx)
+    for i in idx:
+      by_demo[i] = sim[i] >= mean
+    row = out["demo"][e]
+    assert (row["demo"], row["clips"]) == (e, len(idx))
+    assert row["kept_fraction"] == round(float(np.mean([keep[i] for i in idx])), 3)
+    assert row["kept_fraction_demo_mean"] == round(float(np.mean([by_demo[i] for i in idx])), 3)
+  assert out["demo"][2]["kept_fraction"] > out["demo"][2]["kept_fraction_demo_mean"]
+  kept = out["kept_clips"]
+  assert kept["shared threshold (keep)"]["clips"] == int(keep.sum())
+  assert kept["demo mean threshold"]["clips"] == int(by_demo.sum())
+  assert kept["demo mean threshold"]["true_terminal_psnr_mean"] == round(float(psnr[by_demo].mean()), 3)
+
+
+def test_truly_divergent_counts_of_each_rule(tmp_path, capsys):
+  keep, sim, episode, pivot, direction, _ = _synthetic()
+  psnr = 15 + 10 * sim
+  np.savez(tmp_path / "filter.npz", keep=keep, similarity=sim, true_terminal_psnr=psnr)
+  np.savez(tmp_path / "plan.npz", episode=episode, pivot=pivot, direction=direction)
+  files = ["--filter", str(tmp_path / "filter.npz"), "--plan", str(tmp_path / "plan.npz"), "--continuation", "-1"]
+  assert "truly_divergent" not in filter_phase.main(files)  # no filter.json: no threshold known
+  (tmp_path / "filter.json").write_text(json.dumps({"ground_truth": {"divergence_psnr": 24.0}}))
+  out = filter_phase.main(files)
+  capsys.readouterr()
+  bad = [i for i in range(len(sim)) if psnr[i] < 24.0]
+  assert out["truly_divergent"] == len(bad) > 0
+  assert out["kept_clips"]["shared threshold (keep)"]["truly_divergent"] == sum(bool(keep[i]) for i in bad)
+  means = {e: np.mean([sim[i] for i in range(len(sim)) if episode[i] == e]) for e in range(3)}
+  assert out["kept_clips"]["demo mean threshold"]["truly_divergent"] == sum(sim[i] >= means[episode[i]] for i in bad)

@@ -102,3 +102,46 @@ def test_goal_visibility_table_by_brute_force():
   from wmdagger_jax.aggregation import objects  # the classes it counts are push's zone and bag
   names = objects.task_colour_classes("push").names
   assert names[goal_visibility.ZONE - 1] == "target_zone" and names[goal_visibility.BAG - 1] == "p*"
+
+
+def test_expert_steps_table_and_visibility_by_brute_force():
+  """bench/expert_steps.py: its per-bin counts of the expert's steps and the methods' outcomes, and the
+  share of frames with the zone / bag out of view up to the expert's success, against loops."""
+  import expert_steps  # noqa: PLC0415  (bench/, on the path above)
+  from wmdagger_jax.aggregation import objects
+  r = np.random.default_rng(5)
+  n, limit = 200, 50
+  steps = np.where(r.random(n) < 0.1, -1, r.integers(10, 2 * limit, n))
+  ang = r.uniform(-45, 45, n)
+  ok = r.random(n) < 0.6
+  length = np.where(ok, r.integers(5, limit, n), limit)
+  bins = np.array([-45, -15, 15, 45])
+  out = expert_steps.steps_table(steps, limit, ang, {"m": ok}, {"m": length}, bins)
+  assert out["limit"] == limit
+  for b, row in enumerate(out["bins"]):
+    sel = [i for i in range(n) if bins[b] <= ang[i] < bins[b + 1] or (b == len(bins) - 2 and ang[i] == bins[-1])]
+    solved = [i for i in sel if steps[i] > 0]
+    slow = [i for i in sel if steps[i] < 0 or steps[i] > 0.8 * limit]
+    assert row["episodes"] == len(sel)
+    assert row["expert_within_limit"] == sum(steps[i] <= limit for i in solved)
+    assert row["expert_at_all"] == len(solved)
+    assert row["expert_median_steps"] == float(np.median([steps[i] for i in solved]))
+    assert row["expert_max_steps"] == max(steps[i] for i in solved)
+    assert row["expert_slow"] == len(slow)
+    m = row["methods"]["m"]
+    assert m["successes"] == sum(ok[i] for i in sel)
+    assert m["median_steps_when_solved"] == float(np.median([length[i] for i in sel if ok[i]]))
+    assert m["failures"] == sum(not ok[i] for i in sel)
+    assert m["failures_from_slow_states"] == sum(not ok[i] for i in slow)
+
+  classes = objects.task_colour_classes("push")
+  zone_rgb = np.round(255 * classes.palette[list(classes.label).index(1)]).astype(np.uint8)
+  bag_rgb = np.round(255 * classes.palette[list(classes.label).index(2)]).astype(np.uint8)
+  images = np.zeros((3, 10, 16, 16, 3), np.uint8)  # black: no class
+  images[:, :, :8, :8] = zone_rgb  # a quarter of the image: the zone in view ...
+  images[0, 2:5] = 0  # ... but in frames 2-4 of episode 0
+  images[1, :, 8:, 8:] = bag_rgb  # the bag in view in episode 1 only
+  images[2, 7:] = 0  # episode 2 (never solved): zone gone in its last 3 of 10 frames
+  vis = expert_steps.visibility_along_path(images, np.array([6, 4, -1]), classes)
+  np.testing.assert_allclose(vis["zone_out_of_view"], [3 / 6, 0.0, 3 / 10])
+  np.testing.assert_allclose(vis["bag_out_of_view"], [1.0, 0.0, 1.0])
