@@ -3,7 +3,7 @@ beside the methods' closed-loop outcome there (issue 15's analysis of the oracle
 every failure at the far-left goals runs to the step limit).
 
   python bench/expert_steps.py RESULTS.json [RESULTS2.json ...] [--label a,b] [--config push:gpu]
-      [--seed 12345] [--noise demo|none] [--limit N] [--render-per-bin N]
+      [--seed 12345] [--noise demo|none] [--limit N] [--render-per-bin N] [--fovy-deg DEG]
 
 The expert (sim/expert.expert_controller, the collect stage's noise with --noise demo, none with
 --noise none) starts from env.reset(fold_in(PRNGKey(eval.seed), i)), the evaluation's initial state of
@@ -15,8 +15,10 @@ within --limit, the median steps it took; and per method its successes, its medi
 succeeded, and how many of its failures start from a state the expert needed more than 0.8 x the
 limit for. On 2 CPU cores the gpu config's 256 episodes take about 3 minutes (8 envs a batch).
 --render-per-bin N also renders the expert's frames in the first N episodes of each bin and adds the
-share of its steps (up to its success) in which the target zone, and the bag, are out of the camera's
-view (`visibility_along_path`): whether an image-only policy can see where to push.
+share of its steps (up to its success) in which the target zone, and the bag, are not visible: out of
+the frame or hidden, the zone mostly behind the bag (`visibility_along_path`): whether an image-only
+policy can see where to push. --fovy-deg renders with another field of view (the camera only: the
+expert does not look).
 """
 
 from __future__ import annotations
@@ -78,8 +80,8 @@ def expert_rollouts(config, keys, num_steps: int, noise: dict, render: bool = Fa
 
 def visibility_along_path(images, steps, classes) -> dict[str, np.ndarray]:
   """Per episode [N], over the frames up to its success (all of them when it never succeeds): the
-  share of frames in which the target zone is out of view (under goal_visibility's 0.2 % of the
-  image) and in which the bag is, labelled by colour (aggregation/objects.label_map)."""
+  share of frames in which the target zone is not visible (under goal_visibility's 0.2 % of the
+  image: out of the frame or hidden behind another object) and in which the bag is not, labelled by colour (aggregation/objects.label_map)."""
   from goal_visibility import BAG, ZONE, ZONE_EDGES  # noqa: PLC0415  (bench/, beside this file)
   labels = objects.label_map(images, classes)  # [N, T, H, W]
   zone, bag = (labels == ZONE).mean((2, 3)), (labels == BAG).mean((2, 3))
@@ -88,7 +90,7 @@ def visibility_along_path(images, steps, classes) -> dict[str, np.ndarray]:
   out = {}
   for name, share in (("zone", zone), ("bag", bag)):
     gone = (share < ZONE_EDGES[1]) & upto
-    out[f"{name}_out_of_view"] = gone.sum(1) / upto.sum(1)
+    out[f"{name}_not_visible"] = gone.sum(1) / upto.sum(1)
   return out
 
 
@@ -131,9 +133,11 @@ def main(argv=None) -> dict:
   ap.add_argument("--noise", choices=("demo", "none"), default="demo",
                   help="the expert's waypoint and timing noise: the collect stage's, or none")
   ap.add_argument("--limit", type=int, default=0, help="steps the expert runs (0: twice sim.max_episode_steps)")
+  ap.add_argument("--fovy-deg", type=float, default=0.0,
+                  help="the camera's vertical field of view instead of the config's sim.fovy_deg (0: the config's)")
   ap.add_argument("--render-per-bin", type=int, default=0,
                   help="render the expert's path of this many episodes a bin (the first of each) and report the "
-                       "share of its steps with the target zone / the bag out of the camera's view (0: none)")
+                       "share of its steps with the target zone / the bag not visible (0: none)")
   a = ap.parse_args(argv)
   import goal_coverage  # noqa: PLC0415  (bench/, beside this file: the push draws)
   import paired  # noqa: PLC0415  (bench/paired.py: the same loading and its checks)
@@ -146,11 +150,13 @@ def main(argv=None) -> dict:
   if c.sim.task != "push":
     raise SystemExit(f"--config {a.config}: sim.task={c.sim.task!r}; this analysis bins push's goal directions")
   limit = int(c.sim.max_episode_steps)
+  if a.fovy_deg:
+    c.sim.fovy_deg = float(a.fovy_deg)
   keys = evaluate.episode_keys(a.seed, n)
   noise = collect.expert_noise(c) if a.noise == "demo" else {"waypoint": 0.0, "timing": 0.0}
   steps = expert_rollouts(c, keys, a.limit or 2 * limit, noise)["steps"]
   angle = np.degrees(goal_coverage.push_draws(keys)["angle"])
-  out = {"config": a.config, "noise": noise, **steps_table(steps, limit, angle, flags, lengths, goal_coverage.ANGLE_BINS)}
+  out = {"config": a.config, "fovy_deg": float(c.sim.fovy_deg), "noise": noise, **steps_table(steps, limit, angle, flags, lengths, goal_coverage.ANGLE_BINS)}
   if a.render_per_bin:
     bins = goal_coverage.ANGLE_BINS
     which = np.digitize(angle, bins[1:-1])

@@ -106,7 +106,7 @@ def test_goal_visibility_table_by_brute_force():
 
 def test_expert_steps_table_and_visibility_by_brute_force():
   """bench/expert_steps.py: its per-bin counts of the expert's steps and the methods' outcomes, and the
-  share of frames with the zone / bag out of view up to the expert's success, against loops."""
+  share of frames with the zone / bag not visible up to the expert's success, against loops."""
   import expert_steps  # noqa: PLC0415  (bench/, on the path above)
   from wmdagger_jax.aggregation import objects
   r = np.random.default_rng(5)
@@ -143,5 +143,5 @@ def test_expert_steps_table_and_visibility_by_brute_force():
   images[1, :, 8:, 8:] = bag_rgb  # the bag in view in episode 1 only
   images[2, 7:] = 0  # episode 2 (never solved): zone gone in its last 3 of 10 frames
   vis = expert_steps.visibility_along_path(images, np.array([6, 4, -1]), classes)
-  np.testing.assert_allclose(vis["zone_out_of_view"], [3 / 6, 0.0, 3 / 10])
-  np.testing.assert_allclose(vis["bag_out_of_view"], [1.0, 0.0, 1.0])
+  np.testing.assert_allclose(vis["zone_not_visible"], [3 / 6, 0.0, 3 / 10])
+  np.testing.assert_allclose(vis["bag_not_visible"], [1.0, 0.0, 1.0])
