@@ -29,7 +29,6 @@ import pathlib
 import sys
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from wmdagger_jax import configs
@@ -65,15 +64,16 @@ def expert_rollouts(config, keys, num_steps: int, noise: dict, render: bool = Fa
 
   fn = jax.jit(jax.vmap(one))
   batch = expert.safe_batch(len(keys))
-  out = []
-  for start in range(0, len(keys), batch):
-    k = keys[start:start + batch]
-    n = k.shape[0]
-    if n < batch:
-      k = jnp.concatenate([k, jnp.repeat(k[-1:], batch - n, 0)])
-    out.append(jax.tree.map(lambda x: np.asarray(x)[:n], fn(k)))
-    print(f"  expert{' (rendering)' if render else ''}: {start + n} / {len(keys)} episodes", file=sys.stderr, flush=True)
-  rec = jax.tree.map(lambda *xs: np.concatenate(xs), *out)
+  calls = [0]
+
+  def call(k, _):  # expert.run_keys' batches (the last padded), with a line of progress each
+    out = jax.block_until_ready(fn(k))
+    calls[0] += 1
+    print(f"  expert{' (rendering)' if render else ''}: batch {calls[0]} / {-(-len(keys) // batch)}",
+          file=sys.stderr, flush=True)
+    return out
+
+  rec = expert.run_keys(call, keys, batch)
   first = expert.first_success(rec.pop("success"))
   return {"steps": np.where(first >= 0, first + 1, -1), **rec}
 
@@ -141,10 +141,9 @@ def main(argv=None) -> dict:
   a = ap.parse_args(argv)
   import goal_coverage  # noqa: PLC0415  (bench/, beside this file: the push draws)
   import paired  # noqa: PLC0415  (bench/paired.py: the same loading and its checks)
-  labels = [x for x in a.label.split(",") if x] or [pathlib.Path(p).resolve().parent.name for p in a.results]
+  labels = [x for x in a.label.split(",") if x] or None
   flags = paired.load_runs(a.results, labels)  # {"label:method": flags}, its checks of seed and count
-  lengths = {f"{label}:{m}": np.asarray(r["length"]) for path, label in zip(a.results, labels)
-             for m, r in json.loads(pathlib.Path(path).read_text())["methods"].items()}
+  lengths = paired.load_runs(a.results, labels, field="length", dtype=np.int64)
   n = len(next(iter(flags.values())))
   c = configs.load(a.config)
   if c.sim.task != "push":

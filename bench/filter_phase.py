@@ -54,15 +54,16 @@ def phase_table(keep, similarity, episode, pivot, direction, bins: int = 4, trut
   # each source demo's clips, and what a threshold of the mean within each demo (filter.groups would
   # need a 'demo' grouping for it) would keep instead of the shared one: the kept clips' truth means
   by_demo, _ = filtering.filter_clips(similarity, "mean", groups=episode)
+  rules = (("shared threshold (keep)", keep), ("demo mean threshold", by_demo))
   out["demo"] = [dict(row(episode == e, demo=int(e)),
                       kept_fraction_demo_mean=round(float(by_demo[episode == e].mean()), 3)) for e in np.unique(episode)]
   out["kept_clips"] = {name: {"clips": int(k.sum()), **{f"{t}_mean": round(float(v[k].mean()), 3) if k.any() else None
                                                          for t, v in truth.items()}}
-                       for name, k in (("shared threshold (keep)", keep), ("demo mean threshold", by_demo))}
+                       for name, k in rules}
   if divergence_psnr is not None and "true_terminal_psnr" in truth:
     bad = truth["true_terminal_psnr"] < float(divergence_psnr)
     out["divergence_psnr"], out["truly_divergent"] = float(divergence_psnr), int(bad.sum())
-    for name, k in (("shared threshold (keep)", keep), ("demo mean threshold", by_demo)):
+    for name, k in rules:
       out["kept_clips"][name]["truly_divergent"] = int((k & bad).sum())
   for axis, name in enumerate("xyz"):
     v = direction[:, axis]

@@ -23,9 +23,10 @@ import numpy as np
 from wmdagger_jax import stats
 
 
-def load_runs(paths, labels=None) -> dict[str, np.ndarray]:
-  """{"label:method": success flags [n]} of the results files; ValueError when their seed or episode
-  count differ (their episodes would not be the same initial states)."""
+def load_runs(paths, labels=None, field: str = "success", dtype=bool) -> dict[str, np.ndarray]:
+  """{"label:method": success flags [n]} of the results files (or each method's `field`, e.g. "length",
+  as `dtype`); ValueError when their seed or episode count differ (their episodes would not be the same
+  initial states)."""
   labels = labels or [pathlib.Path(p).resolve().parent.name for p in paths]
   if len(labels) != len(paths) or len(set(labels)) != len(labels):
     raise ValueError(f"need one distinct label a results file, got {labels} for {len(paths)} files")
@@ -39,7 +40,7 @@ def load_runs(paths, labels=None) -> dict[str, np.ndarray]:
       raise ValueError(f"{path}: eval seed / episodes {key} differ from {first[1]}'s {first[0]}: its episodes "
                        "start from other initial states and cannot be paired")
     for m, e in r["methods"].items():
-      flags[f"{label}:{m}"] = np.asarray(e["success"], bool)
+      flags[f"{label}:{m}"] = np.asarray(e[field], dtype)
   return flags
 
 
